@@ -1,0 +1,1 @@
+"""Kinect Synth's pure engine: numpy/scipy only, never ``bpy``."""

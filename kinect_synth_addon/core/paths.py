@@ -1,0 +1,38 @@
+"""Where data lives.
+
+Real data is never copied into the repository.  Code finds it through the
+``KINECT_SYNTH_DATA`` environment variable, falling back to ``../shared/data``
+relative to the project root (the folder that holds ``kinect_synth_addon``).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .errors import DataNotFoundError
+
+ENV_DATA = "KINECT_SYNTH_DATA"
+ENV_CACHE = "KINECT_SYNTH_CACHE"
+
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+
+
+def data_dir(required: bool = False) -> Path:
+    """The folder of real data (mocap/, kinect/, depth/, meta/)."""
+    env = os.environ.get(ENV_DATA)
+    path = Path(env).expanduser() if env else (PROJECT_ROOT / ".." / "shared" / "data").resolve()
+    if required and not path.is_dir():
+        raise DataNotFoundError(
+            f"data folder {path} does not exist: set {ENV_DATA} to the folder holding mocap/ "
+            f"(or run scripts/fetch_data.py to download the default set)"
+        )
+    return path
+
+
+def cache_dir() -> Path:
+    """Folder for derived files (database caches).  Created on demand."""
+    env = os.environ.get(ENV_CACHE)
+    path = Path(env).expanduser() if env else Path.home() / ".cache" / "kinect_synth"
+    path.mkdir(parents=True, exist_ok=True)
+    return path

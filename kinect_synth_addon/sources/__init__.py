@@ -1,0 +1,1 @@
+"""Sensor sources and skeleton recordings (no ``bpy``)."""

@@ -1,0 +1,31 @@
+"""Shared fixtures: the real data folder, found through the data setting.
+
+Tests that need real data fail (not skip) when ``CI`` is set and it is missing.
+"""
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from kinect_synth_addon.core.paths import data_dir  # noqa: E402
+
+
+def require_data(*parts) -> Path:
+    path = data_dir().joinpath(*parts)
+    if not path.exists():
+        msg = f"real data missing: {path} (set KINECT_SYNTH_DATA)"
+        if os.environ.get("CI"):
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return path
+
+
+@pytest.fixture(scope="session")
+def data_root() -> Path:
+    return require_data()
