@@ -91,3 +91,88 @@ PAPER_SIX = ("Head", "HipCenter", "HandLeft", "HandRight", "FootLeft", "FootRigh
 
 JOINT_INDEX = {name: i for i, name in enumerate(JOINTS)}
 PARENTS = tuple(-1 if PARENT_NAMES[n] is None else JOINT_INDEX[PARENT_NAMES[n]] for n in JOINTS)
+
+
+# --- Other sensors' joint sets, mapped onto KINECT_V1_JOINTS -----------------
+
+# Kinect v2 (SDK 2.0 JointType order, as in its CSV/recording tools: 25 joints).
+KINECT_V2_JOINTS = (
+    "SpineBase", "SpineMid", "Neck", "Head",
+    "ShoulderLeft", "ElbowLeft", "WristLeft", "HandLeft",
+    "ShoulderRight", "ElbowRight", "WristRight", "HandRight",
+    "HipLeft", "KneeLeft", "AnkleLeft", "FootLeft",
+    "HipRight", "KneeRight", "AnkleRight", "FootRight",
+    "SpineShoulder", "HandTipLeft", "ThumbLeft", "HandTipRight", "ThumbRight",
+)
+
+# Kinect v2 joint -> Kinect v1 joint.  v2's SpineShoulder (between the
+# shoulders, base of the neck) is v1's ShoulderCenter; v2's Neck sits higher
+# and, like the hand tips and thumbs, has no v1 counterpart.
+KINECT_V2_TO_V1 = {
+    "SpineBase": "HipCenter",
+    "SpineMid": "Spine",
+    "SpineShoulder": "ShoulderCenter",
+    "Head": "Head",
+    "ShoulderLeft": "ShoulderLeft", "ElbowLeft": "ElbowLeft",
+    "WristLeft": "WristLeft", "HandLeft": "HandLeft",
+    "ShoulderRight": "ShoulderRight", "ElbowRight": "ElbowRight",
+    "WristRight": "WristRight", "HandRight": "HandRight",
+    "HipLeft": "HipLeft", "KneeLeft": "KneeLeft",
+    "AnkleLeft": "AnkleLeft", "FootLeft": "FootLeft",
+    "HipRight": "HipRight", "KneeRight": "KneeRight",
+    "AnkleRight": "AnkleRight", "FootRight": "FootRight",
+}
+KINECT_V2_UNMAPPED = ("Neck", "HandTipLeft", "ThumbLeft", "HandTipRight", "ThumbRight")
+
+# NiTE 2 user tracker joints, in nite2 JointType order (NITE_JOINT_<NAME>).
+NITE_JOINTS = (
+    "HEAD", "NECK",
+    "LEFT_SHOULDER", "RIGHT_SHOULDER",
+    "LEFT_ELBOW", "RIGHT_ELBOW",
+    "LEFT_HAND", "RIGHT_HAND",
+    "TORSO",
+    "LEFT_HIP", "RIGHT_HIP",
+    "LEFT_KNEE", "RIGHT_KNEE",
+    "LEFT_FOOT", "RIGHT_FOOT",
+)
+
+# NiTE joint -> Kinect v1 joint.  NiTE has no wrists, ankles or hip centre;
+# its HAND sits at the palm (v1 HandLeft/Right), its FOOT near the ankle/heel
+# but is the lowest point NiTE gives, so it stands for v1's Foot (the paper's
+# control point).  TORSO is the mid-spine (v1 Spine).
+NITE_TO_KINECT_V1 = {
+    "HEAD": "Head",
+    "NECK": "ShoulderCenter",
+    "TORSO": "Spine",
+    "LEFT_SHOULDER": "ShoulderLeft", "RIGHT_SHOULDER": "ShoulderRight",
+    "LEFT_ELBOW": "ElbowLeft", "RIGHT_ELBOW": "ElbowRight",
+    "LEFT_HAND": "HandLeft", "RIGHT_HAND": "HandRight",
+    "LEFT_HIP": "HipLeft", "RIGHT_HIP": "HipRight",
+    "LEFT_KNEE": "KneeLeft", "RIGHT_KNEE": "KneeRight",
+    "LEFT_FOOT": "FootLeft", "RIGHT_FOOT": "FootRight",
+}
+
+# v1 joints a NiTE source can derive as the midpoint of two NiTE joints.
+NITE_DERIVED_MIDPOINTS = {"HipCenter": ("LEFT_HIP", "RIGHT_HIP")}
+
+# MSR Action3D skeleton files: 1-based joint number -> Kinect v1 joint.
+# Left/right verified on the data: in the one-arm actions (a01-a09) joint 13
+# moves most, in the kicks (a14, a15) joint 17 does, and the subjects used
+# their right arm/leg; 1/2 etc. are on the performer's left/right.
+MSR_ACTION3D_TO_KINECT_V1 = {
+    1: "ShoulderLeft", 2: "ShoulderRight", 3: "ShoulderCenter", 4: "Spine",
+    5: "HipLeft", 6: "HipRight", 7: "HipCenter",
+    8: "ElbowLeft", 9: "ElbowRight", 10: "WristLeft", 11: "WristRight",
+    12: "HandLeft", 13: "HandRight", 14: "KneeLeft", 15: "KneeRight",
+    16: "AnkleLeft", 17: "AnkleRight", 18: "FootLeft", 19: "FootRight",
+    20: "Head",
+}
+
+
+def swap_left_right_name(name: str) -> str:
+    """The mirror-image joint name (``HandLeft`` <-> ``HandRight``) of a v1 joint."""
+    if name.endswith("Left"):
+        return name[:-4] + "Right"
+    if name.endswith("Right"):
+        return name[:-5] + "Left"
+    return name
