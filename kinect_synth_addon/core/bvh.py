@@ -1,0 +1,297 @@
+"""BVH files (CMU cgspeed conversion and anything on the CMU topology).
+
+Parse into a joint tree with channels, then map onto the engine's skeleton.
+BVH joints have identity rest orientations, so a joint's channel rotation
+(the product of its rotation channels in the order listed) is already its
+local rotation in the world-aligned rest frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import MotionFileError
+from .motion import Motion
+from .naming import CMU_BVH_TO_ASF, FOLDED_ASF_BONES, JOINTS, PARENT_NAMES
+from .rotations import Y_UP_TO_Z_UP, euler_to_matrix, matrix_to_rotvec
+from .skeleton import N_JOINTS, Skeleton
+
+_CHANNELS = {"xposition", "yposition", "zposition", "xrotation", "yrotation", "zrotation"}
+
+# metres per file unit, by plausible rest height in that unit
+UNIT_SCALES = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254, "cmu": 0.0254 / 0.45}
+
+
+@dataclass
+class BvhJoint:
+    name: str
+    parent: int
+    offset: np.ndarray
+    channels: tuple = ()
+    channel_start: int = 0
+    end_site: np.ndarray | None = None
+    children: list = field(default_factory=list)
+    line: int = 0
+
+
+@dataclass
+class Bvh:
+    path: str
+    joints: list
+    frame_time: float
+    values: np.ndarray  # (T, n_channels)
+
+    def index(self, name):
+        for i, j in enumerate(self.joints):
+            if j.name == name:
+                return i
+        return -1
+
+
+class _Tokens:
+    def __init__(self, path, text):
+        self.path = path
+        self.items = []  # (token, line)
+        self.lines = text.splitlines()
+        self.pos = 0
+        self.motion_line = None
+        for lineno, line in enumerate(self.lines, 1):
+            if line.strip().upper() == "MOTION":
+                self.motion_line = lineno
+                break
+            for t in line.replace("{", " { ").replace("}", " } ").split():
+                self.items.append((t, lineno))
+
+    def next(self, what="a token"):
+        if self.pos >= len(self.items):
+            last = self.items[-1][1] if self.items else 1
+            raise MotionFileError(self.path, f"unexpected end of hierarchy, expected {what}", last)
+        t = self.items[self.pos]
+        self.pos += 1
+        return t
+
+    def expect(self, word):
+        t, line = self.next(repr(word))
+        if t.upper() != word.upper():
+            raise MotionFileError(self.path, f"expected {word!r}, got {t!r}", line)
+        return line
+
+    def number(self, what):
+        t, line = self.next(what)
+        try:
+            return float(t), line
+        except ValueError:
+            raise MotionFileError(self.path, f"non-numeric {what}: {t!r}", line) from None
+
+
+def parse_bvh(path) -> Bvh:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="latin-1")
+    except OSError as e:
+        raise MotionFileError(path, f"cannot read: {e.strerror or e}") from None
+    if not text.lstrip().upper().startswith("HIERARCHY"):
+        raise MotionFileError(path, "not a BVH file (no HIERARCHY header)", 1)
+    toks = _Tokens(path, text)
+    toks.expect("HIERARCHY")
+    joints: list[BvhJoint] = []
+    n_channels = 0
+
+    def parse_joint(parent):
+        nonlocal n_channels
+        name, line = toks.next("a joint name")
+        toks.expect("{")
+        j = BvhJoint(name, parent, np.zeros(3), line=line)
+        idx = len(joints)
+        joints.append(j)
+        while True:
+            t, tline = toks.next("OFFSET, CHANNELS, JOINT, End Site or }")
+            u = t.upper()
+            if u == "OFFSET":
+                j.offset = np.array([toks.number("OFFSET value")[0] for _ in range(3)])
+            elif u == "CHANNELS":
+                n, nline = toks.number("channel count")
+                chans = []
+                for _ in range(int(n)):
+                    c, cline = toks.next("a channel name")
+                    if c.lower() not in _CHANNELS:
+                        raise MotionFileError(path, f"unknown channel {c!r} for joint {name!r}", cline)
+                    chans.append(c.lower())
+                j.channels = tuple(chans)
+                j.channel_start = n_channels
+                n_channels += len(chans)
+            elif u == "JOINT":
+                j.children.append(parse_joint(idx))
+            elif u == "END":
+                toks.expect("Site")
+                toks.expect("{")
+                toks.expect("OFFSET")
+                j.end_site = np.array([toks.number("End Site OFFSET value")[0] for _ in range(3)])
+                toks.expect("}")
+            elif u == "}":
+                return idx
+            else:
+                raise MotionFileError(path, f"unexpected {t!r} in joint {name!r}", tline)
+
+    toks.expect("ROOT")
+    parse_joint(-1)
+    if toks.motion_line is None:
+        raise MotionFileError(path, "no MOTION section (file truncated?)", len(toks.lines))
+    # MOTION header
+    lines = toks.lines
+    i = toks.motion_line  # index of the line after MOTION (0-based == motion_line)
+    n_frames = frame_time = None
+    while i < len(lines) and (n_frames is None or frame_time is None):
+        s = lines[i].strip()
+        i += 1
+        if not s:
+            continue
+        key, _, val = s.partition(":")
+        try:
+            if key.strip().lower() == "frames":
+                n_frames = int(val)
+            elif key.strip().lower() == "frame time":
+                frame_time = float(val)
+            else:
+                raise MotionFileError(path, f"expected 'Frames:' and 'Frame Time:', got {s[:40]!r}", i)
+        except ValueError:
+            raise MotionFileError(path, f"bad number in {s!r}", i) from None
+    if n_frames is None or frame_time is None:
+        raise MotionFileError(path, "MOTION section lacks 'Frames:' or 'Frame Time:'", i)
+    if frame_time <= 0:
+        raise MotionFileError(path, f"frame time must be positive, got {frame_time}", i)
+    data = [(k + 1, l) for k, l in enumerate(lines[i:], start=i) if l.strip()]
+    if len(data) < n_frames:
+        last = data[-1][0] if data else i
+        raise MotionFileError(path, f"file truncated: header says {n_frames} frames, found {len(data)}", last)
+    values = np.empty((n_frames, n_channels))
+    for f, (lineno, l) in enumerate(data[:n_frames]):
+        tok = l.split()
+        if len(tok) != n_channels:
+            raise MotionFileError(path, f"frame {f} has {len(tok)} values, the hierarchy has {n_channels} channels",
+                                  lineno)
+        try:
+            values[f] = [float(t) for t in tok]
+        except ValueError:
+            bad = next(t for t in tok if not _isfloat(t))
+            raise MotionFileError(path, f"non-numeric value {bad!r} in frame {f}", lineno) from None
+    if not np.all(np.isfinite(values)):
+        f = int(np.argwhere(~np.isfinite(values))[0, 0])
+        raise MotionFileError(path, f"non-finite value in frame {f}", data[f][0])
+    return Bvh(str(path), joints, frame_time, values)
+
+
+def _isfloat(t):
+    try:
+        float(t)
+        return True
+    except ValueError:
+        return False
+
+
+def joint_rotations(bvh: Bvh, j: BvhJoint) -> np.ndarray:
+    """(T, 3, 3) rotation of a joint from its rotation channels, in listed order."""
+    rot = [(k, c[0].upper()) for k, c in enumerate(j.channels) if c.endswith("rotation")]
+    T = bvh.values.shape[0]
+    if not rot:
+        return np.broadcast_to(np.eye(3), (T, 3, 3)).copy()
+    cols = [j.channel_start + k for k, _ in rot]
+    return euler_to_matrix(bvh.values[:, cols], "".join(a for _, a in rot))
+
+
+def joint_translation(bvh: Bvh, j: BvhJoint) -> np.ndarray | None:
+    cols = {c[0]: j.channel_start + k for k, c in enumerate(j.channels) if c.endswith("position")}
+    if not cols:
+        return None
+    out = np.zeros((bvh.values.shape[0], 3))
+    for axis, col in cols.items():
+        out[:, "xyz".index(axis)] = bvh.values[:, col]
+    return out
+
+
+def guess_unit(height_in_file_units: float) -> str:
+    """The length unit a skeleton of this rest height is most plausibly in."""
+    h = height_in_file_units
+    if h < 4:
+        return "m"
+    if h < 45:
+        return "cmu"
+    if h < 110:
+        return "inch"
+    if h < 400:
+        return "cm"
+    return "mm"
+
+
+def _cmu_names(bvh: Bvh):
+    """Map BVH joint index -> ASF-style name for CMU-topology files, or raise."""
+    names = {}
+    for i, j in enumerate(bvh.joints):
+        asf = CMU_BVH_TO_ASF.get(j.name)
+        if asf is None and j.name in JOINTS + FOLDED_ASF_BONES:
+            asf = j.name
+        if asf is not None:
+            names[i] = asf
+    found = set(names.values())
+    missing = [n for n in JOINTS if n not in found]
+    if missing:
+        raise MotionFileError(bvh.path, f"not the CMU skeleton topology: no joint for {', '.join(missing[:6])}"
+                              f"{'...' if len(missing) > 6 else ''} (other skeletons need a joint map)")
+    return names
+
+
+def load_bvh(path, units: str = "auto") -> Motion:
+    """A BVH clip on the CMU topology as a :class:`Motion` (metres, Z-up)."""
+    bvh = parse_bvh(path)
+    names = _cmu_names(bvh)
+    by_name = {v: k for k, v in names.items()}
+    A = Y_UP_TO_Z_UP
+    # rest geometry in file units
+    rest = {}
+    for i, j in enumerate(bvh.joints):
+        rest[i] = j.offset + (rest[j.parent] if j.parent >= 0 else 0)
+    ys = [p[1] for p in rest.values()] + [rest[i][1] + j.end_site[1] for i, j in enumerate(bvh.joints)
+                                         if j.end_site is not None]
+    height = max(ys) - min(ys)
+    unit = guess_unit(height) if units == "auto" else units
+    if unit not in UNIT_SCALES:
+        raise MotionFileError(path, f"unknown units {unit!r}; one of {', '.join(UNIT_SCALES)}")
+    s = UNIT_SCALES[unit]
+    T = bvh.values.shape[0]
+    local = np.empty((T, N_JOINTS, 3, 3))
+    offsets = np.zeros((N_JOINTS, 3))
+    bones = np.zeros((N_JOINTS, 3))
+    for jn, name in enumerate(JOINTS):
+        i = by_name[name]
+        j = bvh.joints[i]
+        local[:, jn] = A @ joint_rotations(bvh, j) @ A.T
+        if name == "root":
+            continue
+        off = j.offset.copy()
+        par = j.parent
+        while par >= 0 and names.get(par) != PARENT_NAMES[name]:
+            if names.get(par) not in FOLDED_ASF_BONES:
+                raise MotionFileError(path, f"joint {j.name!r} does not hang from the CMU parent "
+                                      f"{PARENT_NAMES[name]!r}", j.line)
+            # Fold a fixed hip joint: its rotation goes into its child.
+            local[:, jn] = (A @ joint_rotations(bvh, bvh.joints[par]) @ A.T) @ local[:, jn]
+            off = off + bvh.joints[par].offset
+            par = bvh.joints[par].parent
+        offsets[jn] = A @ (off * s)
+    for jn, name in enumerate(JOINTS):
+        j = bvh.joints[by_name[name]]
+        child = next((c for c in j.children if PARENT_NAMES.get(names.get(c, ""), None) == name), None)
+        if child is not None:
+            bones[jn] = offsets[JOINTS.index(names[child])]
+        elif j.end_site is not None:
+            bones[jn] = A @ (j.end_site * s)
+    root = bvh.joints[by_name["root"]]
+    tr = joint_translation(bvh, root)
+    root_pos = ((tr if tr is not None else np.zeros((T, 3))) + root.offset) * s @ A.T
+    p = Path(path)
+    skel = Skeleton(offsets, bones, p.stem, {"source": str(p), "units": unit})
+    return Motion(skel, 1.0 / bvh.frame_time, root_pos, matrix_to_rotvec(local), p.stem, str(p),
+                  {"units": unit})

@@ -1,0 +1,75 @@
+"""A clip of poses on the engine's skeleton."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .rotations import slerp_rotvecs
+from .skeleton import N_JOINTS, Skeleton
+
+
+@dataclass
+class Motion:
+    """T poses of one subject: root translation (T, 3) and local rotations (T, 29, 3)."""
+
+    skeleton: Skeleton
+    fps: float
+    root_pos: np.ndarray
+    rotvecs: np.ndarray
+    name: str = ""
+    source: str = ""
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.root_pos = np.asarray(self.root_pos, dtype=np.float64).reshape(-1, 3)
+        self.rotvecs = np.asarray(self.rotvecs, dtype=np.float64).reshape(-1, N_JOINTS, 3)
+
+    def __len__(self) -> int:
+        return int(self.rotvecs.shape[0])
+
+    @property
+    def duration(self) -> float:
+        return len(self) / self.fps if self.fps else 0.0
+
+    def positions(self) -> np.ndarray:
+        return self.skeleton.fk(self.root_pos, self.rotvecs)
+
+    def slice(self, start: int, stop: int) -> "Motion":
+        return Motion(self.skeleton, self.fps, self.root_pos[start:stop], self.rotvecs[start:stop],
+                      self.name, self.source, dict(self.meta))
+
+    def resampled(self, fps: float) -> "Motion":
+        """The clip at another frame rate (slerp between neighbouring frames)."""
+        if abs(fps - self.fps) < 1e-9 or len(self) < 2:
+            return self
+        n_out = int(np.floor((len(self) - 1) * fps / self.fps)) + 1
+        t = np.arange(n_out) * (self.fps / fps)
+        i0 = np.minimum(np.floor(t).astype(np.int64), len(self) - 1)
+        i1 = np.minimum(i0 + 1, len(self) - 1)
+        a = t - i0
+        if np.allclose(a, 0.0):  # integer ratio: just pick frames
+            return Motion(self.skeleton, fps, self.root_pos[i0], self.rotvecs[i0], self.name, self.source, dict(self.meta))
+        root = self.root_pos[i0] * (1 - a)[:, None] + self.root_pos[i1] * a[:, None]
+        rv = slerp_rotvecs(self.rotvecs[i0], self.rotvecs[i1], np.repeat(a[:, None], N_JOINTS, axis=1))
+        return Motion(self.skeleton, fps, root, rv, self.name, self.source, dict(self.meta))
+
+
+def load_motion(path, asf=None, **kw) -> Motion:
+    """Load a BVH or AMC file (AMC finds its ASF: see :func:`asfamc.find_asf`)."""
+    from pathlib import Path
+
+    from .errors import MotionFileError
+
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext == ".bvh":
+        from .bvh import load_bvh
+
+        return load_bvh(p, **kw)
+    if ext == ".amc":
+        from .asfamc import find_asf, load_amc
+
+        return load_amc(p, asf if asf is not None else find_asf(p), **kw)
+    raise MotionFileError(p, f"unsupported motion file type {p.suffix!r} (expected .bvh or .amc)")
