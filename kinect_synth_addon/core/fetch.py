@@ -207,7 +207,8 @@ def base_urls(overrides: dict[str, str] | None = None) -> dict[str, str]:
     bases = dict(SOURCES)
     overrides = dict(overrides or {})
     if "*" in overrides:
-        bases = {k: overrides.pop("*") for k in bases}
+        every = overrides.pop("*")
+        bases = dict.fromkeys(bases, every)
     for key, url in overrides.items():
         if key not in SOURCES:
             raise KinectSynthError(f"unknown source {key!r} in base URL: choose from {', '.join(SOURCES)}")
