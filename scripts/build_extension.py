@@ -1,0 +1,182 @@
+"""Build the Kinect Synth Blender extension zip(s).
+
+    python scripts/build_extension.py                      # one zip per platform in dist/
+    python scripts/build_extension.py --platform linux-x64 # just one platform
+    python scripts/build_extension.py --universal          # one zip holding every platform's wheels
+
+Steps:
+1. fetch the wheels the extension bundles into ./wheels (git-ignored; kept between runs):
+   scipy 1.13.1 for CPython 3.11 per platform, straight from the package index
+   (``pip download --only-binary=:all:``), and the OpenNI2 bindings ``openni`` 2.3.0,
+   which the index only has as a pure-Python source release, built into a
+   ``py3-none-any`` wheel with ``pip wheel``.  numpy is not bundled: Blender ships it.
+2. stage the extension in build/extension/: the manifest (its ``platforms`` and
+   ``wheels`` narrowed to the platforms asked for), the add-on package
+   (``kinect_synth_addon/`` becomes the zip's root, so ``__init__.py`` sits beside the
+   manifest) and the wheels;
+3. run Blender's own ``blender_ext.py build`` (from the ``bpy`` module, or
+   ``--blender BINARY`` to use ``blender --command extension``), then
+   ``blender_ext.py validate`` on every zip.
+
+Prints one line per produced zip; exit code 1 with a message on failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "kinect_synth_addon"
+MANIFEST = ROOT / "blender_manifest.toml"
+
+SCIPY = "scipy==1.13.1"
+OPENNI = "openni==2.3.0"
+OPENNI_WHEEL = "openni-2.3.0-py3-none-any.whl"
+
+# Blender platform -> (pip --platform tag, wheel file name pip produces)
+SCIPY_WHEELS = {
+    "linux-x64": ("manylinux_2_17_x86_64", "scipy-1.13.1-cp311-cp311-manylinux_2_17_x86_64.manylinux2014_x86_64.whl"),
+    "windows-x64": ("win_amd64", "scipy-1.13.1-cp311-cp311-win_amd64.whl"),
+    "macos-arm64": ("macosx_12_0_arm64", "scipy-1.13.1-cp311-cp311-macosx_12_0_arm64.whl"),
+    "macos-x64": ("macosx_10_9_x86_64", "scipy-1.13.1-cp311-cp311-macosx_10_9_x86_64.whl"),
+}
+PLATFORMS = tuple(SCIPY_WHEELS)
+
+
+class BuildError(Exception):
+    pass
+
+
+def _run(cmd, what):
+    r = subprocess.run([str(c) for c in cmd], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise BuildError(f"{what} failed (exit {r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
+    return r.stdout
+
+
+def fetch_wheels(platforms, wheels_dir: Path, log=print) -> list[Path]:
+    """Make sure the wheels for ``platforms`` are in ``wheels_dir``; returns their paths."""
+    wheels_dir.mkdir(parents=True, exist_ok=True)
+    out = []
+    for plat in platforms:
+        tag, name = SCIPY_WHEELS[plat]
+        path = wheels_dir / name
+        if not path.is_file():
+            log(f"downloading {SCIPY} for {plat} ...")
+            _run([sys.executable, "-m", "pip", "download", "--quiet", "--only-binary=:all:", "--no-deps",
+                  "--python-version", "3.11", "--implementation", "cp", "--platform", tag, SCIPY,
+                  "-d", wheels_dir], f"pip download {SCIPY} ({plat})")
+            if not path.is_file():
+                raise BuildError(f"pip did not produce {path}")
+        out.append(path)
+    path = wheels_dir / OPENNI_WHEEL
+    if not path.is_file():
+        log(f"building the {OPENNI} wheel from its source release ...")
+        _run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", OPENNI, "-w", wheels_dir],
+             f"pip wheel {OPENNI}")
+        if not path.is_file():
+            raise BuildError(f"pip did not produce {path}")
+    out.insert(0, path)
+    return out
+
+
+def _toml_list(values) -> str:
+    return "[\n" + "".join(f'  "{v}",\n' for v in values) + "]"
+
+
+def staged_manifest(text: str, platforms, wheel_names) -> str:
+    """The manifest with ``platforms`` and ``wheels`` replaced by the ones being built."""
+    for key, values in (("platforms", list(platforms)), ("wheels", [f"./wheels/{w}" for w in wheel_names])):
+        pat = re.compile(rf"^{key}\s*=\s*\[.*?\]", re.S | re.M)
+        if not pat.search(text):
+            raise BuildError(f"{MANIFEST}: no '{key} = [...]' entry to fill in")
+        text = pat.sub(lambda m: f"{key} = {_toml_list(values)}", text, count=1)
+    return text
+
+
+def stage(stage_dir: Path, platforms, wheels) -> Path:
+    if stage_dir.exists():
+        shutil.rmtree(stage_dir)
+    shutil.copytree(PACKAGE, stage_dir, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", ".*"))
+    (stage_dir / "wheels").mkdir()
+    for w in wheels:
+        shutil.copy2(w, stage_dir / "wheels" / w.name)
+    text = staged_manifest(MANIFEST.read_text(encoding="utf-8"), platforms, [w.name for w in wheels])
+    (stage_dir / "blender_manifest.toml").write_text(text, encoding="utf-8")
+    return stage_dir
+
+
+def blender_ext_command(blender: str | None) -> list[str]:
+    """How to call Blender's extension tool: the binary, or blender_ext.py from the bpy module."""
+    if blender:
+        return [blender, "--factory-startup", "--command", "extension"]
+    import importlib.util
+
+    spec = importlib.util.find_spec("bpy")
+    if spec is None or not spec.origin:
+        raise BuildError("neither --blender nor the bpy module is available to run Blender's extension builder")
+    found = sorted(Path(spec.origin).parent.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+    if not found:
+        raise BuildError(f"blender_ext.py not found under {Path(spec.origin).parent}")
+    return [sys.executable, str(found[-1])]
+
+
+def build(platforms=PLATFORMS, output_dir: Path = ROOT / "dist", universal: bool = False,
+          blender: str | None = None, wheels_dir: Path = ROOT / "wheels", log=print) -> list[Path]:
+    """Build and validate; returns the zip paths."""
+    platforms = list(platforms)
+    for p in platforms:
+        if p not in SCIPY_WHEELS:
+            raise BuildError(f"unknown platform {p!r}; known: {', '.join(PLATFORMS)}")
+    wheels = fetch_wheels(platforms, wheels_dir, log)
+    src = stage(ROOT / "build" / "extension", platforms, wheels)
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    tool = blender_ext_command(blender)
+    import tomllib
+
+    m = tomllib.loads((src / "blender_manifest.toml").read_text(encoding="utf-8"))
+    stem = f"{m['id']}-{m['version']}"
+    if universal:
+        zips = [output_dir / f"{stem}.zip"]
+        cmd = tool + ["build", "--source-dir", src, "--output-filepath", zips[0]]
+    else:
+        zips = [output_dir / f"{stem}-{p.replace('-', '_')}.zip" for p in platforms]
+        cmd = tool + ["build", "--source-dir", src, "--output-dir", output_dir, "--split-platforms"]
+    for z in zips:
+        z.unlink(missing_ok=True)
+    log(_run(cmd, "blender_ext build").strip())
+    missing = [z.name for z in zips if not z.is_file()]
+    if missing:
+        raise BuildError(f"blender_ext build did not produce {', '.join(missing)} in {output_dir}")
+    for z in zips:
+        _run(tool + ["validate", z], f"blender_ext validate {z.name}")
+    return zips
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--platform", action="append", choices=PLATFORMS,
+                    help="platform to build for (repeatable; default: all)")
+    ap.add_argument("--universal", action="store_true", help="one zip for every platform instead of one per platform")
+    ap.add_argument("--output-dir", type=Path, default=ROOT / "dist")
+    ap.add_argument("--wheels-dir", type=Path, default=ROOT / "wheels")
+    ap.add_argument("--blender", help="a Blender binary to build with (default: the bpy module's blender_ext.py)")
+    args = ap.parse_args(argv)
+    try:
+        zips = build(args.platform or PLATFORMS, args.output_dir, args.universal, args.blender, args.wheels_dir)
+    except BuildError as e:
+        print(f"build_extension: error: {e}", file=sys.stderr)
+        return 1
+    for z in zips:
+        print(f"built and validated {z} ({z.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
