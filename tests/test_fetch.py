@@ -7,7 +7,6 @@ the connection halfway, or answer 404.
 
 import hashlib
 import http.server
-import os
 import re
 import subprocess
 import sys
@@ -30,7 +29,7 @@ class Site:
     """State shared with the handler: mode, extra files, request log."""
 
     def __init__(self):
-        self.mode = "normal"  # normal | norange | drop | drop_once | 404
+        self.mode = "normal"  # normal | norange | drop | drop_once | flaky | 404
         self.extra: dict[str, Path] = {}
         self.requests: list[tuple[str, str | None]] = []
         self.dropped: set[str] = set()
@@ -58,6 +57,12 @@ def make_handler(site: Site):
             rng = self.headers.get("Range")
             site.requests.append((self.path, rng))
             path = site.file_for(self.path)
+            if site.mode == "flaky" and self.path not in site.dropped:
+                site.dropped.add(self.path)
+                self.send_response(503)
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+                return
             if site.mode == "404" or path is None or not path.is_file():
                 body = b"<html><body>404 Not Found</body></html>"
                 self.send_response(404)
@@ -238,6 +243,35 @@ def test_dropped_connection_is_retried_within_one_run(site, tmp_path):
     assert sum(rng is not None for _, rng in site.requests) == len(entries)
 
 
+def test_server_errors_are_retried(site, tmp_path):
+    entries = small_set()[:2]
+    site.mode = "flaky"  # 503 on the first request for each file
+    report, _ = run(entries, tmp_path, site, retries=1)
+    assert report.ok and len(site.requests) == 4
+    assert (tmp_path / entries[1].dest).read_bytes() == original(entries[1])
+
+
+def test_complete_part_file_refused_range_starts_over(site, tmp_path):
+    entry = small_set()[1]
+    part = tmp_path / (entry.dest + ".part")
+    part.parent.mkdir(parents=True)
+    part.write_bytes(original(entry))  # complete, but never renamed
+    report, _ = run([entry], tmp_path, site, retries=0)
+    assert report.ok
+    assert [rng for _, rng in site.requests] == [f"bytes={len(original(entry))}-", None]
+    assert (tmp_path / entry.dest).read_bytes() == original(entry)
+
+
+def test_run_with_nothing_to_fetch_writes_nothing(site, tmp_path):
+    entries = small_set()
+    run(entries, tmp_path, site)
+    (tmp_path / F.LOCK_NAME).unlink()
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    report, _ = run(entries, tmp_path, site)
+    assert report.ok and len(report.present) == 4
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
 def test_server_without_range_support_restarts(site, tmp_path):
     entry = small_set()[1]
     part = tmp_path / (entry.dest + ".part")
@@ -331,6 +365,17 @@ def test_hdm05_archive_is_extracted_into_the_data_layout(site, tmp_path):
     site.requests.clear()
     report, _ = run(entries, out, site)
     assert report.ok and not site.requests
+
+    # The manual route: an archive put in .downloads by hand is extracted, not fetched.
+    manual = tmp_path / "manual"
+    (manual / ".downloads").mkdir(parents=True)
+    (manual / ".downloads" / archive.name).write_bytes(archive.read_bytes())
+    del site.extra["/" + F.HDM05_ARCHIVE]
+    site.requests.clear()
+    report, _ = run(entries, manual, site)
+    assert report.ok, report.failed
+    assert [p for p, _ in site.requests] == ["/asf/HDM_bd.asf"]
+    assert sorted(p.name for p in (manual / "mocap/hdm05").glob("*.amc")) == got
 
 
 def test_fetched_files_load_with_the_engine_parser(site, tmp_path):

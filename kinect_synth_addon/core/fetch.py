@@ -102,7 +102,8 @@ PINNED = {
 #: ``cuts/HDM05_cut_amc.zip``, from which the chosen classes are extracted.
 #: The archive URL follows the site's layout (``cuts/HDM05_cut_c3d.zip`` is its
 #: C3D twin) but could not be checked from here: if it fails, download the
-#: archive by hand and pass it with ``--base-url hdm05=file:///folder/``.
+#: archive by hand to ``<data>/.downloads/HDM05_cut_amc.zip`` and run again; a
+#: present archive is checked and extracted, not downloaded.
 HDM05_ACTORS = ("bd", "bk", "dg", "mm")
 HDM05_CLASSES = (
     "depositFloorR", "elbowToKnee1RepsLelbowStart", "grabHighR", "hopBothLegs1hops",
@@ -211,7 +212,8 @@ def base_urls(overrides: dict[str, str] | None = None) -> dict[str, str]:
         bases = dict.fromkeys(bases, every)
     for key, url in overrides.items():
         if key not in SOURCES:
-            raise KinectSynthError(f"unknown source {key!r} in base URL: choose from {', '.join(SOURCES)}")
+            raise KinectSynthError(f"unknown source {key!r} in base URL: "
+                                   f"choose from {', '.join(SOURCES)}")
         bases[key] = url
     return bases
 
@@ -317,9 +319,9 @@ def _transfer(url: str, part: Path, timeout: float, on_bytes) -> None:
     try:
         response = urllib.request.urlopen(request, timeout=timeout)
     except urllib.error.HTTPError as e:
-        if e.code == 416 and have:  # our part is not a prefix of theirs
+        if e.code == 416 and have:  # nothing past our end: the part is bad or complete
             part.unlink()
-            raise _Short("server refused the resume range; starting over") from None
+            return _transfer(url, part, timeout, on_bytes)
         raise
     with response:
         length = response.headers.get("Content-Length")
@@ -496,7 +498,7 @@ def fetch(entries: list[Entry], dest=None, *, bases: dict[str, str] | None = Non
         try:
             if target.exists():
                 try:
-                    digest = _verify(target, entry.kind, size, sha, url)
+                    _verify(target, entry.kind, size, sha, url)
                 except ChecksumError as e:
                     if not refetch:
                         raise ChecksumError(
@@ -504,10 +506,8 @@ def fetch(entries: list[Entry], dest=None, *, bases: dict[str, str] | None = Non
                             f"to download it again]", url, target) from None
                     target.unlink()
                 else:
-                    if entry.dest not in lock:
-                        lock[entry.dest] = {"url": url, "size": target.stat().st_size,
-                                            "sha256": digest}
-                        changed = True
+                    # Present files are only read: a run with nothing to fetch
+                    # writes nothing (the data folder may be shared).
                     if entry.kind == "zip":
                         changed |= _extract(entry, target, dest, lock, url)
                     report.present.append(entry.dest)
@@ -573,7 +573,8 @@ def _extract(entry: Entry, archive: Path, dest: Path, lock: dict, url: str) -> b
                     os.replace(part, target)
                 extracted.append(rel)
     except (zipfile.BadZipFile, OSError) as e:
-        raise FetchError(f"{archive.name}: cannot extract ({e}) (from {url})", url, archive) from None
+        raise FetchError(f"{archive.name}: cannot extract ({e}) (from {url})",
+                         url, archive) from None
     if not extracted:
         raise FetchError(f"{archive.name}: no member matches {entry.members} (from {url})",
                          url, archive)
