@@ -425,8 +425,8 @@ def save_lock(path, files: dict) -> None:
 
 @dataclass
 class Progress:
-    """What the driver reports: ``state`` is start, bytes, done, present,
-    failed or extracted; ``index`` of ``count`` is 1-based."""
+    """What the driver reports: ``state`` is start, bytes, done, present or
+    failed; ``index`` of ``count`` is 1-based."""
 
     index: int
     count: int
