@@ -1,0 +1,120 @@
+#!/usr/bin/env python3
+"""Describe a skeleton recording: format, frames, duration, rate, joints, tracking.
+
+    python scripts/inspect_recording.py PATH [--json] [--format NAME]
+
+Works on every format ``kinect_synth_addon.sources.recordings`` knows
+(Kinect Synth takes, Kinect v2 CSV, UTKinect, MSR Action3D, .oni).  Formats
+can add their own options and facts: a registered ``FormatSpec`` with
+``add_arguments(parser)`` adds options here (e.g. ``--checksums`` for .oni)
+and its ``inspect(path, options)`` receives the parsed options as a dict.
+Exit status: 0 ok, 2 unreadable or unknown file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from kinect_synth_addon.core.errors import KinectSynthError  # noqa: E402
+from kinect_synth_addon.sources import recordings  # noqa: E402
+
+BASE_OPTIONS = ("path", "json", "format")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("path", help="recording file")
+    p.add_argument("--json", action="store_true", help="print the facts as JSON")
+    p.add_argument("--format", help="skip detection; one of: " + ", ".join(s.name for s in recordings.formats()))
+    for spec in recordings.formats():
+        if spec.add_arguments is not None:
+            spec.add_arguments(p)
+    return p
+
+
+def _jsonable(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _pct(x: float) -> str:
+    return f"{100.0 * x:5.1f}%"
+
+
+def _generic(key, value, indent="") -> list:
+    if isinstance(value, dict):
+        out = [f"{indent}{key}:"]
+        for k, v in value.items():
+            out += _generic(k, v, indent + "  ")
+        return out
+    if isinstance(value, list) and value and isinstance(value[0], dict):
+        out = [f"{indent}{key}:"]
+        for i, v in enumerate(value):
+            out += _generic(f"[{i}]", v, indent + "  ")
+        return out
+    return [f"{indent}{key}: {value}"]
+
+
+def format_text(info: dict) -> str:
+    lines = [f"file:      {info['path']}", f"format:    {info['format']} ({info['description']})"]
+    shown = {"path", "format", "description"}
+    if "frames" in info:
+        rate = info.get("measured_rate")
+        lines.append(
+            f"frames:    {info['frames']}   duration {info['duration']:.3f} s   nominal {info['fps']:g} fps"
+            + (f"   measured {rate:.2f} /s (median interval)" if rate else "")
+            + (f"   mean {info['mean_rate']:.2f} /s" if info.get("mean_rate") else ""))
+        names = info["joint_names"]
+        lines.append(f"joints:    {len(names)} ({', '.join(names)})")
+        o = info["overall"]
+        lines.append(f"tracking:  tracked {_pct(o['tracked'])}  inferred {_pct(o['inferred'])}  "
+                     f"missing {_pct(o['missing'])}  (tracked: confidence >= {recordings.TRACKED_MIN:g})")
+        lines.append(f"  {'joint':<16}{'tracked':>9}{'inferred':>10}{'missing':>9}")
+        for name, s in info["joints"].items():
+            lines.append(f"  {name:<16}{_pct(s['tracked']):>9}{_pct(s['inferred']):>10}{_pct(s['missing']):>9}")
+        shown |= {"frames", "duration", "fps", "measured_rate", "mean_rate", "joint_names", "overall", "joints",
+                  "start_time"}
+    warnings = info.get("warnings") or []
+    shown.add("warnings")
+    if warnings:
+        lines.append("warnings:")
+        lines += [f"  - {w}" for w in warnings]
+    for key, value in info.items():
+        if key not in shown:
+            lines += _generic(key, value)
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    if argv is None:
+        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    args = build_parser().parse_args(argv)
+    options = {k: v for k, v in vars(args).items() if k not in BASE_OPTIONS}
+    try:
+        info = recordings.inspect_recording(args.path, format=args.format, options=options)
+    except KinectSynthError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(info, indent=2, default=_jsonable))
+    else:
+        print(format_text(info))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
