@@ -268,10 +268,11 @@ def encode_16z(values: np.ndarray, table: bool = True) -> bytes:
     """Encode uint16 values as ``16zT`` (``table=True``) or ``16zP``.
 
     Produces the bytes OpenNI2's recorder produces (``XnStreamCompress
-    Depth16ZWithEmbTable``) except in one corner it gets wrong: a final odd
-    value after a run of zero-difference pairs, where it writes the two
-    codes in the wrong order; here the run comes first, as its decoder
-    expects.
+    Depth16ZWithEmbTable``, when every value is below the stream's maximum)
+    except in one corner it gets wrong: a final odd value after a run of
+    zero-difference pairs, where it writes the two codes in the wrong order
+    (harmless only when that last difference is zero); here the run comes
+    first, as its decoder expects, unless the difference is zero.
     """
     v = np.ascontiguousarray(values, dtype=np.uint16).ravel()
     if v.size == 0:
@@ -356,6 +357,10 @@ def encode_16z(values: np.ndarray, table: bool = True) -> bytes:
         tail = zend & ((zr + 1) % 15 != 0)
         B0 = np.where(full, 0xEF, np.where(tail, 0xE0 + (zr + 1) % 15, B0))
         L = np.where(z & ~full & ~tail, 0, L)
+        # OpenNI writes a final lone half before the pending run code; when the
+        # half is a zero difference (0x6D) both orders decode alike, so match it.
+        if z.size >= 2 and tail[-2] and B0[-1] == 0x6D and L[-1] == 1:
+            B0[-2], B0[-1] = 0x6D, B0[-2]
     total = int(L.sum())
     out = np.zeros(total, dtype=np.uint8)
     pos = np.cumsum(L) - L
