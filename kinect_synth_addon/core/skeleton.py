@@ -163,18 +163,32 @@ def sensor_specs(joint_names):
     return out
 
 
+def _levels():
+    depth = []
+    for j, par in enumerate(PARENTS):
+        depth.append(0 if par < 0 else depth[par] + 1)
+    depth = np.array(depth)
+    return [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
+
+
+LEVELS = _levels()
+LEVEL_PARENTS = [np.array([PARENTS[j] for j in lv]) for lv in LEVELS]
+
+
 def fk_from_matrices(R: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray):
-    """Global rotations and positions from local rotation matrices (T, 29, 3, 3)."""
+    """Global rotations and positions from local rotation matrices (T, 29, 3, 3).
+
+    Vectorised over frames and over the joints of each tree level.
+    """
     T = R.shape[0]
     G = np.empty_like(R)
     P = np.empty((T, N_JOINTS, 3))
-    for j, par in enumerate(PARENTS):
-        if par < 0:
-            G[:, j] = R[:, j]
-            P[:, j] = root_pos
-        else:
-            G[:, j] = G[:, par] @ R[:, j]
-            P[:, j] = P[:, par] + G[:, par] @ offsets[j]
+    G[:, 0] = R[:, 0]
+    P[:, 0] = root_pos
+    for idx, par in zip(LEVELS, LEVEL_PARENTS):
+        Gp = G[:, par]
+        G[:, idx] = Gp @ R[:, idx]
+        P[:, idx] = P[:, par] + np.einsum("tjab,jb->tja", Gp, offsets[idx])
     return G, P
 
 

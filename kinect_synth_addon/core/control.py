@@ -1,0 +1,100 @@
+"""The control signal: chosen sensor joints, body frame, noise, calibration.
+
+* :func:`control_signal_from_motion` makes a sensor-like signal from mocap by
+  FK (the evaluation's ground truth and the stand-in performer), with a
+  Kinect-like noise model: Gaussian jitter, joints dropped for stretches of
+  frames, and occasional outliers.
+* :func:`calibrate_performer` estimates the performer's proportions from the
+  signal, so that the database's control features can be recomputed with the
+  performer's bone lengths (Chai & Hodgins' virtual markers) instead of only
+  scaling.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import KinectSynthError
+from .motion import Motion
+from .naming import KINECT_ON_SKELETON, KINECT_V1_JOINTS, PAPER_SIX
+from .signal import SkeletonSequence
+from .skeleton import SCALE_GROUPS, Skeleton
+
+
+def parse_joint_set(spec) -> tuple:
+    """A joint set from a name ('six', 'all'), a comma list, or a sequence of Kinect v1 names."""
+    if spec is None or spec in ("six", "paper", "default"):
+        return PAPER_SIX
+    if spec in ("all", "kinect", "20"):
+        return KINECT_V1_JOINTS
+    names = [s.strip() for s in spec.split(",")] if isinstance(spec, str) else list(spec)
+    bad = [n for n in names if n not in KINECT_ON_SKELETON]
+    if bad:
+        raise KinectSynthError(f"unknown control joint(s) {', '.join(bad)}; choose from {', '.join(KINECT_V1_JOINTS)}")
+    if len(set(names)) != len(names) or not names:
+        raise KinectSynthError("a control joint set needs at least one joint, each once")
+    return tuple(names)
+
+
+def control_signal_from_motion(motion: Motion, fps: float | None = 30.0, noise_cm: float = 0.0,
+                               dropout: float = 0.0, outliers: float = 0.0, seed: int = 0,
+                               joints=KINECT_V1_JOINTS) -> SkeletonSequence:
+    """Sensor joints of a mocap clip by FK, with an optional noise model.
+
+    ``noise_cm``: std of Gaussian jitter per coordinate; ``dropout``: share of
+    joint-frames dropped, in stretches of 5-30 frames (confidence 0, NaN);
+    ``outliers``: share of joint-frames displaced 15-40 cm while still
+    reported as tracked.
+    """
+    m = motion.resampled(fps) if fps else motion
+    P = m.skeleton.sensor_points(m.root_pos, m.rotvecs, joints)
+    T, J = P.shape[:2]
+    rng = np.random.default_rng(seed)
+    conf = np.ones((T, J))
+    if noise_cm > 0:
+        P = P + rng.normal(scale=noise_cm / 100.0, size=P.shape)
+    if outliers > 0:
+        hit = rng.random((T, J)) < outliers
+        d = rng.normal(size=(T, J, 3))
+        d *= (rng.uniform(0.15, 0.40, size=(T, J)) / np.linalg.norm(d, axis=2))[..., None]
+        P = np.where(hit[..., None], P + d, P)
+    if dropout > 0:
+        target = dropout * T * J
+        dropped = 0
+        guard = 0
+        while dropped < target and guard < 100000:
+            guard += 1
+            j = rng.integers(J)
+            length = int(rng.integers(5, 31))
+            start = int(rng.integers(0, max(T - length, 1)))
+            seg = conf[start:start + length, j]
+            dropped += int(seg.sum())
+            seg[:] = 0.0
+        P = np.where(conf[..., None] > 0, P, np.nan)
+    ts = np.arange(T) / m.fps
+    return SkeletonSequence(ts, P, conf, tuple(joints), m.source or m.name, m.fps,
+                            {"noise_cm": noise_cm, "dropout": dropout, "outliers": outliers, "seed": seed})
+
+
+def select_joints(seq_names, joints) -> np.ndarray:
+    """Column indices of ``joints`` in a signal with joints ``seq_names``."""
+    missing = [j for j in joints if j not in seq_names]
+    if missing:
+        raise KinectSynthError(f"the signal has no {', '.join(missing)} (it has {', '.join(seq_names)})")
+    return np.array([list(seq_names).index(j) for j in joints])
+
+
+def group_design(skeleton: Skeleton, root_pos, rotvecs, joints):
+    """Sensor points as a linear function of bone-group scales.
+
+    For fixed rotations every joint position is linear in the bone offsets,
+    so ``points - root = sum_g s_g V[..., g]``.  Returns V (T, J, 3, G) and the
+    group names.
+    """
+    groups = list(SCALE_GROUPS)
+    V = []
+    for g in groups:
+        part = skeleton.scaled({h: (1.0 if h == g else 0.0) for h in groups})
+        zero_root = np.zeros_like(np.asarray(root_pos))
+        V.append(part.sensor_points(zero_root, rotvecs, joints))
+    return np.stack(V, axis=-1), groups

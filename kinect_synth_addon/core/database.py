@@ -1,0 +1,351 @@
+"""The motion database: real mocap as flat arrays, cached on disk.
+
+A struct of arrays (after orangeduck's Motion-Matching): per frame the
+heading-normalised pose, the root height and the body-frame positions of
+the 20 sensor joints computed by FK with the clip's own skeleton; per clip
+its frame range, name, source file, class, actor and skeleton.  Queries never
+cross clip boundaries.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .catalog import actor_of, file_class, file_fps
+from .errors import KinectSynthError, MotionFileError
+from .motion import Motion, load_motion
+from .naming import JOINT_INDEX, KINECT_V1_JOINTS
+from .rotations import matrix_to_rotvec, rotvec_to_matrix, wrap_rad, yaw_matrix
+from .skeleton import FORWARD, N_JOINTS, Skeleton, mean_skeleton, sensor_specs
+
+DB_VERSION = 3
+MOTION_SUFFIXES = (".bvh", ".amc")
+
+
+class BuildCancelled(KinectSynthError):
+    """The user cancelled a database build."""
+
+
+def body_heading(R_root: np.ndarray) -> np.ndarray:
+    """Heading (radians about +Z, 0 = facing -Y) of root rotations (..., 3, 3).
+
+    Uses both the forward axis and the lateral axis projected on the ground,
+    so it stays defined when the body pitches (lying on the back) or rolls.
+    """
+    f = R_root @ FORWARD
+    lat = R_root @ np.array([1.0, 0.0, 0.0])
+    # lateral (left) axis turned to forward: left x up
+    f2 = np.stack([lat[..., 1], -lat[..., 0]], axis=-1)
+    v = f[..., :2] + f2
+    return wrap_rad(np.arctan2(v[..., 1], v[..., 0]) - np.arctan2(FORWARD[1], FORWARD[0]))
+
+
+def normalise_heading(root_pos: np.ndarray, rotvecs: np.ndarray):
+    """Remove each frame's heading and horizontal position.
+
+    Returns (heading (T,), root rotations with heading removed as rotvecs (T,3)).
+    """
+    R = rotvec_to_matrix(rotvecs[:, 0])
+    h = body_heading(R)
+    Rn = yaw_matrix(-h) @ R
+    return h, matrix_to_rotvec(Rn)
+
+
+def collect_motion_files(sources) -> list[Path]:
+    """Motion files from a list of files and folders (folders searched recursively)."""
+    out = []
+    for s in sources:
+        p = Path(s).expanduser()
+        if p.is_dir():
+            out += sorted(q for q in p.rglob("*") if q.is_file() and q.suffix.lower() in MOTION_SUFFIXES)
+        elif p.is_file():
+            if p.suffix.lower() not in MOTION_SUFFIXES:
+                raise MotionFileError(p, "not a motion file (.bvh or .amc)")
+            out.append(p)
+        else:
+            raise KinectSynthError(f"database source {p} does not exist")
+    # de-duplicate, keep order
+    seen, uniq = set(), []
+    for p in out:
+        r = p.resolve()
+        if r not in seen:
+            seen.add(r)
+            uniq.append(p)
+    return uniq
+
+
+def sources_key(files, settings: dict) -> str:
+    h = hashlib.sha256()
+    h.update(json.dumps({"version": DB_VERSION, **settings}, sort_keys=True).encode())
+    for p in files:
+        st = Path(p).stat()
+        h.update(f"{Path(p).resolve()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:20]
+
+
+@dataclass
+class MotionDatabase:
+    fps: float
+    rotvecs: np.ndarray  # (N, 29, 3) float32, root rotation heading-normalised
+    root_height: np.ndarray  # (N,) float32, metres (the clip actor's)
+    root_motion: np.ndarray  # (N, 3) float32: body-frame root velocity x, y (m/s) and yaw rate (rad/s)
+    features: np.ndarray  # (N, 20, 3) float32: body-frame sensor joints, the clip's own skeleton
+    clip_starts: np.ndarray  # (C,) int64
+    clip_stops: np.ndarray  # (C,) int64
+    clip_names: list
+    clip_sources: list
+    clip_classes: list
+    clip_actors: list
+    clip_skeleton: np.ndarray  # (C,) int64 index into skeletons
+    skeletons: list
+    meta: dict = field(default_factory=dict)
+
+    # ------------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self.rotvecs.shape[0])
+
+    @property
+    def n_clips(self) -> int:
+        return len(self.clip_starts)
+
+    def frame_clip(self, i):
+        return np.searchsorted(self.clip_stops, np.asarray(i), side="right")
+
+    def frame_leg_length(self) -> np.ndarray:
+        legs = np.array([s.leg_length() for s in self.skeletons])
+        per_clip = legs[self.clip_skeleton]
+        return np.repeat(per_clip, self.clip_stops - self.clip_starts)
+
+    def reference_skeleton(self) -> Skeleton:
+        return mean_skeleton(self.skeletons, "database-mean")
+
+    def poses(self, idx) -> np.ndarray:
+        """Flat pose vectors (k, 87) of frames ``idx`` (float64)."""
+        return self.rotvecs[idx].reshape(len(idx), -1).astype(np.float64)
+
+    def features_for(self, skeleton: Skeleton | None, joints=KINECT_V1_JOINTS, chunk: int = 65536) -> np.ndarray:
+        """Body-frame sensor joints of every frame, (N, J, 3) float32.
+
+        With a skeleton, the database's poses are replayed on it (the
+        performer's bone lengths) and root heights scaled by leg length;
+        without, each clip's own skeleton (the stored features).
+        """
+        cols = [KINECT_V1_JOINTS.index(j) for j in joints]
+        if skeleton is None:
+            return np.ascontiguousarray(self.features[:, cols])
+        specs = sensor_specs(joints)
+        out = np.empty((len(self), len(joints), 3), dtype=np.float32)
+        heights = self.root_height / self.frame_leg_length() * skeleton.leg_length()
+        for a in range(0, len(self), chunk):
+            b = min(a + chunk, len(self))
+            root = np.zeros((b - a, 3))
+            root[:, 2] = heights[a:b]
+            P, G = skeleton.fk(root, self.rotvecs[a:b].astype(np.float64), return_rotations=True)
+            out[a:b] = skeleton.points(P, G, specs)
+        return out
+
+    def scaled_root_height(self, skeleton: Skeleton | None) -> np.ndarray:
+        if skeleton is None:
+            return self.root_height.astype(np.float64)
+        return (self.root_height / self.frame_leg_length() * skeleton.leg_length()).astype(np.float64)
+
+    def summary(self) -> str:
+        cls = {}
+        for c, a, b in zip(self.clip_classes, self.clip_starts, self.clip_stops):
+            cls[c] = cls.get(c, 0) + int(b - a)
+        parts = ", ".join(f"{k} {v}" for k, v in sorted(cls.items()))
+        return f"{len(self)} frames in {self.n_clips} clips at {self.fps:g} fps ({parts})"
+
+    # ------------------------------------------------------------------
+    @classmethod
+    def from_motions(cls, motions, fps: float = 30.0, classes=None, actors=None, progress=None, cancel=None):
+        motions = list(motions)
+        if not motions:
+            raise KinectSynthError("the database has no motion clips")
+        rot, hgt, rmo, feats = [], [], [], []
+        starts, stops, names, sources, clss, acts, skel_idx, skels = [], [], [], [], [], [], [], []
+        skel_key = {}
+        n = 0
+        specs = sensor_specs(KINECT_V1_JOINTS)
+        for ci, m in enumerate(motions):
+            if cancel is not None and cancel():
+                raise BuildCancelled("database build cancelled")
+            m = m.resampled(fps)
+            if len(m) < 3:
+                continue
+            h, root_rv = normalise_heading(m.root_pos, m.rotvecs)
+            rv = m.rotvecs.copy()
+            rv[:, 0] = root_rv
+            root = np.zeros((len(m), 3))
+            root[:, 2] = m.root_pos[:, 2]
+            P, G = m.skeleton.fk(root, rv, return_rotations=True)
+            feats.append(m.skeleton.points(P, G, specs).astype(np.float32))
+            # body-frame root velocity and yaw rate (central differences)
+            d = np.gradient(m.root_pos[:, :2], axis=0) * fps
+            c, s = np.cos(-h), np.sin(-h)
+            vel = np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], axis=1)
+            yaw_rate = np.gradient(np.unwrap(h)) * fps
+            rmo.append(np.concatenate([vel, yaw_rate[:, None]], axis=1).astype(np.float32))
+            rot.append(rv.astype(np.float32))
+            hgt.append(m.root_pos[:, 2].astype(np.float32))
+            key = m.skeleton.offsets.tobytes() + m.skeleton.bone_vectors.tobytes()
+            if key not in skel_key:
+                skel_key[key] = len(skels)
+                skels.append(m.skeleton)
+            skel_idx.append(skel_key[key])
+            starts.append(n)
+            n += len(m)
+            stops.append(n)
+            names.append(m.name)
+            sources.append(m.source)
+            clss.append(classes[ci] if classes else file_class(m.source or m.name))
+            acts.append(actors[ci] if actors else actor_of(m.source or m.name))
+            if progress:
+                progress(0.6 + 0.4 * (ci + 1) / len(motions), f"features {ci + 1}/{len(motions)}")
+        if n == 0:
+            raise KinectSynthError("the database clips are all shorter than 3 frames")
+        return cls(
+            fps=float(fps),
+            rotvecs=np.concatenate(rot),
+            root_height=np.concatenate(hgt),
+            root_motion=np.concatenate(rmo),
+            features=np.concatenate(feats),
+            clip_starts=np.array(starts, dtype=np.int64),
+            clip_stops=np.array(stops, dtype=np.int64),
+            clip_names=names,
+            clip_sources=sources,
+            clip_classes=clss,
+            clip_actors=acts,
+            clip_skeleton=np.array(skel_idx, dtype=np.int64),
+            skeletons=skels,
+        )
+
+    @classmethod
+    def build(cls, sources, fps: float = 30.0, exclude=(), progress=None, cancel=None, strict: bool = False):
+        """Load every motion file in ``sources`` (files and folders) into a database.
+
+        ``exclude``: files never to include (held-out test clips); a file
+        that fails to load is skipped with a warning (or raises when ``strict``).
+        """
+        files = collect_motion_files(sources)
+        excl = {Path(e).resolve() for e in exclude}
+        skipped = [p for p in files if p.resolve() in excl]
+        files = [p for p in files if p.resolve() not in excl]
+        if not files:
+            raise KinectSynthError("no motion files (.bvh, .amc) in the database sources: "
+                                   + ", ".join(str(s) for s in sources))
+        motions, warnings = [], []
+        t0 = time.perf_counter()
+        for i, p in enumerate(files):
+            if cancel is not None and cancel():
+                raise BuildCancelled("database build cancelled")
+            try:
+                m = load_motion(p)
+                if p.suffix.lower() == ".amc":
+                    m.fps = file_fps(p)
+                motions.append(m)
+            except MotionFileError as e:
+                if strict:
+                    raise
+                warnings.append(str(e))
+            if progress:
+                progress(0.6 * (i + 1) / len(files), f"loaded {i + 1}/{len(files)}: {p.name}")
+        db = cls.from_motions(motions, fps=fps, progress=progress, cancel=cancel)
+        db.meta.update({
+            "warnings": warnings,
+            "excluded": [str(p) for p in skipped],
+            "build_seconds": time.perf_counter() - t0,
+        })
+        return db
+
+    # ------------------------------------------------------------------
+    def save(self, path, key: str = "") -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        header = {
+            "version": DB_VERSION, "key": key, "fps": self.fps,
+            "clip_names": self.clip_names, "clip_sources": self.clip_sources,
+            "clip_classes": self.clip_classes, "clip_actors": self.clip_actors,
+            "skeletons": [s.to_dict() for s in self.skeletons], "meta": self.meta,
+        }
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, header=np.array(json.dumps(header)), rotvecs=self.rotvecs, root_height=self.root_height,
+                     root_motion=self.root_motion, features=self.features, clip_starts=self.clip_starts,
+                     clip_stops=self.clip_stops, clip_skeleton=self.clip_skeleton)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path, key: str | None = None) -> "MotionDatabase":
+        """Load a cache file; raises KinectSynthError if it is stale (version or key)."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                header = json.loads(str(z["header"]))
+                if header.get("version") != DB_VERSION:
+                    raise KinectSynthError(f"{path}: database cache version {header.get('version')} "
+                                           f"is not {DB_VERSION}; rebuild it")
+                if key is not None and header.get("key") != key:
+                    raise KinectSynthError(f"{path}: database cache is out of date with its sources")
+                arrays = {k: z[k] for k in ("rotvecs", "root_height", "root_motion", "features",
+                                            "clip_starts", "clip_stops", "clip_skeleton")}
+        except (OSError, ValueError, KeyError) as e:
+            raise KinectSynthError(f"{path}: not a readable database cache ({e})") from None
+        db = cls(
+            fps=header["fps"], clip_names=header["clip_names"], clip_sources=header["clip_sources"],
+            clip_classes=header["clip_classes"], clip_actors=header["clip_actors"],
+            skeletons=[Skeleton.from_dict(d) for d in header["skeletons"]], meta=header.get("meta", {}),
+            **arrays)
+        db.meta["cache_key"] = header.get("key")
+        return db
+
+    @classmethod
+    def load_or_build(cls, sources, cache=None, fps: float = 30.0, exclude=(), progress=None, cancel=None,
+                      rebuild: bool = False) -> "MotionDatabase":
+        """The cached database of ``sources``, rebuilt when sources or settings changed.
+
+        ``cache``: a file path, or a folder (a file named by the sources' key
+        goes there), or None for the user cache folder.
+        """
+        from .paths import cache_dir
+
+        files = collect_motion_files(sources)
+        excl = sorted(str(Path(e).resolve()) for e in exclude)
+        key = sources_key(files, {"fps": fps, "exclude": excl})
+        if cache is None:
+            cache = cache_dir()
+        cache = Path(cache)
+        path = cache / f"motiondb-{key}.npz" if cache.is_dir() or cache.suffix == "" else cache
+        if path.is_file() and not rebuild:
+            try:
+                db = cls.load(path, key=key)
+                if progress:
+                    progress(1.0, f"loaded cached database {path.name}")
+                db.meta["cache_path"] = str(path)
+                db.meta["from_cache"] = True
+                return db
+            except KinectSynthError:
+                pass  # stale: rebuild below
+        db = cls.build(files, fps=fps, exclude=exclude, progress=progress, cancel=cancel)
+        db.save(path, key=key)
+        db.meta["cache_path"] = str(path)
+        db.meta["from_cache"] = False
+        return db
+
+
+def default_sources():
+    """The default database: the CMU and HDM05 ASF/AMC clips of the data folder."""
+    from .paths import data_dir
+
+    root = data_dir(required=True) / "mocap"
+    out = [p for p in (root / "cmu" / "asfamc", root / "hdm05") if p.is_dir()]
+    if not out:
+        raise KinectSynthError(f"no default motion data under {root}: run scripts/fetch_data.py")
+    return out

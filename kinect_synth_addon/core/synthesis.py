@@ -1,0 +1,486 @@
+"""Online motion synthesis: a sparse control signal in, an 87-DOF pose out.
+
+Per frame (method.md):
+1. Reference frame: the previous frame's heading and root; the targets
+   (chosen sensor joints, masked by confidence) are expressed in it.
+2. Search: the k nearest database frames by masked control-feature distance,
+   among the neighbour-graph neighbourhood of the last two frames' matches,
+   falling back to the global k-d tree when that fits badly.
+3. Root: a 2-D rigid fit (yaw + ground translation) of the matched features
+   to the targets gives heading and position.
+4. ``nn``: the nearest pose; ``lwr``: the kernel-weighted mean of the k;
+   ``local``: a weighted local PCA of the k, then a Gauss-Newton solve of
+   control error + smoothness ``|q_t - 2q_{t-1} + q_{t-2}|^2`` + a prior within
+   the local model, warm-started from the previous frame.  ``solve="soft"``
+   (default) solves all DOFs with the local model as a Gaussian prior;
+   ``solve="hard"`` keeps the paper's hard constraint ``q = mean + U w``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .database import MotionDatabase, body_heading
+from .errors import KinectSynthError
+from .motion import Motion
+from .naming import JOINT_INDEX, PAPER_SIX, PARENTS
+from .rotations import left_jacobian, matrix_to_rotvec, rotvec_to_matrix, skew, wrap_rad, yaw_matrix
+from .signal import SkeletonFrame, SkeletonSequence
+from .skeleton import LEVEL_PARENTS, LEVELS, N_JOINTS, Skeleton, sensor_specs
+
+METHODS = ("nn", "lwr", "local")
+SOLVES = ("soft", "hard")
+
+
+@dataclass
+class Pose:
+    """One synthesized pose in the world frame."""
+
+    root_pos: np.ndarray  # (3,)
+    rotvecs: np.ndarray  # (29, 3), root rotation in world (heading included)
+    timestamp: float = 0.0
+    matches: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    fit_cm: float = float("nan")  # mean distance of the synthesized control joints to the targets
+    tracked: int = 0
+    used_global: bool = False
+
+
+@dataclass
+class SynthesisParams:
+    k: int = 24  # neighbours for LWR and the local model
+    sigma_control_cm: float = 1.5  # control term: expected target noise
+    robust_cm: float = 12.0  # residuals beyond this are down-weighted (outliers)
+    smooth_rot_deg: float = 6.0  # smoothness: expected second difference per frame
+    smooth_pos_cm: float = 1.5
+    prior_scale: float = 1.0  # weight of the local model prior
+    prior_floor_deg: float = 4.0  # variance floor of the local model (soft solve)
+    pca_energy: float = 0.97  # local PCA: variance kept (hard solve)
+    yaw_sigma_deg: float = 90.0  # the prior does not pin heading
+    iterations: int = 3
+    use_graph: bool = True
+    fallback_ratio: float = 1.25  # neighbourhood fits worse than this x the last global fit -> global search
+    fallback_cm: float = 1.0  # ... plus this (per joint)
+    k_search: int = 16  # matches kept per frame to seed the next frame's neighbourhood
+    global_every: int = 0  # force a global search every n frames (0: only on bad fit)
+    candidates_from: int = 8  # matches of the last frames whose neighbourhoods are searched
+    start_headings: int = 12
+
+
+class Synthesizer:
+    """Streaming and batch synthesis over a :class:`MotionDatabase`."""
+
+    def __init__(self, db: MotionDatabase, joints=PAPER_SIX, method: str = "local", solve: str = "soft",
+                 performer: Skeleton | None = None, graph=None, params: SynthesisParams | None = None, **kw):
+        if method not in METHODS:
+            raise KinectSynthError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        if solve not in SOLVES:
+            raise KinectSynthError(f"unknown solve {solve!r}; choose from {', '.join(SOLVES)}")
+        self.db = db
+        self.joints = tuple(joints)
+        self.method = method
+        self.solve = solve
+        self.params = params or SynthesisParams()
+        for k_, v in kw.items():
+            if not hasattr(self.params, k_):
+                raise KinectSynthError(f"unknown synthesis option {k_!r}")
+            setattr(self.params, k_, v)
+        self.graph = graph
+        self.specs = sensor_specs(self.joints)
+        self.J = len(self.joints)
+        self._db_poses = db.rotvecs.reshape(len(db), -1)
+        self._prepare_jacobian_pairs()
+        self.set_performer(performer if performer is not None else db.reference_skeleton())
+        self.reset()
+
+    # ------------------------------------------------------------------ setup
+    def set_performer(self, skeleton: Skeleton) -> None:
+        """Replay the database on the performer's skeleton and rebuild the search tree."""
+        self.performer = skeleton
+        feats = self.db.features_for(skeleton, self.joints)
+        self._feats = feats.reshape(len(self.db), -1).astype(np.float32)
+        self._heights = self.db.scaled_root_height(skeleton)
+        self._tree = cKDTree(self._feats)
+        self._offsets = skeleton.offsets
+        self._bones = skeleton.bone_vectors
+
+    def ensure_graph(self, progress=None):
+        if self.graph is None and self.params.use_graph:
+            from .graph import NeighbourGraph
+
+            self.graph = NeighbourGraph.build(self._db_poses, self.db.clip_stops, progress=progress)
+        return self.graph
+
+    def reset(self) -> None:
+        self._hist = []  # previous frames: (root_pos world, root R world, rotvecs local, heading)
+        self._prev_matches = []  # last two frames' match indices
+        self._prev_fit = None
+        self._ref_fit = None
+        self._frame_no = 0
+
+    def _prepare_jacobian_pairs(self):
+        pc, pj = [], []
+        for c, (j, t) in enumerate(self.specs):
+            a = j if t != 0 else PARENTS[j]
+            while a >= 0:
+                pc.append(c)
+                pj.append(a)
+                a = PARENTS[a]
+        self._pc = np.array(pc)
+        self._pj = np.array(pj)
+        self._spec_j = np.array([s[0] for s in self.specs])
+        self._spec_t = np.array([s[1] for s in self.specs])
+
+    # ------------------------------------------------------------------ FK (one pose)
+    def _fk1(self, root_pos, rv):
+        """Single-pose FK: global rotations, joint positions and the control points."""
+        R = rotvec_to_matrix(rv)
+        G = np.empty((N_JOINTS, 3, 3))
+        P = np.empty((N_JOINTS, 3))
+        G[0] = R[0]
+        P[0] = root_pos
+        off = self._offsets
+        for idx, par in zip(LEVELS, LEVEL_PARENTS):
+            Gp = G[par]
+            G[idx] = Gp @ R[idx]
+            P[idx] = P[par] + np.einsum("jab,jb->ja", Gp, off[idx])
+        C = P[self._spec_j]
+        if np.any(self._spec_t):
+            C = C + self._spec_t[:, None] * np.einsum("jab,jb->ja", G[self._spec_j], self._bones[self._spec_j])
+        return G, P, C
+
+    def _jacobian(self, rv, G, P, C):
+        """d control points / d [root_pos, rotvecs]: (3J, 90)."""
+        Gpar = np.empty_like(G)
+        Gpar[0] = np.eye(3)
+        Gpar[1:] = G[np.array(PARENTS[1:])]
+        A = Gpar @ left_jacobian(rv)  # world angular velocity per unit rotvec change
+        blocks = -skew(C[self._pc] - P[self._pj]) @ A[self._pj]
+        Jm = np.zeros((self.J, 3, N_JOINTS, 3))
+        Jm[self._pc, :, self._pj, :] = blocks
+        Jfull = np.empty((3 * self.J, 3 + 3 * N_JOINTS))
+        Jfull[:, 3:] = Jm.reshape(3 * self.J, 3 * N_JOINTS)
+        Jfull[:, :3] = np.tile(np.eye(3), (self.J, 1))
+        return Jfull
+
+    # ------------------------------------------------------------------ search
+    def _masked_dist2(self, idx, target, mask):
+        F = self._feats[idx].reshape(len(idx), self.J, 3)
+        d = ((F - target[None]) ** 2).sum(axis=2)
+        return (d * mask[None]).sum(axis=1)
+
+    def _global_search(self, target, mask, k):
+        q = np.where(mask[:, None] > 0, target, self._fill(target, mask)).reshape(-1)
+        kk = min(len(self.db), k if mask.all() else 3 * k)
+        _, idx = self._tree.query(q, k=kk)
+        idx = np.atleast_1d(idx)
+        d2 = self._masked_dist2(idx, target, mask)
+        o = np.argsort(d2)[:k]
+        return idx[o], d2[o]
+
+    def _fill(self, target, mask):
+        """Values for masked joints in a k-d tree query: the last pose's, else the database mean."""
+        if self._hist and getattr(self, "_last_body_points", None) is not None:
+            return self._last_body_points
+        return self._feats.mean(axis=0).reshape(self.J, 3)
+
+    def _search(self, target, mask, k):
+        p = self.params
+        used_global = False
+        if (p.use_graph and self.graph is not None and self._prev_matches
+                and not (p.global_every and self._frame_no % p.global_every == 0)):
+            seeds = np.concatenate([m[: p.candidates_from] for m in self._prev_matches])
+            cand = self.graph.neighbourhood(seeds)
+            d2 = self._masked_dist2(cand, target, mask)
+            o = np.argsort(d2)[:k]
+            idx, dd = cand[o], d2[o]
+            n = max(mask.sum(), 1)
+            fit = np.sqrt(dd[0] / n)
+            # Compare with the fit of the last global search, so slow drift is caught too.
+            if self._ref_fit is None or fit > p.fallback_ratio * self._ref_fit + p.fallback_cm / 100.0:
+                gi, gd = self._global_search(target, mask, k)
+                used_global = True
+                self._ref_fit = np.sqrt(gd[0] / n)
+                if gd[0] < dd[0]:
+                    idx, dd = gi, gd
+        else:
+            idx, dd = self._global_search(target, mask, k)
+            used_global = True
+            self._ref_fit = np.sqrt(dd[0] / max(mask.sum(), 1))
+        return idx, dd, used_global
+
+    # ------------------------------------------------------------------ per frame
+    def step(self, frame: SkeletonFrame) -> Pose:
+        """Synthesize one frame; state (history, matches) is kept between calls."""
+        p = self.params
+        cols = self._columns(frame.joint_names)
+        world = np.asarray(frame.positions, dtype=np.float64)[cols]
+        conf = np.asarray(frame.confidence, dtype=np.float64)[cols]
+        ok = (conf > 0) & np.all(np.isfinite(world), axis=1)
+        conf = np.where(ok, conf, 0.0)
+        world = np.where(ok[:, None], world, 0.0)
+        if not ok.any():
+            return self._hold(frame)
+        # -- reference frame
+        if self._hist:
+            h_ref = self._hist[-1][3]
+            if len(self._hist) > 1:
+                h_ref = h_ref + 0.5 * wrap_rad(self._hist[-1][3] - self._hist[-2][3])
+            origin = self._predict_root()
+        else:
+            h_ref = None
+            origin = np.zeros(3)
+        ip = self.joints.index("HipCenter") if "HipCenter" in self.joints else -1
+        if ip >= 0 and ok[ip]:
+            origin = np.array([world[ip, 0], world[ip, 1], 0.0])
+        elif not self._hist:
+            origin = np.array([*(world[ok, :2].mean(axis=0)), 0.0])
+        origin[2] = 0.0
+        k = p.k if self.method != "nn" else 1
+        ks = max(k, p.k_search)
+        if h_ref is None:
+            h_ref, idx, d2, used_global = self._start_heading(world, origin, conf, ks)
+        else:
+            target = (world - origin) @ yaw_matrix(h_ref)  # rows: R(-h) x
+            idx, d2, used_global = self._search(target, conf, ks)
+        seeds = idx
+        idx, d2 = idx[:k], d2[:k]
+        target = (world - origin) @ yaw_matrix(h_ref)
+        # -- 2-D rigid fit of the matches to the targets -> refine the reference frame
+        w = self._kernel(d2)
+        F = (w[:, None, None] * self._feats[idx].reshape(len(idx), self.J, 3)).sum(0) / w.sum()
+        dyaw, dxy = _rigid2d(F, target, conf)
+        h = h_ref + dyaw
+        origin = origin + yaw_matrix(h_ref) @ np.array([dxy[0], dxy[1], 0.0])
+        target = (world - origin) @ yaw_matrix(h)
+        self._frame_origin_for_history = origin
+        # -- pose in the reference frame (root at origin, heading h)
+        if self.method == "nn":
+            rv = self._db_poses[idx[0]].reshape(N_JOINTS, 3).astype(np.float64)
+            root = np.array([0.0, 0.0, self._heights[idx[0]]])
+        elif self.method == "lwr":
+            rv, root = self._weighted_mean(idx, w)
+        else:
+            rv, root = self._solve(idx, w, target, conf, h)
+        G, P, C = self._fk1(root, rv)
+        fit = float(np.mean(np.linalg.norm(C[conf > 0] - target[conf > 0], axis=1)))
+        # -- back to world
+        Rh = yaw_matrix(h)
+        root_w = origin + Rh @ root
+        Rroot_w = Rh @ G[0]
+        out_rv = rv.copy()
+        out_rv[0] = matrix_to_rotvec(Rroot_w)
+        h_new = float(body_heading(Rroot_w))
+        self._hist = (self._hist + [(root_w, Rroot_w, rv, h_new)])[-2:]
+        self._last_body_points = C  # in frame h; a fair fill for masked joints next frame
+        self._prev_matches = (self._prev_matches + [seeds])[-2:]
+        self._prev_fit = np.sqrt(d2[0] / max(conf.astype(bool).sum(), 1))
+        self._frame_no += 1
+        return Pose(root_w, out_rv, float(frame.timestamp), idx, fit * 100.0, int(ok.sum()), used_global)
+
+    def _columns(self, names):
+        key = tuple(names)
+        cache = getattr(self, "_col_cache", None)
+        if cache is None or cache[0] != key:
+            missing = [j for j in self.joints if j not in key]
+            if missing:
+                raise KinectSynthError(f"the source gives no {', '.join(missing)} (needed by the joint set)")
+            self._col_cache = (key, np.array([key.index(j) for j in self.joints]))
+        return self._col_cache[1]
+
+    def _hold(self, frame):
+        """No joint tracked: keep the last pose (or the database's first) so a take never breaks."""
+        if self._hist:
+            root_w, Rroot, rv, h = self._hist[-1]
+            out = rv.copy()
+            out[0] = matrix_to_rotvec(Rroot)
+            self._frame_no += 1
+            return Pose(root_w.copy(), out, float(frame.timestamp), np.zeros(0, dtype=np.int64), float("nan"), 0)
+        rv = self._db_poses[0].reshape(N_JOINTS, 3).astype(np.float64)
+        return Pose(np.array([0, 0, self._heights[0]]), rv, float(frame.timestamp), np.zeros(0, dtype=np.int64),
+                    float("nan"), 0)
+
+    def _predict_root(self):
+        r = self._hist[-1][0].copy()
+        if len(self._hist) > 1:
+            r = r + (self._hist[-1][0] - self._hist[-2][0])
+        r[2] = 0.0
+        return r
+
+    def _start_heading(self, world, origin, conf, k):
+        best = None
+        for h in np.linspace(-np.pi, np.pi, self.params.start_headings, endpoint=False):
+            target = (world - origin) @ yaw_matrix(h)
+            idx, d2 = self._global_search(target, conf, k)
+            if best is None or d2[0] < best[2][0]:
+                best = (h, idx, d2)
+        return best[0], best[1], best[2], True
+
+    def _kernel(self, d2):
+        d2 = np.asarray(d2, dtype=np.float64)
+        bw = max(np.median(d2), 1e-6)
+        return np.exp(-d2 / (2.0 * bw)) + 1e-12
+
+    def _weighted_mean(self, idx, w):
+        X = self._db_poses[idx].astype(np.float64)
+        wn = w / w.sum()
+        rv = (wn[:, None] * X).sum(0).reshape(N_JOINTS, 3)
+        root = np.array([0.0, 0.0, float((wn * self._heights[idx]).sum())])
+        return rv, root
+
+    # ------------------------------------------------------------------ the local model and solve
+    def _solve(self, idx, w, target, conf, h):
+        p = self.params
+        X = np.concatenate([np.zeros((len(idx), 2)), self._heights[idx, None],
+                            self._db_poses[idx].astype(np.float64)], axis=1)  # (k, 90)
+        wn = w / w.sum()
+        mu = (wn[:, None] * X).sum(0)
+        D = (X - mu) * np.sqrt(wn)[:, None]
+        # local PCA
+        _, s, Vt = np.linalg.svd(D, full_matrices=False)
+        var = s ** 2
+        n = X.shape[1]
+        floor = np.radians(p.prior_floor_deg) ** 2
+        pos_floor = (0.04) ** 2
+        floors = np.full(n, floor)
+        floors[:3] = pos_floor
+        floors[:2] = 0.10 ** 2  # root ground position: the rigid fit placed it, stay loose
+        # heading is not part of the local model: free yaw direction on the root rotation
+        u = np.zeros(n)
+        u[3:6] = np.linalg.solve(left_jacobian(mu[3:6]), np.array([0.0, 0.0, 1.0]))
+        u /= np.linalg.norm(u)
+        # previous frames in this reference frame
+        hist = self._history_in_frame(h)
+        Wc = np.repeat(conf / (p.sigma_control_cm / 100.0) ** 2, 3)
+        S = np.empty(n)
+        S[:3] = 1.0 / (p.smooth_pos_cm / 100.0) ** 2
+        S[3:] = 1.0 / np.radians(p.smooth_rot_deg) ** 2
+        pred = None
+        if len(hist) == 2:
+            pred = 2.0 * hist[1] - hist[0]
+        elif len(hist) == 1:
+            pred = hist[0]
+            S = S * 0.25
+        if self.solve == "soft":
+            # precision of the Gaussian prior: local PCA directions + isotropic floor
+            inv_floor = 1.0 / floors
+            m = int(np.sum(var > 1e-10))
+            U = Vt[:m].T
+            Lam = np.diag(inv_floor)
+            # inverse of (U diag(var) U^T + diag(floor)) by Woodbury
+            FU = inv_floor[:, None] * U
+            core = np.diag(1.0 / var[:m]) + U.T @ FU
+            Lam = Lam - FU @ np.linalg.solve(core, FU.T)
+            yaw_var = np.radians(p.yaw_sigma_deg) ** 2
+            Lu = Lam @ u
+            Lam = Lam - np.outer(Lu, Lu) / (1.0 / yaw_var + u @ Lu)
+            Lam *= p.prior_scale
+            x = (pred if pred is not None else mu).copy()
+            if pred is not None:
+                x[3:] = 0.5 * (pred[3:] + mu[3:])
+            for _ in range(p.iterations):
+                rv = x[3:].reshape(N_JOINTS, 3)
+                G, P, C = self._fk1(x[:3], rv)
+                r = (C - target).reshape(-1)
+                Wr = Wc * self._robust(r)
+                Jc = self._jacobian(rv, G, P, C)
+                H = Jc.T @ (Wr[:, None] * Jc) + Lam
+                g = Jc.T @ (Wr * r) + Lam @ (x - mu)
+                if pred is not None:
+                    H[np.diag_indices(n)] += S
+                    g += S * (x - pred)
+                x = x - np.linalg.solve(H, g)
+        else:
+            # the paper's hard constraint: x = mu + B w within the local model
+            keep = max(1, int(np.searchsorted(np.cumsum(var) / max(var.sum(), 1e-12), p.pca_energy) + 1))
+            keep = min(keep, int(np.sum(var > 1e-10)) or 1)
+            B = np.concatenate([Vt[:keep].T, u[:, None]], axis=1)
+            lam_w = np.concatenate([1.0 / np.maximum(var[:keep], 1e-8), [1.0 / np.radians(p.yaw_sigma_deg) ** 2]])
+            B = np.concatenate([np.eye(n)[:, :3], B], axis=1)  # root position free too
+            lam_w = np.concatenate([1.0 / floors[:3], lam_w]) * p.prior_scale
+            wv = np.zeros(B.shape[1])
+            if pred is not None:
+                wv = np.linalg.lstsq(B, pred - mu, rcond=None)[0]
+            for _ in range(p.iterations):
+                x = mu + B @ wv
+                rv = x[3:].reshape(N_JOINTS, 3)
+                G, P, C = self._fk1(x[:3], rv)
+                r = (C - target).reshape(-1)
+                Wr = Wc * self._robust(r)
+                Jw = self._jacobian(rv, G, P, C) @ B
+                H = Jw.T @ (Wr[:, None] * Jw) + np.diag(lam_w)
+                g = Jw.T @ (Wr * r) + lam_w * wv
+                if pred is not None:
+                    BS = B * S[:, None]
+                    H += B.T @ BS
+                    g += BS.T @ (x - pred)
+                wv = wv - np.linalg.solve(H, g)
+            x = mu + B @ wv
+        return x[3:].reshape(N_JOINTS, 3).copy(), x[:3].copy()
+
+    def _robust(self, r):
+        tau = self.params.robust_cm / 100.0
+        rr = (r.reshape(-1, 3) ** 2).sum(1)
+        return np.repeat(1.0 / (1.0 + rr / tau ** 2), 3)
+
+    def _history_in_frame(self, h):
+        """The last frames' states [root_pos, rotvecs] in the reference frame of heading h and this origin."""
+        out = []
+        if not self._hist:
+            return out
+        Rinv = yaw_matrix(-h)
+        origin = self._frame_origin_for_history
+        for root_w, Rroot, rv, _ in self._hist:
+            x = np.empty(3 + 3 * N_JOINTS)
+            x[:3] = Rinv @ (root_w - origin)
+            r = rv.copy()
+            r[0] = matrix_to_rotvec(Rinv @ Rroot)
+            x[3:] = r.reshape(-1)
+            out.append(x)
+        return out
+
+    # ------------------------------------------------------------------ batch
+    def run(self, seq: SkeletonSequence, progress=None, cancel=None) -> Motion:
+        """Synthesize a whole recording (same poses as calling :meth:`step` frame by frame)."""
+        self.reset()
+        T = len(seq)
+        root = np.zeros((T, 3))
+        rvs = np.zeros((T, N_JOINTS, 3))
+        fits = np.full(T, np.nan)
+        t0 = time.perf_counter()
+        for i in range(T):
+            if cancel is not None and cancel():
+                raise KinectSynthError(f"synthesis cancelled at frame {i}")
+            pose = self.step(seq.frame(i))
+            root[i], rvs[i], fits[i] = pose.root_pos, pose.rotvecs, pose.fit_cm
+            if progress and (i % 100 == 0 or i == T - 1):
+                progress((i + 1) / T, f"synthesized {i + 1}/{T}")
+        m = Motion(self.performer, seq.fps, root, rvs, f"{self.method}:{seq.source}", seq.source,
+                   {"fit_cm": fits, "seconds": time.perf_counter() - t0})
+        return m
+
+
+def _rigid2d(F, target, conf):
+    """Yaw and ground translation that best map features F onto targets (weighted, 2-D Procrustes)."""
+    w = conf / max(conf.sum(), 1e-12)
+    a = F[:, :2]
+    b = target[:, :2]
+    ca = (w[:, None] * a).sum(0)
+    cb = (w[:, None] * b).sum(0)
+    a0, b0 = a - ca, b - cb
+    # rotation taking a to b
+    sxx = (w * (a0[:, 0] * b0[:, 0] + a0[:, 1] * b0[:, 1])).sum()
+    sxy = (w * (a0[:, 0] * b0[:, 1] - a0[:, 1] * b0[:, 0])).sum()
+    if (conf > 0).sum() < 2 or (abs(sxx) + abs(sxy)) < 1e-9:
+        yaw = 0.0
+    else:
+        yaw = float(np.arctan2(sxy, sxx))
+    c, s = np.cos(yaw), np.sin(yaw)
+    Ra = np.array([[c, -s], [s, c]])
+    t = cb - Ra @ ca
+    # features are in the frame rotated by yaw: targets in the new frame are R(-yaw)(b - t)
+    # so the new origin (in the old frame) is t, and the new heading is old + yaw.
+    return yaw, t
