@@ -69,3 +69,45 @@ def swap_left_right(positions: np.ndarray, confidence: np.ndarray, joint_names) 
     names = list(joint_names)
     idx = [names.index(swap_left_right_name(n)) for n in names]
     return positions[..., idx, :].copy(), confidence[..., idx].copy()
+
+
+def orientation_facts(seq) -> dict:
+    """Checks that a sequence sits in the Blender frame as documented.
+
+    For a performer facing the sensor:
+
+    * ``left_minus_right_x``: median over the frames where the shoulder line
+      is closer to the X axis than to Y (the performer roughly faces the
+      sensor) of (ShoulderLeft - ShoulderRight).X; > 0 expected.
+    * ``head_above_hips``: median of Head.Z - HipCenter.Z; > 0 expected.
+    * ``depth``: median HipCenter.Y; > 0 (in front of the sensor).
+    * ``feet_handedness``: median over frames of (ShoulderLeft - ShoulderRight)
+      . (Z x foot direction), where the foot direction (mean Ankle -> Foot)
+      gives the performer's forward whichever way they face; > 0 when the
+      data is not mirrored and left/right labels are right.
+    NaN where the joints are missing.
+    """
+    names = list(seq.joint_names)
+    P = np.asarray(seq.positions)
+
+    def g(n):
+        return P[:, names.index(n)]
+
+    d = g("ShoulderLeft") - g("ShoulderRight")
+    with np.errstate(invalid="ignore"):
+        lateral = np.abs(d[:, 0]) > np.abs(d[:, 1])
+    fwd = 0.5 * (g("FootLeft") - g("AnkleLeft") + g("FootRight") - g("AnkleRight"))
+    left = np.cross([0.0, 0.0, 1.0], fwd)
+    dot = np.einsum("ij,ij->i", d, left)
+
+    def med(x):
+        x = x[np.isfinite(x)]
+        return float(np.median(x)) if len(x) else float("nan")
+
+    return {
+        "lateral_frames": int(lateral.sum()),
+        "left_minus_right_x": med(d[lateral, 0]),
+        "head_above_hips": med(g("Head")[:, 2] - g("HipCenter")[:, 2]),
+        "depth": med(g("HipCenter")[:, 1]),
+        "feet_handedness": med(dot),
+    }
