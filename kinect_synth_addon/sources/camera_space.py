@@ -61,7 +61,8 @@ def camera_to_blender(points, units: str = "m", x_axis: str = "sensor_left", mir
     if p.shape[-1] != 3:
         raise KinectSynthError(f"points must have 3 coordinates in the last axis, got shape {p.shape}")
     m = camera_to_blender_matrix(x_axis, mirror, tilt) * UNITS[units]
-    return p @ m.T
+    with np.errstate(invalid="ignore"):  # inf * 0 -> NaN: such joints are invalid anyway
+        return p @ m.T
 
 
 def swap_left_right(positions: np.ndarray, confidence: np.ndarray, joint_names) -> tuple:
