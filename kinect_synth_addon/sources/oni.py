@@ -241,27 +241,28 @@ def decode_16z(data, n_values: int, table: bool = True) -> np.ndarray:
     isabs[1::2] = b_abs
     absval = np.zeros(2 * tok.size, dtype=np.int64)
     absval[1::2] = b_val
-    total = int(cnt.sum()) + 1
+    # prepend the first value as an absolute slot; zero runs repeat the value before them,
+    # so values can be accumulated per slot and expanded once at the end
+    cnt = np.concatenate(([1], cnt))
+    dif = np.concatenate(([0], dif))
+    isabs = np.concatenate(([True], isabs))
+    absval = np.concatenate(([first], absval))
+    total = int(cnt.sum())
     if total != n_values:
         raise ValueError(f"16z payload decodes to {total} values, expected {n_values}")
     keep = cnt > 0
     cnt, dif, isabs, absval = cnt[keep], dif[keep], isabs[keep], absval[keep]
-    d = np.repeat(dif, cnt)
-    ab = np.repeat(isabs, cnt)  # absolute tokens have count 1
-    av = np.repeat(absval, cnt)
-    # output 0 is absolute (`first`); value = last - diff, or absolute
-    inc = np.concatenate(([0], np.where(ab, 0, -d)))
-    ab = np.concatenate(([True], ab))
-    av = np.concatenate(([first], av))
+    # a run slot has diff 0, so its value is the value before it
+    inc = np.where(isabs, 0, -dif)
     csum = np.cumsum(inc)
-    seg = np.cumsum(ab) - 1
-    apos = np.flatnonzero(ab)
-    vals = (av[apos][seg] + csum - csum[apos][seg]) & 0xFFFF
+    seg = np.cumsum(isabs) - 1
+    apos = np.flatnonzero(isabs)
+    vals = (absval[apos][seg] + csum - csum[apos][seg]) & 0xFFFF
     if lut is not None:
         if vals.size and int(vals.max()) >= lut.size:
             raise ValueError(f"16zT index {int(vals.max())} outside its {lut.size}-entry table")
-        return lut[vals].astype(np.uint16)
-    return vals.astype(np.uint16)
+        vals = lut[vals]
+    return np.repeat(vals.astype(np.uint16), cnt)
 
 
 def encode_16z(values: np.ndarray, table: bool = True) -> bytes:
@@ -284,10 +285,10 @@ def encode_16z(values: np.ndarray, table: bool = True) -> bytes:
         if uniq.size > 0x8000:
             raise ValueError(f"{uniq.size} distinct values: 16zT holds at most 32768")
         lut = np.cumsum(present) - 1
-        idx = lut[v]
+        idx = lut[v].astype(np.int32)
         out_head = struct.pack("<H", uniq.size) + uniq.astype("<u2").tobytes()
     else:
-        idx = v.astype(np.int64)
+        idx = v.astype(np.int32)
     n = idx.size
     out_head += struct.pack("<H", int(idx[0]))
     if n == 1:
@@ -297,8 +298,9 @@ def encode_16z(values: np.ndarray, table: bool = True) -> bytes:
     small = np.abs(d) <= 6
     # rank of each small element within its run of small elements
     run_start = small & np.concatenate(([True], ~small[:-1]))
-    start_idx = np.maximum.accumulate(np.where(run_start, np.arange(k), 0))
-    rank = np.arange(k) - start_idx
+    ar = np.arange(k, dtype=np.int32)
+    start_idx = np.maximum.accumulate(np.where(run_start, ar, 0))
+    rank = ar - start_idx
     nxt_small = np.concatenate((small[1:], [False]))
     even = small & (rank % 2 == 0)
     pair = even & nxt_small  # a full nibble pair: this element and the next
@@ -309,9 +311,9 @@ def encode_16z(values: np.ndarray, table: bool = True) -> bytes:
     # pair: 1 byte; half+large (prev_half & large): starts at the half; half at end: 1 byte;
     # large after even run: 0xFF + value
     # token arrays indexed by the element that starts each token (L = 0: no token there)
-    L = np.zeros(k, dtype=np.int64)
-    B0 = np.zeros(k, dtype=np.int64)
-    B1 = np.zeros(k, dtype=np.int64)
+    L = np.zeros(k, dtype=np.int32)
+    B0 = np.zeros(k, dtype=np.int32)
+    B1 = np.zeros(k, dtype=np.int32)
     dd = d + 6
 
     def large_bytes(e):
@@ -333,7 +335,7 @@ def encode_16z(values: np.ndarray, table: bool = True) -> bytes:
     L[h_mid] = 1 + ll
     B0[h_mid] = (dd[h_mid] << 4) | 0x0F
     B1[h_mid] = lb0
-    B2 = np.zeros(k, dtype=np.int64)
+    B2 = np.zeros(k, dtype=np.int32)
     B2[h_mid] = lb1
     lone = np.flatnonzero(large & ~prev_half)
     lb0, lb1, ll = large_bytes(lone)
@@ -347,12 +349,10 @@ def encode_16z(values: np.ndarray, table: bool = True) -> bytes:
     z = (B0 == 0x66) & (L == 1)
     if z.any():
         zs = z & np.concatenate(([True], ~z[:-1]))
-        zi = np.arange(z.size)
+        zi = np.arange(z.size, dtype=np.int32)
         zstart = np.maximum.accumulate(np.where(zs, zi, 0))
         zr = zi - zstart  # rank within the run
         zend = z & np.concatenate((~z[1:], [True]))
-        run_len = np.zeros(z.size, dtype=np.int64)
-        run_len[zend] = zr[zend] + 1
         full = z & ((zr + 1) % 15 == 0)
         tail = zend & ((zr + 1) % 15 != 0)
         B0 = np.where(full, 0xEF, np.where(tail, 0xE0 + (zr + 1) % 15, B0))
@@ -1028,3 +1028,78 @@ def describe(path) -> dict:
                 "duration": s.duration, "measured_rate": s.measured_rate,
             })
         return out
+
+
+# -- recording registry hook (scripts/inspect_recording.py) ----------------------------
+
+
+def _inspect_options(parser) -> None:
+    g = parser.add_argument_group(".oni recordings")
+    g.add_argument("--checksums", action="store_true",
+                   help=".oni: print the sum of the uint16 depth values of every frame")
+    g.add_argument("--bench", action="store_true", help=".oni: measure depth decoding speed (frames/s)")
+
+
+def inspect_oni(path, options: Optional[dict] = None) -> dict:
+    """Facts about an .oni file for ``inspect_recording``: streams, frames, duration, rate, resolution, FOV."""
+    options = options or {}
+    import math
+    import time
+
+    with OniReader(path) as r:
+        streams = {}
+        for s in r.streams:
+            if s.kind == "device":
+                continue
+            fov = s.fov
+            rate = s.measured_rate
+            streams[f"{s.name} (node {s.node_id})"] = {
+                "kind": s.kind,
+                "codec": s.codec_name,
+                "frames": len(s),
+                "frames in header": s.header_frames if s.header_frames is not None else "not finalised",
+                "resolution": f"{s.width}x{s.height}",
+                "nominal rate": f"{s.fps} fps",
+                "measured rate": f"{rate:.3f} fps" if rate else "n/a",
+                "duration": f"{s.duration:.3f} s",
+                "field of view": (f"{math.degrees(fov[0]):.2f} x {math.degrees(fov[1]):.2f} deg" if fov
+                                  else f"none in file (default {math.degrees(DEFAULT_FOV[0]):.1f} x "
+                                       f"{math.degrees(DEFAULT_FOV[1]):.1f} deg used)"),
+                "mirror": s.mirror,
+            }
+        out = {"oni version": ".".join(map(str, r.version)) + (" (OpenNI 1 record headers)" if r.old_header else ""),
+               "streams": streams,
+               "status": "complete" if r.fault is None else f"damaged: {r.fault}"}
+        d = r.depth
+        if options.get("checksums") and d is not None:
+            out["depth checksums"] = {f"frame {i} (t={int(d._timestamps[i])} us)": int(r.read(d, i).sum(dtype=np.uint64))
+                                      for i in range(len(d))}
+        if options.get("bench") and d is not None and len(d):
+            n, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < 2.0:
+                r.read(d, n % len(d))
+                n += 1
+            dt = time.perf_counter() - t0
+            out["depth decode speed"] = f"{n / dt:.1f} frames/s ({d.codec_name}, {d.width}x{d.height})"
+        return out
+
+
+def _sniff(path, head: bytes) -> bool:
+    return head[:4] == FILE_MAGIC
+
+
+def register_formats(register) -> None:
+    """Called by :mod:`.recordings`: the real .oni inspector (depth streams; no skeletons to load)."""
+    from .recordings import FormatSpec, RecordingError
+
+    def _inspect(path, options):
+        try:
+            return inspect_oni(path, options)
+        except OniFormatError:
+            raise
+        except MotionFileError as e:  # pragma: no cover - other reader errors
+            raise RecordingError(path, str(e)) from None
+
+    register(FormatSpec("oni", "OpenNI .oni recording (depth/colour streams; skeletons need the OpenNI2 source "
+                               "with NiTE2)", _sniff, None, (".oni",), inspect=_inspect,
+                        add_arguments=_inspect_options, priority=40), replace=True)
