@@ -1,0 +1,127 @@
+"""From an input file to a take (a :class:`core.motion.Motion`): the work both the UI and scripts do.
+
+No ``bpy`` here.  Inputs:
+* a skeleton recording (any format ``sources.recordings.load_recording``
+  reads): synthesized over the motion database;
+* a mocap clip (.bvh / .amc) as a stand-in performer until a sensor is at
+  hand: its control points are computed by FK (optionally with sensor-like
+  noise) and synthesized (``mode="synth"``), or its own poses are taken as
+  they are (``mode="clip"``: a plain mocap import onto the rig).
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+from ..core.errors import KinectSynthError
+
+MOCAP_SUFFIXES = (".bvh", ".amc")
+MODES = ("auto", "synth", "clip")
+JOINT_SETS = {"six": "the paper's six (head, hip centre, hands, feet)", "all": "all 20 Kinect joints"}
+
+_DB_CACHE: dict = {}
+_DB_LOCK = threading.Lock()
+
+
+def is_mocap(path) -> bool:
+    return Path(path).suffix.lower() in MOCAP_SUFFIXES
+
+
+def load_database(sources=None, cache=None, progress=None, cancel=None, rebuild: bool = False):
+    """The motion database of ``sources`` (default: the data folder's CMU + HDM05 clips), kept in memory."""
+    from ..core.database import MotionDatabase, default_sources
+
+    srcs = [Path(s) for s in sources] if sources else default_sources()
+    for s in srcs:
+        if not s.exists():
+            raise KinectSynthError(f"database source {s} does not exist")
+    key = (tuple(str(s.resolve()) for s in srcs), str(cache))
+    with _DB_LOCK:
+        db = None if rebuild else _DB_CACHE.get(key)
+    if db is None:
+        db = MotionDatabase.load_or_build(srcs, cache=cache, progress=progress, cancel=cancel, rebuild=rebuild)
+        with _DB_LOCK:
+            _DB_CACHE[key] = db
+    elif progress:
+        progress(1.0, "database already loaded")
+    return db
+
+
+def loaded_database(sources=None, cache=None):
+    """The database if it is in memory already, else None (for status lines)."""
+    from ..core.database import default_sources
+
+    try:
+        srcs = [Path(s) for s in sources] if sources else default_sources()
+    except KinectSynthError:
+        return None
+    with _DB_LOCK:
+        return _DB_CACHE.get((tuple(str(s.resolve()) for s in srcs), str(cache)))
+
+
+def joint_set(name: str):
+    from ..core.control import parse_joint_set
+
+    return parse_joint_set(name)
+
+
+def performer_signal(motion, noise_cm: float = 0.0, dropout: float = 0.0, seed: int = 0, fps: float = 30.0):
+    """The stand-in performer: a mocap clip's sensor joints by FK, with optional noise."""
+    from ..core.control import control_signal_from_motion
+    from ..core.naming import KINECT_V1_JOINTS
+
+    return control_signal_from_motion(motion, fps=fps, noise_cm=noise_cm, dropout=dropout, seed=seed,
+                                      joints=KINECT_V1_JOINTS)
+
+
+def load_signal(path, noise_cm: float = 0.0, dropout: float = 0.0, seed: int = 0):
+    """A sensor-like signal from any input: a recording, or a mocap clip as stand-in performer."""
+    path = Path(path)
+    if not path.is_file():
+        raise KinectSynthError(f"{path}: no such file")
+    if is_mocap(path):
+        from ..core.motion import load_motion
+
+        return performer_signal(load_motion(path), noise_cm=noise_cm, dropout=dropout, seed=seed)
+    from ..sources.recordings import load_recording
+
+    return load_recording(path)
+
+
+def make_synthesizer(db, joints="six", method: str = "local"):
+    from ..core.synthesis import Synthesizer
+
+    return Synthesizer(db, joints=joint_set(joints), method=method)
+
+
+def take_from_file(path, mode: str = "auto", db=None, joints="six", method: str = "local", noise_cm: float = 0.0,
+                   dropout: float = 0.0, seed: int = 0, progress=None, cancel=None, db_sources=None, db_cache=None):
+    """The take for one input file as a Motion.
+
+    ``mode``: "clip" bakes a mocap clip's own poses; "synth" synthesizes from
+    the input's control points; "auto" is "synth" for everything.
+    """
+    path = Path(path)
+    if mode not in MODES:
+        raise KinectSynthError(f"unknown mode {mode!r}; choose from {', '.join(MODES)}")
+    if not path.is_file():
+        raise KinectSynthError(f"{path}: no such file")
+    if mode == "clip":
+        if not is_mocap(path):
+            raise KinectSynthError(f"{path}: mode 'clip' needs a mocap clip (.bvh or .amc)")
+        from ..core.motion import load_motion
+
+        m = load_motion(path)
+        m.name = m.name or path.stem
+        return m
+    seq = load_signal(path, noise_cm=noise_cm, dropout=dropout, seed=seed)
+    if len(seq) == 0:
+        raise KinectSynthError(f"{path}: the recording holds no frames")
+    if db is None:
+        db = load_database(db_sources, db_cache)
+    synth = make_synthesizer(db, joints, method)
+    m = synth.run(seq, progress=progress, cancel=cancel)
+    m.name = path.stem
+    m.source = str(path)
+    return m

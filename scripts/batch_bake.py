@@ -1,0 +1,193 @@
+"""Bake recordings to Actions in a .blend, without the UI.
+
+    blender --background --factory-startup --python scripts/batch_bake.py -- \\
+        --input REC [REC ...] --output OUT.blend [--db SRC ...] [--rig RIG.blend] [--action-name NAME]
+    python scripts/batch_bake.py --input ... --output OUT.blend      # with the bpy module
+
+Each input is a skeleton recording (any format the sources layer reads) or a
+folder of them; a mocap clip (.bvh/.amc) stands in for a performer (its
+control points by FK, ``--noise-cm`` adds sensor-like jitter) or, with
+``--mode clip``, is baked as it is.  Recordings are synthesized over the
+motion database (``--db`` sources, default the data folder's CMU + HDM05
+clips; cached) and each becomes one Action (fake user, 119 F-curves: the 29
+joints' quaternions and the root location) on the rig: the sample rig unless
+``--rig`` names a .blend holding an armature with the engine's joint names.
+
+A bad input is reported by name and the others are still processed; the
+.blend is saved with every good take.  Exit code: 0 all good, 1 some input
+failed (or nothing to save), 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def script_args():
+    """Arguments after "--" (inside Blender) or after the script name (plain Python)."""
+    argv = sys.argv
+    return argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
+
+
+def parse(argv):
+    from kinect_synth_addon.blender.pipeline import MODES
+
+    ap = argparse.ArgumentParser(prog="batch_bake.py", description="Bake recordings to Actions in a .blend.")
+    ap.add_argument("--input", "-i", nargs="+", required=True, type=Path, help="recordings or folders of them")
+    ap.add_argument("--output", "-o", required=True, type=Path, help="the .blend to write")
+    ap.add_argument("--db", nargs="+", type=Path, default=None,
+                    help="motion database sources: .bvh/.amc files or folders (default: the data folder's mocap)")
+    ap.add_argument("--db-cache", type=Path, default=None, help="database cache file or folder (default: user cache)")
+    ap.add_argument("--rig", type=Path, default=None, help="a .blend holding the target armature (default: sample rig)")
+    ap.add_argument("--rig-object", default=None, help="armature object name in --rig (default: the first armature)")
+    ap.add_argument("--action-name", default=None,
+                    help="Action name; '{name}' is replaced by the input's name (default: the input's name)")
+    ap.add_argument("--mode", choices=MODES, default="auto",
+                    help="mocap inputs: synthesize from their control points (auto/synth) or bake them as is (clip)")
+    ap.add_argument("--method", choices=("local", "lwr", "nn"), default="local")
+    ap.add_argument("--joints", default="six", help="control joints: six, all, or a comma list of Kinect joints")
+    ap.add_argument("--fps", type=float, default=30.0, help="scene frame rate; takes are resampled to it")
+    ap.add_argument("--noise-cm", type=float, default=0.0, help="stand-in performer: sensor noise (cm)")
+    ap.add_argument("--frame-start", type=int, default=1)
+    return ap.parse_args(argv)
+
+
+def collect_inputs(paths, log):
+    """Files to bake: explicit files as given; in folders, the recognised recordings and mocap clips."""
+    from kinect_synth_addon.blender.pipeline import is_mocap
+    from kinect_synth_addon.core.errors import KinectSynthError
+    from kinect_synth_addon.sources.recordings import detect_format
+
+    out = []
+    for p in paths:
+        if p.is_dir():
+            for f in sorted(x for x in p.iterdir() if x.is_file()):
+                if is_mocap(f):
+                    out.append(f)
+                    continue
+                try:
+                    spec = detect_format(f)
+                except KinectSynthError:
+                    spec = None
+                if spec is not None and spec.load is not None:
+                    out.append(f)
+                else:
+                    log(f"skipped {f}: not a recognised recording")
+        else:
+            out.append(p)
+    return out
+
+
+def action_name_for(template, path: Path, n_inputs: int) -> str:
+    if not template:
+        return path.stem
+    if "{name}" in template:
+        return template.replace("{name}", path.stem)
+    return template if n_inputs == 1 else f"{template}_{path.stem}"
+
+
+def load_rig(bpy, args):
+    from kinect_synth_addon.blender import rig
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    if args.rig is None:
+        return rig.build_rig(bpy.context)
+    if not args.rig.is_file():
+        raise KinectSynthError(f"{args.rig}: rig file does not exist")
+    with bpy.data.libraries.load(str(args.rig), link=False) as (src, dst):
+        dst.objects = list(src.objects)
+    arms = [o for o in dst.objects if o is not None and o.type == "ARMATURE"]
+    if args.rig_object:
+        arms = [o for o in arms if o.name == args.rig_object]
+    if not arms:
+        raise KinectSynthError(f"{args.rig}: no armature{' named ' + args.rig_object if args.rig_object else ''}")
+    for o in dst.objects:
+        if o is not None and o.name not in bpy.context.scene.collection.objects:
+            bpy.context.scene.collection.objects.link(o)
+    return arms[0]
+
+
+def run(argv=None) -> int:
+    try:
+        args = parse(script_args() if argv is None else list(argv))
+    except SystemExit as e:
+        return 2 if e.code else 0
+
+    def log(msg):
+        print(msg, flush=True)
+
+    import bpy
+
+    from kinect_synth_addon.blender import bake, pipeline
+    from kinect_synth_addon.blender.rig import bind_armature
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    fps = float(args.fps)
+    scene.render.fps = max(1, int(round(fps)))
+    scene.render.fps_base = scene.render.fps / fps
+    try:
+        obj = load_rig(bpy, args)
+        binding = bind_armature(obj)
+    except KinectSynthError as e:
+        log(f"batch_bake: error: {e}")
+        return 1
+    files = collect_inputs(args.input, log)
+    if not files:
+        log("batch_bake: error: no recordings to bake in " + ", ".join(map(str, args.input)))
+        return 1
+
+    db = None
+    failed, baked = [], []
+    t_all = time.perf_counter()
+    for i, f in enumerate(files, 1):
+        tag = f"[{i}/{len(files)}] {f.name}"
+        t0 = time.perf_counter()
+        try:
+            needs_db = not (args.mode == "clip" and pipeline.is_mocap(f))
+            if needs_db and db is None:
+                log("loading the motion database ...")
+                db = pipeline.load_database(args.db, args.db_cache)
+                log(f"database: {db.summary()}")
+            motion = pipeline.take_from_file(f, mode=args.mode, db=db, joints=args.joints, method=args.method,
+                                             noise_cm=args.noise_cm)
+            name = action_name_for(args.action_name, f, len(files))
+            res = bake.bake_motion(obj, motion, name, args.frame_start, fps=fps, binding=binding)
+        except KinectSynthError as e:
+            failed.append((f, str(e)))
+            log(f"{tag}: FAILED: {e}")
+            continue
+        except Exception as e:  # a bug, not bad input: still go on with the other takes
+            failed.append((f, f"{type(e).__name__}: {e}"))
+            log(f"{tag}: FAILED (internal error): {type(e).__name__}: {e}")
+            continue
+        dt = time.perf_counter() - t0
+        dur = motion.duration
+        baked.append(res)
+        log(f"{tag}: Action {res.action.name!r}, frames {res.frame_start}-{res.frame_end}, "
+            f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time)")
+
+    if baked:
+        scene.frame_start = min(r.frame_start for r in baked)
+        scene.frame_end = max(r.frame_end for r in baked)
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        bpy.ops.wm.save_as_mainfile(filepath=str(args.output.resolve()), compress=True)
+        log(f"saved {args.output} with {len(baked)} Action(s) in {time.perf_counter() - t_all:.1f} s")
+    else:
+        log("batch_bake: nothing baked, no file written")
+    if failed:
+        log(f"batch_bake: {len(failed)} of {len(files)} input(s) failed: " + ", ".join(f.name for f, _ in failed))
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run())
