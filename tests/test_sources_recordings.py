@@ -153,6 +153,7 @@ def test_inspect_script_json_and_text(data_root):
     assert info["joint_names"] == list(seq.joint_names) and len(info["joints"]) == 20
     assert info["action"] == "bend" and info["empty_frames"] == seq.meta["empty_frames"]
     assert info["overall"]["missing"] == pytest.approx(np.mean(seq.confidence == 0))
+    assert info["orientation"]["left_minus_right_x"] > 0.1 and info["orientation"]["depth"] > 1.0
     r = _run(data_root / "kinect" / "utkinect" / "joints_s07_e01.txt")
     assert r.returncode == 0, r.stderr
     assert "format:    utkinect" in r.stdout and "HandLeft" in r.stdout and "duplicates" in r.stdout

@@ -42,9 +42,11 @@ from typing import Callable, Optional
 import numpy as np
 
 from ..core.errors import KinectSynthError
+from ..core.naming import KINECT_V1_JOINTS
 from ..core.signal import SkeletonSequence
 from . import kinect_v2_csv, ksynth_format, msr_action3d, utkinect
-from ._common import RecordingError, read_text  # noqa: F401  (re-exported)
+from ._common import RecordingError  # noqa: F401  (re-exported)
+from .camera_space import orientation_facts
 
 HEAD_BYTES = 8192
 TRACKED_MIN = 0.75  # confidence >= this counts as "tracked" in statistics; (0, this) "inferred"
@@ -242,6 +244,9 @@ def summarize(seq: SkeletonSequence) -> dict:
         info["actions"] = meta["actions"]
     if "extra_joints" in meta:
         info["extra_joints"] = sorted(meta["extra_joints"])
+    if T and tuple(seq.joint_names) == KINECT_V1_JOINTS:
+        # medians in metres; all > 0 for a performer facing the sensor (see camera_space.orientation_facts)
+        info["orientation"] = orientation_facts(seq)
     return info
 
 
