@@ -104,18 +104,24 @@ def find_openni2(redist=None) -> tuple:
     """
     looked = []
 
+    def real(p: Path):
+        # OpenNI2 looks for its drivers in OpenNI2/Drivers next to the library
+        # it was loaded from: load the real file, not a symlink to it
+        r = Path(os.path.realpath(p))
+        return str(r.parent), r.name
+
     def in_dir(d: Path):
         for name in LIB_NAMES:
             p = d / name
             looked.append(str(p))
             if p.is_file():
-                return str(d), name
+                return real(p)
         return None
 
     if redist:
         p = Path(os.path.expanduser(str(redist)))
         if p.is_file():
-            return str(p.parent), p.name
+            return real(p)
         if p.is_dir():
             hit = in_dir(p)
             if hit:
