@@ -490,7 +490,7 @@ class SkeletonWriter:
             self._fh.write(",".join(cols) + "\n")
         else:
             hdr = {"format": FORMAT, "version": VERSION, "fps": self.fps, "joints": self.joints, "meta": self.meta}
-            self._fh.write(json.dumps(hdr)[:-1] + ', "frames": [')
+            self._fh.write(json.dumps(hdr, default=str)[:-1] + ', "frames": [')
         self._fh.flush()
 
     def _open_append(self):
