@@ -136,3 +136,30 @@ def channel_array(binding: RigBinding, quats: np.ndarray, loc: np.ndarray):
 
 def _escape(name: str) -> str:
     return name.replace("\\", "\\\\").replace('"', '\\"')
+
+
+def resample_timed(timestamps, root_pos, rotvecs, fps: float):
+    """Poses stamped at irregular times -> poses on a regular grid at ``fps`` (from the first stamp).
+
+    Live takes arrive at the sensor's pace with frames dropped now and then;
+    the Action wants one key per scene frame.  Root positions are lerped and
+    rotations slerped between the two recorded frames around each grid time.
+    """
+    from ..core.rotations import slerp_rotvecs
+
+    ts = np.asarray(timestamps, dtype=np.float64)
+    root_pos = np.asarray(root_pos, dtype=np.float64)
+    rotvecs = np.asarray(rotvecs, dtype=np.float64)
+    if len(ts) < 2:
+        return root_pos.copy(), rotvecs.copy()
+    order = np.argsort(ts, kind="stable")
+    ts, root_pos, rotvecs = ts[order], root_pos[order], rotvecs[order]
+    n = int(np.floor((ts[-1] - ts[0]) * fps + 1e-6)) + 1
+    grid = ts[0] + np.arange(n) / fps
+    i1 = np.clip(np.searchsorted(ts, grid, side="right"), 1, len(ts) - 1)
+    i0 = i1 - 1
+    span = ts[i1] - ts[i0]
+    a = np.clip(np.where(span > 0, (grid - ts[i0]) / np.where(span > 0, span, 1.0), 0.0), 0.0, 1.0)
+    root = root_pos[i0] * (1 - a)[:, None] + root_pos[i1] * a[:, None]
+    rv = slerp_rotvecs(rotvecs[i0], rotvecs[i1], np.repeat(a[:, None], rotvecs.shape[1], axis=1))
+    return root, rv

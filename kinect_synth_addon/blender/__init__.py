@@ -1,0 +1,34 @@
+"""The Blender layer: properties, operators, panels, the live consumer, keyframe baking.
+
+The only package importing ``bpy``; it translates between Blender and the
+engine in ``core`` (and the sources in ``sources``) and holds no engine logic.
+"""
+
+from __future__ import annotations
+
+import bpy
+
+from . import live, operators, panels, prefs, props
+
+classes = (
+    *props.classes,
+    *prefs.classes,
+    *operators.classes,
+    *panels.classes,
+)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    props.register_props()
+    bpy.types.VIEW3D_MT_armature_add.append(operators.menu_add_rig)
+    live.register()
+
+
+def unregister():
+    live.unregister()
+    bpy.types.VIEW3D_MT_armature_add.remove(operators.menu_add_rig)
+    props.unregister_props()
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

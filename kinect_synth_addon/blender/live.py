@@ -1,0 +1,329 @@
+"""Live capture: a worker thread reads the source and synthesizes; the main thread shows the newest pose.
+
+``bpy`` is not thread-safe, so the split is strict:
+
+* the worker (a plain thread, no ``bpy``) polls ``source.read_latest()``,
+  runs the synthesizer's ``step`` on each new frame, puts the result in a
+  one-slot mailbox (a newer pose replaces an older one that was never shown:
+  stale frames are dropped, the viewport never lags behind) and, when
+  recording, appends it with its timestamp to the take buffer;
+* the main-thread consumer :meth:`LiveSession.tick` (a ``bpy.app.timers``
+  function, or called from the Start operator's modal timer, which also
+  catches Esc) takes the mailbox, converts it to bone channels and sets the
+  armature's pose in one ``foreach_set``; it measures its own time per
+  applied frame.
+
+Stop (or Esc, or an error in the worker, or the source running out) ends the
+session and writes the recorded frames as an Action in bulk; frames recorded
+before an error are kept.  The session holds bpy objects only by name, and a
+``load_pre`` handler stops it before another file replaces the scene.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+import bpy
+from bpy.app.handlers import persistent
+
+from ..core.errors import KinectSynthError
+from .convert import pose_channels, resample_timed
+from .rig import bind_armature, prepare_pose_bones
+
+TIMER_INTERVAL = 1.0 / 120.0  # how often the consumer looks for a new pose
+
+
+@dataclass
+class LivePose:
+    timestamp: float  # source time (s)
+    received: float  # time.perf_counter() when the worker read the frame
+    root_pos: np.ndarray
+    rotvecs: np.ndarray
+    tracked: int
+
+
+class LiveSession:
+    """One take: source -> worker thread (synthesis) -> main-thread consumer -> armature (+ recorded take)."""
+
+    def __init__(self, source, step, target_name: str, record: bool = True, action_name: str = "KinectSynthLive",
+                 frame_start: int = 1, fps: float | None = None, world_space: bool = False, scene_name: str | None = None):
+        self.source = source
+        self.step = step  # frame -> object with root_pos, rotvecs (core.synthesis.Pose)
+        self.target_name = target_name
+        self.scene_name = scene_name
+        self.record = record
+        self.action_name = action_name
+        self.frame_start = frame_start
+        self.fps = fps
+        self.world_space = world_space
+
+        obj = self._target()
+        self.binding = bind_armature(obj)
+        prepare_pose_bones(obj, self.binding)
+        names = list(obj.pose.bones.keys())
+        self._order = np.array([names.index(n) for n in self.binding.bone_names])
+        self._n_bones = len(names)
+
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._mailbox: LivePose | None = None
+        self.recorded: list[LivePose] = []
+        self.produced = 0
+        self.applied = 0
+        self.dropped = 0
+        self.error: str | None = None
+        self.source_done = False
+        self.running = False
+        self.finished = False
+        self.result = None  # BakeResult of the recorded take
+        self.message = ""
+        self.main_ms: deque = deque(maxlen=2000)  # main-thread ms per applied frame
+        self.synth_ms: deque = deque(maxlen=2000)
+        self._latency: deque = deque(maxlen=60)
+        self._applied_times: deque = deque(maxlen=120)
+        self._last_tracked = 0
+        self._thread: threading.Thread | None = None
+        self._timer_registered = False
+        self._last_redraw = 0.0
+
+    # ------------------------------------------------------------------ bpy lookups (never cached)
+    def _target(self):
+        obj = bpy.data.objects.get(self.target_name)
+        if obj is None or obj.type != "ARMATURE":
+            raise KinectSynthError(f"target armature {self.target_name!r} is gone")
+        return obj
+
+    # ------------------------------------------------------------------ worker
+    def start(self):
+        if self.running:
+            return self
+        self.source.open()  # fail here, in the operator, when the device or file is missing
+        self.running = True
+        self._thread = threading.Thread(target=self._work, name="kinect-synth-live", daemon=True)
+        self._thread.start()
+        return self
+
+    def _work(self):
+        try:
+            while not self._stop.is_set():
+                frame = self.source.read_latest()
+                if frame is None:
+                    if self.source.finished:
+                        self.source_done = True
+                        break
+                    time.sleep(0.001)
+                    continue
+                received = time.perf_counter()
+                pose = self.step(frame)
+                self.synth_ms.append((time.perf_counter() - received) * 1000.0)
+                conf = np.asarray(frame.confidence)
+                item = LivePose(float(frame.timestamp), received, np.array(pose.root_pos, dtype=np.float64),
+                                np.array(pose.rotvecs, dtype=np.float64), int((conf > 0).sum()))
+                with self._lock:
+                    if self._mailbox is not None:
+                        self.dropped += 1
+                    self._mailbox = item
+                    self.produced += 1
+                    if self.record:
+                        self.recorded.append(item)
+        except KinectSynthError as e:
+            self.error = str(e)
+        except Exception as e:  # the worker must never die silently
+            self.error = f"{type(e).__name__}: {e}"
+        finally:
+            try:
+                self.source.close()
+            except Exception as e:
+                self.error = self.error or f"closing the source: {e}"
+
+    # ------------------------------------------------------------------ main-thread consumer
+    def tick(self):
+        """Apply the newest pose; returns the next timer interval, or None when the session has ended."""
+        if self.finished:
+            return None
+        t0 = time.perf_counter()
+        with self._lock:
+            item, self._mailbox = self._mailbox, None
+        if item is not None:
+            try:
+                self._apply(item)
+            except KinectSynthError as e:
+                self.error = self.error or str(e)
+            else:
+                now = time.perf_counter()
+                self.main_ms.append((now - t0) * 1000.0)
+                self._latency.append((now - item.received) * 1000.0)
+                self._applied_times.append(now)
+                self._last_tracked = item.tracked
+                self.applied += 1
+        if self.error or (self.source_done and self._mailbox is None) or not self._thread_alive():
+            self.stop()
+            return None
+        self._redraw()
+        return TIMER_INTERVAL
+
+    def _thread_alive(self):
+        return self._thread is not None and (self._thread.is_alive() or self._mailbox is not None)
+
+    def _apply(self, item: LivePose):
+        obj = self._target()
+        world = np.array(obj.matrix_world) if self.world_space else None
+        q, loc = pose_channels(self.binding, item.root_pos[None], item.rotvecs[None], world_matrix=world,
+                               continuous_over_time=False)
+        bones = obj.pose.bones
+        if len(bones) != self._n_bones:
+            raise KinectSynthError(f"armature {obj.name!r} changed its bones during the take")
+        buf = np.empty(self._n_bones * 4, dtype=np.float32)
+        bones.foreach_get("rotation_quaternion", buf)
+        buf = buf.reshape(-1, 4)
+        buf[self._order] = q[0]
+        bones.foreach_set("rotation_quaternion", buf.ravel())
+        bones[self.binding.bone_names[0]].location = loc[0]
+        obj.update_tag()
+
+    def _redraw(self, force=False):
+        now = time.perf_counter()
+        if not force and now - self._last_redraw < 0.25:
+            return
+        self._last_redraw = now
+        wm = bpy.context.window_manager
+        for win in getattr(wm, "windows", ()):
+            for area in win.screen.areas:
+                if area.type == "VIEW_3D":
+                    area.tag_redraw()
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> str:
+        if self.finished:
+            return self.message
+        fps = 0.0
+        if len(self._applied_times) > 1:
+            span = self._applied_times[-1] - self._applied_times[0]
+            fps = (len(self._applied_times) - 1) / span if span > 0 else 0.0
+        lat = float(np.mean(self._latency)) if self._latency else 0.0
+        rec = f", rec {len(self.recorded)}" if self.record else ""
+        return f"{fps:.0f} fps, latency {lat:.0f} ms, {self._last_tracked} joints{rec}"
+
+    def stats(self) -> dict:
+        ms = np.array(self.main_ms) if self.main_ms else np.zeros(1)
+        return {"produced": self.produced, "applied": self.applied, "dropped": self.dropped,
+                "recorded": len(self.recorded), "main_ms_mean": float(ms.mean()),
+                "main_ms_p95": float(np.percentile(ms, 95)), "main_ms_max": float(ms.max()),
+                "synth_ms_mean": float(np.mean(self.synth_ms)) if self.synth_ms else 0.0}
+
+    # ------------------------------------------------------------------ ending
+    def attach_timer(self):
+        """Drive :meth:`tick` from ``bpy.app.timers`` (when no modal operator does)."""
+        if not self._timer_registered:
+            bpy.app.timers.register(self._timer_fn, first_interval=0.0)
+            self._timer_registered = True
+
+    def _timer_fn(self):
+        try:
+            return self.tick()
+        except Exception as e:  # an exception would silently unregister the timer: end the take cleanly instead
+            self.error = self.error or f"{type(e).__name__}: {e}"
+            self.stop()
+            return None
+
+    def stop(self, bake: bool = True):
+        """End the take (idempotent): stop the worker, then write the recorded frames as an Action."""
+        if self.finished:
+            return self.result
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.running = False
+        self.finished = True
+        if self._timer_registered and bpy.app.timers.is_registered(self._timer_fn):
+            bpy.app.timers.unregister(self._timer_fn)
+        self._timer_registered = False
+        parts = []
+        if self.error:
+            parts.append(f"stopped on error: {self.error}")
+        if bake and self.record and self.recorded:
+            try:
+                self.result = self.bake_recorded()
+                parts.append(f"take {self.result.action.name!r}: {len(self.recorded)} frames recorded, "
+                             f"keys {self.result.frame_start}-{self.result.frame_end}")
+            except KinectSynthError as e:
+                parts.append(f"take not written: {e}")
+                self.error = self.error or str(e)
+        elif self.record:
+            parts.append("no frames recorded")
+        self.message = "; ".join(parts) or "stopped"
+        self._redraw(force=True)
+        global _SESSION
+        if _SESSION is self:
+            _SESSION = None
+            _LAST_MESSAGE[0] = self.message
+        return self.result
+
+    def bake_recorded(self):
+        from .bake import bake_poses
+
+        with self._lock:
+            rec = list(self.recorded)
+        ts = np.array([r.timestamp for r in rec])
+        root = np.stack([r.root_pos for r in rec])
+        rv = np.stack([r.rotvecs for r in rec])
+        scene = bpy.data.scenes.get(self.scene_name) if self.scene_name else bpy.context.scene
+        fps = self.fps or (scene.render.fps / scene.render.fps_base)
+        root, rv = resample_timed(ts, root, rv, fps)
+        return bake_poses(self._target(), root, rv, self.action_name, self.frame_start, binding=self.binding,
+                          world_space=self.world_space, source=getattr(self.source, "name", "live"),
+                          meta={"frames_recorded": len(rec), "fps": float(fps)})
+
+
+# ---------------------------------------------------------------------- the one session of the UI
+_SESSION: LiveSession | None = None
+_LAST_MESSAGE = [""]
+
+
+def current() -> LiveSession | None:
+    return _SESSION
+
+
+def last_message() -> str:
+    return _LAST_MESSAGE[0]
+
+
+def begin(session: LiveSession, use_timer: bool = True) -> LiveSession:
+    global _SESSION
+    if _SESSION is not None and not _SESSION.finished:
+        raise KinectSynthError("live capture is already running: stop it first")
+    session.start()
+    _SESSION = session
+    _LAST_MESSAGE[0] = ""
+    if use_timer:
+        session.attach_timer()
+    return session
+
+
+def end(bake: bool = True):
+    s = _SESSION
+    return s.stop(bake=bake) if s is not None else None
+
+
+@persistent
+def _on_load_pre(*_args):
+    # the scene is about to be replaced: the take cannot be written into it any more
+    s = _SESSION
+    if s is not None:
+        s.stop(bake=False)
+
+
+def register():
+    if _on_load_pre not in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.append(_on_load_pre)
+
+
+def unregister():
+    end(bake=False)
+    if _on_load_pre in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.remove(_on_load_pre)

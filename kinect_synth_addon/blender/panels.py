@@ -1,0 +1,129 @@
+"""The "Kinect Synth" tab of the 3D viewport sidebar."""
+
+from __future__ import annotations
+
+import bpy
+
+from . import live, pipeline
+from .operators import DB_JOB
+
+
+class _Base:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Kinect Synth"
+
+
+class KSYNTH_PT_main(_Base, bpy.types.Panel):
+    bl_label = "Kinect Synth"
+
+    def draw(self, context):
+        self.layout.operator("ksynth.add_rig", icon="ARMATURE_DATA")
+
+
+class KSYNTH_PT_source(_Base, bpy.types.Panel):
+    bl_label = "Source"
+    bl_parent_id = "KSYNTH_PT_main"
+
+    def draw(self, context):
+        s = context.scene.kinect_synth
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        layout.prop(s, "source_kind")
+        if s.source_kind == "FILE":
+            layout.prop(s, "source_path")
+            if pipeline.is_mocap(s.source_path):
+                layout.prop(s, "clip_mode")
+                if s.clip_mode == "synth":
+                    layout.prop(s, "noise_cm")
+        layout.prop(s, "joint_set")
+        layout.prop(s, "method")
+
+
+class KSYNTH_PT_database(_Base, bpy.types.Panel):
+    bl_label = "Database"
+    bl_parent_id = "KSYNTH_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        s = context.scene.kinect_synth
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        layout.prop(s, "db_sources")
+        from .prefs import cache_path
+
+        try:
+            layout.label(text=f"Cache: {cache_path(context)}", icon="FILE_CACHE")
+        except Exception:
+            pass
+        if DB_JOB.running:
+            row = layout.row(align=True)
+            if hasattr(row, "progress"):
+                row.progress(factor=DB_JOB.progress, type="BAR", text=DB_JOB.message or "building")
+            else:  # pragma: no cover - Blender < 4.0
+                row.label(text=f"{100 * DB_JOB.progress:.0f}% {DB_JOB.message}")
+            row.operator("ksynth.cancel_database", text="", icon="CANCEL")
+        else:
+            row = layout.row(align=True)
+            row.operator("ksynth.build_database", text="Build").rebuild = False
+            row.operator("ksynth.build_database", text="Rebuild").rebuild = True
+            if DB_JOB.error:
+                layout.label(text=DB_JOB.error, icon="ERROR")
+            elif DB_JOB.db is not None:
+                layout.label(text=DB_JOB.db.summary(), icon="CHECKMARK")
+
+
+class KSYNTH_PT_target(_Base, bpy.types.Panel):
+    bl_label = "Target"
+    bl_parent_id = "KSYNTH_PT_main"
+
+    def draw(self, context):
+        s = context.scene.kinect_synth
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        layout.prop(s, "target")
+        layout.prop(s, "world_space")
+
+
+class KSYNTH_PT_live(_Base, bpy.types.Panel):
+    bl_label = "Live"
+    bl_parent_id = "KSYNTH_PT_main"
+
+    def draw(self, context):
+        s = context.scene.kinect_synth
+        layout = self.layout
+        session = live.current()
+        running = session is not None and not session.finished
+        row = layout.row(align=True)
+        row.scale_y = 1.3
+        if running:
+            row.operator("ksynth.live_stop", icon="SNAP_FACE")
+        else:
+            row.operator("ksynth.live_start", icon="PLAY")
+        row.prop(s, "record", toggle=True, icon="REC")
+        layout.prop(s, "realtime")
+        text = session.status() if running else live.last_message() or "stopped"
+        layout.label(text=text, icon="INFO")
+
+
+class KSYNTH_PT_bake(_Base, bpy.types.Panel):
+    bl_label = "Bake"
+    bl_parent_id = "KSYNTH_PT_main"
+
+    def draw(self, context):
+        s = context.scene.kinect_synth
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        layout.prop(s, "action_name")
+        col = layout.column(align=True)
+        col.prop(s, "frame_start")
+        col.prop(s, "frame_end")
+        layout.prop(s, "match_scene_fps")
+        layout.operator("ksynth.bake", icon="ACTION")
+
+
+classes = (KSYNTH_PT_main, KSYNTH_PT_source, KSYNTH_PT_database, KSYNTH_PT_target, KSYNTH_PT_live, KSYNTH_PT_bake)

@@ -1,0 +1,77 @@
+"""Add-on preferences: default paths.  Never read at import time."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+from bpy.props import StringProperty
+
+# The add-on's root package: "bl_ext.<repo>.kinect_synth" when installed as an
+# extension, "kinect_synth_addon" from a checkout.
+ADDON_ID = __package__.rpartition(".")[0]
+
+
+class KSYNTH_AP_preferences(bpy.types.AddonPreferences):
+    bl_idname = ADDON_ID
+
+    mocap_dir: StringProperty(
+        name="Mocap Folder", subtype="DIR_PATH",
+        description="Default database sources: a folder of .bvh/.amc clips (several separated by ';')",
+    )
+    recordings_dir: StringProperty(name="Recordings Folder", subtype="DIR_PATH",
+                                   description="Where the file browser starts for recordings")
+    cache_dir: StringProperty(name="Cache Folder", subtype="DIR_PATH",
+                              description="Database cache (empty: the extension's user folder)")
+    openni_redist: StringProperty(name="OpenNI2 Redist", subtype="DIR_PATH",
+                                  description="Folder holding the OpenNI2 library (user-provided)")
+    nite_redist: StringProperty(name="NiTE2 Redist", subtype="DIR_PATH",
+                                description="Folder holding NiTE2 for live skeletons (user-provided, optional)")
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        col = layout.column(heading="Data")
+        col.prop(self, "mocap_dir")
+        col.prop(self, "recordings_dir")
+        col.prop(self, "cache_dir")
+        col = layout.column(heading="Sensor")
+        col.prop(self, "openni_redist")
+        col.prop(self, "nite_redist")
+
+
+classes = (KSYNTH_AP_preferences,)
+
+
+def get_prefs(context=None):
+    """The preferences, or None when the add-on is not enabled as such (scripts, tests)."""
+    context = context or bpy.context
+    addon = context.preferences.addons.get(ADDON_ID)
+    return addon.preferences if addon is not None else None
+
+
+def _split(text: str):
+    return [Path(bpy.path.abspath(s.strip())) for s in (text or "").split(";") if s.strip()]
+
+
+def db_sources(context, settings):
+    """Database sources: the scene's setting, else the preference, else None (the core's default)."""
+    srcs = _split(settings.db_sources)
+    if not srcs:
+        p = get_prefs(context)
+        srcs = _split(p.mocap_dir) if p is not None else []
+    return srcs or None
+
+
+def cache_path(context=None) -> Path:
+    """Database cache folder: the preference, else the extension's user folder, else the core's cache."""
+    p = get_prefs(context)
+    if p is not None and p.cache_dir.strip():
+        path = Path(bpy.path.abspath(p.cache_dir.strip()))
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    if ADDON_ID.startswith("bl_ext."):
+        return Path(bpy.utils.extension_path_user(ADDON_ID, path="cache", create=True))
+    from ..core.paths import cache_dir
+
+    return cache_dir()

@@ -1,0 +1,85 @@
+"""Per-scene settings (``Scene.kinect_synth``)."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+
+
+def _is_armature(self, obj):
+    return obj.type == "ARMATURE"
+
+
+class KSYNTH_PG_settings(bpy.types.PropertyGroup):
+    # -- Source
+    source_kind: EnumProperty(
+        name="Source",
+        items=(
+            ("FILE", "File", "A skeleton recording, or a BVH/ASF-AMC clip as a stand-in performer"),
+            ("SENSOR", "Depth Sensor", "An OpenNI2 depth sensor (skeletons need NiTE2, see Preferences)"),
+        ),
+        default="FILE",
+    )
+    source_path: StringProperty(
+        name="File", subtype="FILE_PATH",
+        description="Skeleton recording (UTKinect, MSR Action3D, Kinect v2 CSV, Kinect Synth take, .oni) "
+                    "or a mocap clip (.bvh, .amc) played as a stand-in performer",
+    )
+    clip_mode: EnumProperty(
+        name="Mocap Clip",
+        items=(
+            ("synth", "Stand-in Performer", "Compute the clip's sensor joints by FK and synthesize from them"),
+            ("clip", "Poses As Is", "Take the clip's own poses (a plain mocap import onto the rig)"),
+        ),
+        default="synth",
+    )
+    noise_cm: FloatProperty(name="Noise", description="Stand-in performer: sensor-like jitter (cm)",
+                            default=0.0, min=0.0, soft_max=5.0, unit="NONE")
+    joint_set: EnumProperty(
+        name="Joints",
+        items=(("six", "Six (paper)", "Head, hip centre, hands and feet"),
+               ("all", "All 20", "Every Kinect v1 joint the source gives")),
+        default="six",
+    )
+    method: EnumProperty(
+        name="Method",
+        items=(("local", "Local Model", "Local PCA model + solve (best quality)"),
+               ("lwr", "Weighted Neighbours", "Kernel-weighted mean of the nearest database poses"),
+               ("nn", "Nearest Pose", "The nearest database pose (fastest)")),
+        default="local",
+    )
+    # -- Database
+    db_sources: StringProperty(
+        name="Sources", subtype="DIR_PATH",
+        description="Folder of .bvh/.amc clips for the database (several separated by ';'). "
+                    "Empty: the default from the Preferences, else the data folder's CMU and HDM05 clips",
+    )
+    # -- Target
+    target: PointerProperty(name="Armature", type=bpy.types.Object, poll=_is_armature,
+                            description="Armature with the engine's joint names (e.g. the sample rig)")
+    world_space: BoolProperty(name="World Space", default=False,
+                              description="Place the take in world space instead of following the armature object")
+    # -- Live
+    record: BoolProperty(name="Record", default=True,
+                         description="Keep every synthesized frame; Stop writes the take as an Action")
+    realtime: BoolProperty(name="Real Time", default=True,
+                           description="Files: play at their own pace (off: as fast as synthesis goes)")
+    # -- Bake
+    action_name: StringProperty(name="Action", default="KinectSynthTake",
+                                description="Name of the new Action ('{name}' becomes the input's name)")
+    frame_start: IntProperty(name="Start", default=1, description="Scene frame of the take's first key")
+    frame_end: IntProperty(name="End", default=0, min=0,
+                           description="Last scene frame to bake (0: the whole take)")
+    match_scene_fps: BoolProperty(name="Scene Frame Rate", default=True,
+                                  description="Resample the take to the scene's frame rate (off: one key per take frame)")
+
+
+classes = (KSYNTH_PG_settings,)
+
+
+def register_props():
+    bpy.types.Scene.kinect_synth = PointerProperty(type=KSYNTH_PG_settings)
+
+
+def unregister_props():
+    del bpy.types.Scene.kinect_synth
