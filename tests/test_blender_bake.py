@@ -1,0 +1,171 @@
+"""Baking (kinect_synth_addon/blender/bake.py + convert.py) with the bpy module, on real clips."""
+
+import os
+
+import numpy as np
+import pytest
+
+from conftest import require_data
+from kinect_synth_addon.core.motion import load_motion
+from kinect_synth_addon.core.naming import JOINTS
+from kinect_synth_addon.core.rotations import continuous_quats, quat_to_matrix, rotvec_to_matrix, rotvec_to_quat
+
+
+@pytest.fixture(scope="module")
+def bpy(tmp_path_factory):
+    os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))
+    try:
+        import bpy as _bpy
+    except ImportError:
+        if os.environ.get("CI"):
+            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
+        pytest.skip("the bpy module is not installed")
+    return _bpy
+
+
+@pytest.fixture
+def addon(bpy):
+    import kinect_synth_addon
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    kinect_synth_addon.register()
+    yield bpy
+    kinect_synth_addon.unregister()
+
+
+def _curves(bpy, obj):
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    fcs = action_fcurves(obj.animation_data.action, obj)
+    return {(fc.data_path, fc.array_index): fc for fc in fcs}
+
+
+def _keys(fc):
+    co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+    fc.keyframe_points.foreach_get("co", co)
+    return co.reshape(-1, 2)
+
+
+def test_continuous_matches_core():
+    from kinect_synth_addon.blender.convert import continuous
+
+    rng = np.random.default_rng(3)
+    q = rotvec_to_quat(rng.normal(size=(200, 29, 3)) * 2.0)
+    q *= np.where(rng.random((200, 29, 1)) < 0.5, -1.0, 1.0)
+    np.testing.assert_allclose(continuous(q), continuous_quats(q), atol=0)
+
+
+def test_bake_operator_keys_every_dof_on_every_frame(addon):
+    bpy = addon
+    path = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    motion = load_motion(path)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = int(motion.fps), 1.0  # keys at the clip's own rate
+    assert bpy.ops.ksynth.add_rig() == {"FINISHED"}
+    s = scene.kinect_synth
+    s.source_path = str(path)
+    s.clip_mode = "clip"
+    s.action_name = "walk_{name}"
+    s.frame_start = 10
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    obj = s.target
+    action = obj.animation_data.action
+    assert action.name == "walk_35_01" and action.use_fake_user
+    if bpy.app.version >= (4, 4, 0):
+        assert obj.animation_data.action_slot is not None
+        assert obj.animation_data.action_slot.target_id_type == "OBJECT"
+    curves = _curves(bpy, obj)
+    assert len(curves) == 29 * 4 + 3
+    T = len(motion)
+    frames = 10 + np.arange(T)
+    for j in JOINTS:
+        for i in range(4):
+            fc = curves[(f'pose.bones["{j}"].rotation_quaternion', i)]
+            assert fc.group.name == j
+            np.testing.assert_array_equal(_keys(fc)[:, 0], frames)
+    for i in range(3):
+        np.testing.assert_array_equal(_keys(curves[('pose.bones["root"].location', i)])[:, 0], frames)
+
+    # the keyed rotations are the engine's: B q_basis B^T == R_j for every joint and frame
+    B = np.array([np.array(obj.data.bones[j].matrix_local.to_3x3()) for j in JOINTS])
+    q = np.stack([np.stack([_keys(curves[(f'pose.bones["{j}"].rotation_quaternion', i)])[:, 1] for i in range(4)], -1)
+                  for j in JOINTS], 1)  # (T, 29, 4)
+    R_keyed = np.einsum("jab,tjbc,jdc->tjad", B, quat_to_matrix(q), B)
+    np.testing.assert_allclose(R_keyed, rotvec_to_matrix(motion.rotvecs), atol=2e-6)
+    dots = np.einsum("tji,tji->tj", q[1:], q[:-1])
+    assert (dots > 0).all()  # sign-continuous for the Graph Editor
+    loc = np.stack([_keys(curves[('pose.bones["root"].location', i)])[:, 1] for i in range(3)], -1)
+    head = np.array(obj.data.bones["root"].head_local)
+    np.testing.assert_allclose(head + loc @ B[0].T, motion.root_pos, atol=2e-6)
+
+    # and the evaluated rig puts every joint where the engine's FK does (the rig has the engine's skeleton)
+    P = motion.skeleton.fk(motion.root_pos, motion.rotvecs)
+    from kinect_synth_addon.core.skeleton import default_skeleton
+
+    P_ref = default_skeleton().fk(motion.root_pos, motion.rotvecs)
+    for t in (0, T // 2, T - 1):
+        scene.frame_set(int(frames[t]))
+        got = np.array([obj.pose.bones[j].head for j in JOINTS])
+        np.testing.assert_allclose(got, P_ref[t], atol=1e-5)
+    assert P.shape == P_ref.shape
+
+
+def test_bake_resamples_to_scene_rate_and_reports_errors(addon):
+    bpy = addon
+    path = require_data("mocap", "cmu", "bvh", "02_01.bvh")
+    motion = load_motion(path).resampled(30.0)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    bpy.ops.ksynth.add_rig()
+    s = scene.kinect_synth
+    s.source_path = str(path)
+    s.clip_mode = "clip"
+    s.frame_start, s.frame_end = 1, 60
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    curves = _curves(bpy, s.target)
+    k = _keys(curves[('pose.bones["lfemur"].rotation_quaternion', 0)])
+    np.testing.assert_array_equal(k[:, 0], np.arange(1, 61))
+    qw = np.abs(rotvec_to_quat(motion.rotvecs[:60, JOINTS.index("lfemur")])[:, 0])
+    np.testing.assert_allclose(np.abs(k[:, 1]), qw, atol=1e-6)  # w is basis-invariant
+
+    # a bad file: an error report (RuntimeError from a script), nothing new baked
+    n_actions = len(bpy.data.actions)
+    s.source_path = str(path.with_name("does_not_exist.bvh"))
+    with pytest.raises(RuntimeError, match="does_not_exist.bvh"):
+        bpy.ops.ksynth.bake()
+    assert len(bpy.data.actions) == n_actions
+
+
+def test_world_space_follows_moved_armature(addon):
+    bpy = addon
+    from kinect_synth_addon.blender.bake import bake_motion
+    from kinect_synth_addon.blender.rig import build_rig
+    from kinect_synth_addon.core.skeleton import default_skeleton
+
+    motion = load_motion(require_data("mocap", "cmu", "asfamc", "35_01.amc")).slice(0, 60)
+    obj = build_rig(bpy.context)
+    obj.location = (1.0, -2.0, 0.5)
+    obj.rotation_euler = (0.0, 0.0, 0.7)
+    bpy.context.view_layer.update()
+    bake_motion(obj, motion, "world", 1, world_space=True)
+    P = default_skeleton().fk(motion.root_pos, motion.rotvecs)
+    for t in (0, 59):
+        bpy.context.scene.frame_set(t + 1)
+        M = np.array(obj.matrix_world)
+        got = np.array([(M @ np.r_[np.array(obj.pose.bones[j].head), 1.0])[:3] for j in JOINTS])
+        np.testing.assert_allclose(got, P[t], atol=1e-5)
+
+
+def test_bad_poses_are_refused(addon):
+    bpy = addon
+    from kinect_synth_addon.blender.bake import bake_poses
+    from kinect_synth_addon.blender.rig import build_rig
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    obj = build_rig(bpy.context)
+    rv = np.zeros((5, 29, 3))
+    rv[3, 4] = np.nan
+    with pytest.raises(KinectSynthError, match="pose 3"):
+        bake_poses(obj, np.zeros((5, 3)), rv, "bad")
+    with pytest.raises(KinectSynthError, match="no frames"):
+        bake_poses(obj, np.zeros((0, 3)), np.zeros((0, 29, 3)), "empty")

@@ -1,0 +1,138 @@
+"""The extension package: build with Blender's own tool, validate, install, enable, unregister (bpy module)."""
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BUILD = ROOT / "scripts" / "build_extension.py"
+
+
+def _need_bpy():
+    import importlib.util
+
+    if importlib.util.find_spec("bpy") is None:
+        if os.environ.get("CI"):
+            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
+        pytest.skip("the bpy module is not installed")
+
+
+def host_platform():
+    sysname, machine = platform.system(), platform.machine().lower()
+    arch = "arm64" if machine in ("arm64", "aarch64") else "x64"
+    return {"Linux": "linux", "Windows": "windows", "Darwin": "macos"}[sysname] + "-" + arch
+
+
+def _blender_ext():
+    import importlib.util
+
+    origin = Path(importlib.util.find_spec("bpy").origin).parent
+    return sorted(origin.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))[-1]
+
+
+@pytest.fixture(scope="module")
+def built_zip(tmp_path_factory):
+    _need_bpy()
+    out = tmp_path_factory.mktemp("dist")
+    r = subprocess.run([sys.executable, str(BUILD), "--platform", host_platform(), "--output-dir", str(out)],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    zips = sorted(out.glob("kinect_synth-*.zip"))
+    assert len(zips) == 1, zips
+    return zips[0]
+
+
+def test_zip_layout_and_validation(built_zip):
+    names = zipfile.ZipFile(built_zip).namelist()
+    assert "blender_manifest.toml" in names
+    assert "__init__.py" in names  # the add-on package is the zip's root
+    assert "blender/__init__.py" in names and "core/skeleton.py" in names and "sources/base.py" in names
+    wheels = [n for n in names if n.startswith("wheels/")]
+    assert any(n.startswith("wheels/scipy-1.13.1-cp311") for n in wheels), wheels
+    assert "wheels/openni-2.3.0-py3-none-any.whl" in wheels
+    assert not any("numpy" in n for n in wheels)  # Blender ships numpy
+    assert not any("__pycache__" in n or n.endswith(".pyc") or n.startswith("tests/") for n in names)
+    import tomllib
+
+    m = tomllib.loads(zipfile.ZipFile(built_zip).read("blender_manifest.toml").decode())
+    assert m["id"] == "kinect_synth" and m["type"] == "add-on" and m["blender_version_min"] == "4.2.0"
+    assert m["license"] == ["SPDX:GPL-3.0-or-later"]
+    assert set(m["permissions"]) == {"files"}
+    assert m["platforms"] == [host_platform()]
+    assert sorted(m["wheels"]) == sorted("./" + w for w in wheels)
+    # Blender's validator, run again on the zip as it will be distributed
+    r = subprocess.run([sys.executable, str(_blender_ext()), "validate", str(built_zip)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_broken_manifest_is_refused(tmp_path):
+    _need_bpy()
+    src = tmp_path / "ext"
+    src.mkdir()
+    text = (ROOT / "blender_manifest.toml").read_text().replace('type = "add-on"', 'type = "plugin"')
+    (src / "blender_manifest.toml").write_text(text)
+    (src / "__init__.py").write_text("")
+    r = subprocess.run([sys.executable, str(_blender_ext()), "validate", str(src)], capture_output=True, text=True)
+    assert r.returncode != 0
+
+
+INSTALL = r"""
+import json, sys, os
+import bpy
+zip_path = sys.argv[-1]
+out = {}
+r = bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+out["install"] = sorted(r)
+mod = "bl_ext.user_default.kinect_synth"
+out["enabled"] = mod in bpy.context.preferences.addons.keys()
+out["panels"] = [n for n in ("KSYNTH_PT_main", "KSYNTH_PT_source", "KSYNTH_PT_database", "KSYNTH_PT_target",
+                             "KSYNTH_PT_live", "KSYNTH_PT_bake") if hasattr(bpy.types, n)]
+out["scene_prop"] = hasattr(bpy.types.Scene, "kinect_synth")
+prefs = bpy.context.preferences.addons[mod].preferences
+out["prefs"] = type(prefs).__name__
+site = bpy.utils.user_resource("EXTENSIONS", path=".local")
+out["wheels_installed"] = sorted(n for dp, dn, fn in os.walk(site) for n in dn if n in ("scipy", "openni"))
+import importlib
+m = importlib.import_module(mod)
+out["module_file"] = m.__file__
+from bl_ext.user_default.kinect_synth.blender.prefs import cache_path
+out["cache"] = str(cache_path(bpy.context))
+r = bpy.ops.ksynth.add_rig()
+out["add_rig"] = sorted(r)
+arm = bpy.context.scene.kinect_synth.target
+out["bones"] = len(arm.data.bones)
+r = bpy.ops.preferences.addon_disable(module=mod)
+out["disabled"] = mod not in bpy.context.preferences.addons.keys()
+out["panels_after"] = [n for n in ("KSYNTH_PT_main", "KSYNTH_PT_bake") if hasattr(bpy.types, n)]
+out["scene_prop_after"] = hasattr(bpy.types.Scene, "kinect_synth")
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_install_enable_unregister(built_zip, tmp_path):
+    home = tmp_path / "home"
+    home.mkdir()
+    script = tmp_path / "install.py"
+    script.write_text(INSTALL)
+    env = dict(os.environ, HOME=str(home))
+    env.pop("BLENDER_USER_RESOURCES", None)
+    r = subprocess.run([sys.executable, str(script), str(built_zip)], capture_output=True, text=True, env=env,
+                       cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    out = json.loads(line[len("RESULT "):])
+    assert out["install"] == ["FINISHED"]
+    assert out["enabled"]
+    assert len(out["panels"]) == 6
+    assert out["scene_prop"] and out["prefs"] == "KSYNTH_AP_preferences"
+    assert out["wheels_installed"] == ["openni", "scipy"]
+    assert out["module_file"].startswith(str(home))  # installed into the temporary profile only
+    assert out["cache"].startswith(str(home)) and "kinect_synth" in out["cache"]
+    assert out["add_rig"] == ["FINISHED"] and out["bones"] == 29
+    assert out["disabled"] and out["panels_after"] == [] and not out["scene_prop_after"]
