@@ -128,6 +128,7 @@ RECORD_HELPER = textwrap.dedent("""
     rec = openni2.Recorder(out.encode())
     rec.attach(stream, False)
     rec.start()
+    time.sleep(0.3)  # start() is handled by the recorder's thread; frames before it are not recorded
     stream.start()
     frames = []
     while len(frames) < nmax:
@@ -136,6 +137,15 @@ RECORD_HELPER = textwrap.dedent("""
         f = stream.read_frame()
         frames.append(np.ctypeslib.as_array(f.get_buffer_as_uint16()).reshape(f.height, f.width).copy())
         f.close()
+    # the recorder writes from its own thread: let it catch up before stopping
+    # (a file size that stops growing)
+    size, t0 = -1, time.time()
+    while time.time() - t0 < 5:
+        time.sleep(0.25)
+        new = os.path.getsize(out) if os.path.exists(out) else 0
+        if new == size:
+            break
+        size = new
     rec.stop()
     rec.close()
     np.save(out + ".npy", np.stack(frames))
