@@ -1,0 +1,85 @@
+"""scripts/batch_bake.py as a subprocess (bpy module): a good real recording and a corrupt one."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import require_data
+from kinect_synth_addon.core.naming import JOINTS
+from kinect_synth_addon.core.rotations import quat_to_matrix, rotvec_to_matrix
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bpy(tmp_path_factory):
+    os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))
+    try:
+        import bpy as _bpy
+    except ImportError:
+        if os.environ.get("CI"):
+            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
+        pytest.skip("the bpy module is not installed")
+    return _bpy
+
+
+def _keys(fc):
+    co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+    fc.keyframe_points.foreach_get("co", co)
+    return co.reshape(-1, 2)
+
+
+def test_batch_bake_good_and_corrupt(bpy, tmp_path):
+    good = require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    db_src = require_data("mocap", "cmu", "asfamc")
+    # a corrupt take: a real recording's first lines, then binary junk
+    bad = tmp_path / "joints_s99_e01.txt"
+    bad.write_bytes(good.read_bytes()[:3000] + np.random.default_rng(0).bytes(2000))
+    out = tmp_path / "out" / "takes.blend"
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    env = dict(os.environ, HOME=str(tmp_path))
+    r = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(good), str(bad),
+         "--output", str(out), "--db", str(db_src), "--db-cache", str(cache), "--action-name", "take_{name}"],
+        capture_output=True, text=True, env=env, timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 1, log
+    assert f"[2/2] {bad.name}: FAILED" in log and str(bad) in log and "binary data" in log
+    assert f"[1/2] {good.name}: Action 'take_joints_s01_e01'" in log
+    assert "1 of 2 input(s) failed: joints_s99_e01.txt" in log
+    assert out.is_file()
+
+    # the saved file holds the good take's Action, keyed with the engine's synthesized poses
+    from kinect_synth_addon.blender import pipeline
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    db = pipeline.load_database([db_src], cache)  # the cache the script wrote
+    motion = pipeline.take_from_file(good, db=db, joints="six", method="local")
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    assert [a.name for a in bpy.data.actions] == ["take_joints_s01_e01"]
+    action = bpy.data.actions["take_joints_s01_e01"]
+    assert action.use_fake_user
+    rig = [o for o in bpy.data.objects if o.type == "ARMATURE"][0]
+    assert rig.animation_data.action == action
+    curves = {(fc.data_path, fc.array_index): fc for fc in action_fcurves(action, rig)}
+    assert len(curves) == 119
+    T = len(motion)
+    q = np.stack([np.stack([_keys(curves[(f'pose.bones["{j}"].rotation_quaternion', i)])[:, 1] for i in range(4)], -1)
+                  for j in JOINTS], 1)
+    assert q.shape == (T, 29, 4)
+    B = np.array([np.array(rig.data.bones[j].matrix_local.to_3x3()) for j in JOINTS])
+    R_keyed = np.einsum("jab,tjbc,jdc->tjad", B, quat_to_matrix(q), B)
+    np.testing.assert_allclose(R_keyed, rotvec_to_matrix(motion.rotvecs), atol=1e-5)
+    loc = np.stack([_keys(curves[('pose.bones["root"].location', i)])[:, 1] for i in range(3)], -1)
+    np.testing.assert_allclose(np.array(rig.data.bones["root"].head_local) + loc @ B[0].T, motion.root_pos, atol=1e-5)
+
+
+def test_batch_bake_usage_error(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--output", str(tmp_path / "x.blend")],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=120)
+    assert r.returncode == 2 and "--input" in r.stderr
