@@ -90,6 +90,8 @@ class LiveSession:
         self._thread: threading.Thread | None = None
         self._timer_registered = False
         self._last_redraw = 0.0
+        # the exact callable registered with bpy.app.timers (a bound method is a new object on every access)
+        self.timer_function = self._timer_fn
 
     # ------------------------------------------------------------------ bpy lookups (never cached)
     def _target(self):
@@ -220,7 +222,7 @@ class LiveSession:
     def attach_timer(self):
         """Drive :meth:`tick` from ``bpy.app.timers`` (when no modal operator does)."""
         if not self._timer_registered:
-            bpy.app.timers.register(self._timer_fn, first_interval=0.0)
+            bpy.app.timers.register(self.timer_function, first_interval=0.0)
             self._timer_registered = True
 
     def _timer_fn(self):
@@ -240,8 +242,8 @@ class LiveSession:
             self._thread.join(timeout=5.0)
         self.running = False
         self.finished = True
-        if self._timer_registered and bpy.app.timers.is_registered(self._timer_fn):
-            bpy.app.timers.unregister(self._timer_fn)
+        if self._timer_registered and bpy.app.timers.is_registered(self.timer_function):
+            bpy.app.timers.unregister(self.timer_function)
         self._timer_registered = False
         parts = []
         if self.error:

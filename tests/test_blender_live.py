@@ -1,0 +1,227 @@
+"""Live capture (kinect_synth_addon/blender/live.py): worker thread + main-thread consumer, with the bpy module.
+
+The bpy module runs no event loop, so the test plays the role of Blender's
+timer loop: it calls the very function the session registers with
+``bpy.app.timers`` (``LiveSession.timer_function``) at the interval it asks for.
+"""
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+from conftest import require_data
+from kinect_synth_addon.core.errors import KinectSynthError
+from kinect_synth_addon.core.motion import load_motion
+from kinect_synth_addon.core.naming import JOINTS
+from kinect_synth_addon.core.rotations import quat_to_matrix, rotvec_to_matrix
+from kinect_synth_addon.sources.base import Source
+
+
+@pytest.fixture(scope="module")
+def bpy(tmp_path_factory):
+    os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))
+    try:
+        import bpy as _bpy
+    except ImportError:
+        if os.environ.get("CI"):
+            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
+        pytest.skip("the bpy module is not installed")
+    return _bpy
+
+
+class FakeSensor(Source):
+    """A sensor stand-in: frames of a real recording at 30 fps (re-stamped), optionally failing mid-take."""
+
+    name = "fake sensor"
+
+    def __init__(self, seq, fps=30.0, fail_at=None, speed=1.0):
+        super().__init__()
+        self.seq, self.fps, self.fail_at, self.speed = seq, fps, fail_at, speed
+        self.i = 0
+        self.closed = False
+
+    def _open(self):
+        self.t0 = time.perf_counter()
+
+    @property
+    def finished(self):
+        return self.i >= len(self.seq)
+
+    def _read_latest(self):
+        due = int((time.perf_counter() - self.t0) * self.fps * self.speed)
+        if self.i >= len(self.seq) or due < self.i:
+            return None
+        if self.fail_at is not None and self.i >= self.fail_at:
+            raise KinectSynthError(f"fake sensor: device unplugged at frame {self.i}")
+        f = self.seq.frame(self.i)
+        f.timestamp = self.i / self.fps
+        self.i += 1
+        return f
+
+    def _close(self):
+        self.closed = True
+
+
+class RecordingStep:
+    """Wraps a synthesizer's step and remembers every pose it produced (the engine's output)."""
+
+    def __init__(self, step, delay=0.0):
+        self.step, self.delay, self.poses = step, delay, []
+
+    def __call__(self, frame):
+        p = self.step(frame)
+        self.poses.append((frame.timestamp, p.root_pos.copy(), p.rotvecs.copy()))
+        if self.delay:
+            time.sleep(self.delay)
+        return p
+
+
+@pytest.fixture(scope="module")
+def engine(bpy, tmp_path_factory):
+    from kinect_synth_addon.blender import pipeline
+
+    db = pipeline.load_database([require_data("mocap", "cmu", "asfamc")], tmp_path_factory.mktemp("cache"))
+    motion = load_motion(require_data("mocap", "hdm05", "HDM_bd_hopBothLegs1hops_001_120.amc"))
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    seq = load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt"))  # a real Kinect v1 take
+    seq2 = pipeline.performer_signal(motion)
+    return db, seq, seq2
+
+
+def _drive(session, max_seconds=60.0):
+    """Blender's timer loop: call the registered timer function at the interval it returns."""
+    t_end = time.perf_counter() + max_seconds
+    while time.perf_counter() < t_end:
+        nxt = session.timer_function()
+        if nxt is None:
+            return
+        time.sleep(nxt)
+    raise AssertionError("live session did not end")
+
+
+def _new_scene(bpy):
+    from kinect_synth_addon.blender.rig import build_rig
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    return build_rig(bpy.context)
+
+
+def test_live_take_is_shown_recorded_and_baked(bpy, engine):
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    n = 240  # a few hundred frames at 30 fps, played at 4x to keep the test short
+    step = RecordingStep(pipeline.make_synthesizer(db, "six", "local").step)
+    src = FakeSensor(seq.__class__(seq.timestamps[:n], seq.positions[:n], seq.confidence[:n], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, speed=4.0)
+    session = live.LiveSession(src, step, obj.name, record=True, action_name="live_take")
+    live.begin(session, use_timer=True)
+    assert bpy.app.timers.is_registered(session.timer_function)
+    assert live.current() is session and "fps" in session.status()
+    _drive(session)
+    assert session.finished and session.error is None and src.closed
+    assert not bpy.app.timers.is_registered(session.timer_function) and live.current() is None
+    st = session.stats()
+    assert st["produced"] == n == len(step.poses) and st["recorded"] == n
+    assert 0 < st["applied"] <= n and st["applied"] + st["dropped"] == n
+    print(f"\nlive: {st}")
+
+    # the armature shows the last synthesized pose
+    from kinect_synth_addon.blender.rig import bind_armature
+
+    b = bind_armature(obj)
+    q = np.array([obj.pose.bones[j].rotation_quaternion for j in JOINTS])
+    R = np.einsum("jab,jbc,jdc->jad", b.rest, quat_to_matrix(q), b.rest)
+    np.testing.assert_allclose(R, rotvec_to_matrix(step.poses[-1][2]), atol=1e-5)
+
+    # the take: every synthesized frame, keyed on every scene frame (30 fps = the sensor rate)
+    action = bpy.data.actions["live_take"]
+    assert action.use_fake_user and obj.animation_data.action == action
+    curves = {(fc.data_path, fc.array_index): fc for fc in action_fcurves(action, obj)}
+    assert len(curves) == 119
+    fc = curves[('pose.bones["lfemur"].rotation_quaternion', 0)]
+    assert len(fc.keyframe_points) == n
+    ts = np.array([p[0] for p in step.poses])
+    np.testing.assert_allclose(ts, np.arange(n) / 30.0)
+    bpy.context.scene.frame_set(1 + 100)
+    q = np.array([obj.pose.bones[j].rotation_quaternion for j in JOINTS])
+    R = np.einsum("jab,jbc,jdc->jad", b.rest, quat_to_matrix(q), b.rest)
+    np.testing.assert_allclose(R, rotvec_to_matrix(step.poses[100][2]), atol=1e-5)
+
+
+def test_stale_frames_are_dropped_when_the_consumer_is_slow(bpy, engine):
+    from kinect_synth_addon.blender import live, pipeline
+
+    db, _, seq2 = engine
+    obj = _new_scene(bpy)
+    step = RecordingStep(pipeline.make_synthesizer(db, "six", "nn").step)
+    src = FakeSensor(seq2, fps=30.0, speed=8.0)
+    session = live.begin(live.LiveSession(src, step, obj.name, record=True, action_name="fast"), use_timer=False)
+    while not session.finished:  # a consumer that only gets to run every 50 ms
+        session.tick()
+        time.sleep(0.05)
+    st = session.stats()
+    assert st["produced"] == len(seq2) == st["recorded"]
+    assert st["dropped"] > 0 and st["applied"] < st["produced"]
+
+
+def test_error_mid_take_keeps_recorded_frames(bpy, engine):
+    from kinect_synth_addon.blender import live, pipeline
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    step = RecordingStep(pipeline.make_synthesizer(db, "six", "lwr").step)
+    src = FakeSensor(seq, fps=30.0, fail_at=50, speed=4.0)
+    session = live.begin(live.LiveSession(src, step, obj.name, record=True, action_name="cut"), use_timer=True)
+    _drive(session)
+    assert session.error and "unplugged at frame 50" in session.error
+    assert "stopped on error" in session.message and "50 frames recorded" in session.message
+    assert src.closed and live.current() is None
+    action = bpy.data.actions["cut"]
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    assert len(action_fcurves(action, obj)[0].keyframe_points) == 50
+
+
+def test_stop_operator_and_esc_path_leave_the_scene_consistent(bpy, engine):
+    """Start through the operator (no window: the timer path), stop through the Stop operator mid-take."""
+    import kinect_synth_addon
+    from kinect_synth_addon.blender import live
+
+    db, _, _ = engine
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    kinect_synth_addon.register()
+    try:
+        bpy.context.scene.render.fps = 30
+        bpy.ops.ksynth.add_rig()
+        s = bpy.context.scene.kinect_synth
+        s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
+        s.db_sources = str(require_data("mocap", "cmu", "asfamc"))
+        s.method = "nn"
+        s.action_name = "op_take"
+        from kinect_synth_addon.blender import pipeline, prefs
+
+        pipeline._DB_CACHE[(tuple(str(p.resolve()) for p in prefs.db_sources(bpy.context, s)),
+                            str(prefs.cache_path(bpy.context)))] = db  # the loaded database, as after Build
+        assert bpy.ops.ksynth.live_start() == {"FINISHED"}
+        session = live.current()
+        assert session is not None and bpy.app.timers.is_registered(session.timer_function)
+        t_end = time.perf_counter() + 1.0
+        while time.perf_counter() < t_end:
+            session.timer_function()
+            time.sleep(1 / 120)
+        assert session.applied > 0
+        assert bpy.ops.ksynth.live_stop() == {"FINISHED"}
+        assert session.finished and live.current() is None
+        assert not bpy.app.timers.is_registered(session.timer_function)
+        assert "op_take" in bpy.data.actions and session.result.frame_end >= session.result.frame_start
+        assert bpy.ops.ksynth.live_stop.poll() is False
+    finally:
+        kinect_synth_addon.unregister()
