@@ -66,3 +66,37 @@ REFERENCE_BONE_VECTORS = [
     [-0.030205, -0.000000, -0.000000],  # rfingers
     [-0.030666, -0.030666, -0.000000],  # rthumb
 ]
+
+# Each joint's ASF bone axis (degrees, applied X then Y then Z) from 35.asf: the
+# frame in which the paper's Euler angles are taken.  The root's is the identity.
+REFERENCE_AXES = [
+    [0.0, 0.0, 0.0],  # root
+    [0, 0, 20],  # lfemur
+    [0, 0, 20],  # ltibia
+    [-90, 7.62852e-16, 20],  # lfoot
+    [-90, 7.62852e-16, 20],  # ltoes
+    [0, 0, -20],  # rfemur
+    [0, 0, -20],  # rtibia
+    [-90, -7.62852e-16, -20],  # rfoot
+    [-90, -7.62852e-16, -20],  # rtoes
+    [0, 0, 0],  # lowerback
+    [0, 0, 0],  # upperback
+    [0, 0, 0],  # thorax
+    [0, 0, 0],  # lowerneck
+    [0, 0, 0],  # upperneck
+    [0, 0, 0],  # head
+    [0, 0, 0],  # lclavicle
+    [180, -30, -90],  # lhumerus
+    [180, -30, -90],  # lradius
+    [-5.12785e-16, 90, 90],  # lwrist
+    [-3.27915e-16, 90, 90],  # lhand
+    [-6.5583e-16, 90, 90],  # lfingers
+    [-90, 45, 2.85299e-15],  # lthumb
+    [0, 0, 0],  # rclavicle
+    [180, 30, 90],  # rhumerus
+    [180, 30, 90],  # rradius
+    [-5.12785e-16, -90, -90],  # rwrist
+    [-3.27915e-16, -90, -90],  # rhand
+    [-6.5583e-16, -90, -90],  # rfingers
+    [-90, -45, -2.85299e-15],  # rthumb
+]

@@ -98,3 +98,54 @@ def group_design(skeleton: Skeleton, root_pos, rotvecs, joints):
         zero_root = np.zeros_like(np.asarray(root_pos))
         V.append(part.sensor_points(zero_root, rotvecs, joints))
     return np.stack(V, axis=-1), groups
+
+
+def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: Skeleton | None = None,
+                        frames: int = 90, schedule=("nn", "nn", "local", "local"), ridge: float = 0.05) -> Skeleton:
+    """Estimate the performer's proportions from their signal.
+
+    Alternates (as Chai & Hodgins calibrate their virtual markers): replay the
+    database on the current skeleton and synthesize each calibration frame
+    (``schedule`` names the method of each round: nearest pose first, then the
+    local model); then, the rotations fixed, the sensor points are linear in
+    the bone-group scales, so the scales follow by ridge-regularised least
+    squares.  Calibration frames are spread over the whole signal.
+    """
+    from .synthesis import Synthesizer
+
+    joints = tuple(joints)
+    if "HipCenter" not in joints:
+        raise KinectSynthError("calibration needs HipCenter (the pelvis) in the joint set; "
+                               "give the performer's skeleton instead")
+    ref = reference if reference is not None else db.reference_skeleton()
+    cols = select_joints(seq.joint_names, joints)
+    P = seq.positions[:, cols]
+    C = seq.confidence[:, cols]
+    good = np.flatnonzero((C > 0.9).all(axis=1) & np.isfinite(P).all(axis=(1, 2)))
+    if len(good) < 5:
+        return ref
+    pick = good[np.linspace(0, len(good) - 1, min(frames, len(good))).astype(int)]
+    ip = joints.index("HipCenter")
+    skel, scales, groups = ref, None, None
+    for method in schedule:
+        syn = Synthesizer(db, joints=joints, method=method, performer=skel, use_graph=False)
+        rows_A, rows_b = [], []
+        for i in pick:
+            syn.reset()  # each calibration frame on its own: global search, heading from the data
+            pose = syn.step(seq.frame(int(i)))
+            if not len(pose.matches):
+                continue
+            V, groups = group_design(ref, np.zeros(3), pose.rotvecs, joints)  # (J, 3, G), world frame
+            rows_A.append((V - V[ip][None]).reshape(-1, V.shape[-1]))
+            rows_b.append((P[i] - P[i, ip]).reshape(-1))
+        if not rows_A:
+            return ref
+        A = np.concatenate(rows_A)
+        b = np.concatenate(rows_b)
+        G = A.shape[1]
+        lam = ridge * np.trace(A.T @ A) / G
+        s = np.clip(np.linalg.solve(A.T @ A + lam * np.eye(G), A.T @ b + lam * np.ones(G)), 0.6, 1.6)
+        scales = dict(zip(groups, s))
+        skel = ref.scaled(scales, name="performer")
+    skel.meta = {"scales": {k: float(v) for k, v in scales.items()}, "frames": int(len(pick))}
+    return skel

@@ -57,7 +57,8 @@ class SynthesisParams:
     smooth_rot_deg: float = 6.0  # smoothness: expected second difference per frame
     smooth_pos_cm: float = 1.5
     prior_scale: float = 1.0  # weight of the local model prior
-    prior_floor_deg: float = 4.0  # variance floor of the local model (soft solve)
+    prior_floor_scale: float = 0.3  # soft prior floor: this x each joint's database-wide spread ...
+    prior_floor_deg: float = 0.5  # ... plus this isotropic floor
     pca_energy: float = 0.97  # local PCA: variance kept (hard solve)
     yaw_sigma_deg: float = 90.0  # the prior does not pin heading
     iterations: int = 3
@@ -92,6 +93,7 @@ class Synthesizer:
         self.specs = sensor_specs(self.joints)
         self.J = len(self.joints)
         self._db_poses = db.rotvecs.reshape(len(db), -1)
+        self._floor_inv = self._prior_floor()
         self._prepare_jacobian_pairs()
         self.set_performer(performer if performer is not None else db.reference_skeleton())
         self.reset()
@@ -106,6 +108,26 @@ class Synthesizer:
         self._tree = cKDTree(self._feats)
         self._offsets = skeleton.offsets
         self._bones = skeleton.bone_vectors
+
+    def _prior_floor(self) -> np.ndarray:
+        """Inverse of the soft prior's floor covariance: per joint, a share of the joint's 3x3
+        covariance over the database, plus a small isotropic part; loose on the root's ground position."""
+        p = self.params
+        X = self._db_poses
+        if len(X) > 50000:
+            X = X[np.random.default_rng(0).choice(len(X), 50000, replace=False)]
+        X = X.astype(np.float64).reshape(len(X), N_JOINTS, 3)
+        Xc = X - X.mean(axis=0)
+        cov = np.einsum("nja,njb->jab", Xc, Xc) / max(len(X) - 1, 1)
+        iso = np.radians(p.prior_floor_deg) ** 2
+        blocks = p.prior_floor_scale ** 2 * cov + iso * np.eye(3)
+        inv = np.zeros((3 + 3 * N_JOINTS, 3 + 3 * N_JOINTS))
+        inv[0, 0] = inv[1, 1] = 1.0 / 0.10 ** 2  # root ground position: the rigid fit placed it
+        inv[2, 2] = 1.0 / 0.04 ** 2
+        for j in range(N_JOINTS):
+            a = 3 + 3 * j
+            inv[a:a + 3, a:a + 3] = np.linalg.inv(blocks[j])
+        return inv
 
     def ensure_graph(self, progress=None):
         if self.graph is None and self.params.use_graph:
@@ -343,11 +365,6 @@ class Synthesizer:
         _, s, Vt = np.linalg.svd(D, full_matrices=False)
         var = s ** 2
         n = X.shape[1]
-        floor = np.radians(p.prior_floor_deg) ** 2
-        pos_floor = (0.04) ** 2
-        floors = np.full(n, floor)
-        floors[:3] = pos_floor
-        floors[:2] = 0.10 ** 2  # root ground position: the rigid fit placed it, stay loose
         # heading is not part of the local model: free yaw direction on the root rotation
         u = np.zeros(n)
         u[3:6] = np.linalg.solve(left_jacobian(mu[3:6]), np.array([0.0, 0.0, 1.0]))
@@ -365,15 +382,14 @@ class Synthesizer:
             pred = hist[0]
             S = S * 0.25
         if self.solve == "soft":
-            # precision of the Gaussian prior: local PCA directions + isotropic floor
-            inv_floor = 1.0 / floors
+            # precision of the Gaussian prior: local PCA directions + a floor shaped like each
+            # joint's spread over the whole database (so DOFs a joint never uses stay locked)
             m = int(np.sum(var > 1e-10))
             U = Vt[:m].T
-            Lam = np.diag(inv_floor)
-            # inverse of (U diag(var) U^T + diag(floor)) by Woodbury
-            FU = inv_floor[:, None] * U
+            Finv = self._floor_inv  # (90, 90) block diagonal
+            FU = Finv @ U
             core = np.diag(1.0 / var[:m]) + U.T @ FU
-            Lam = Lam - FU @ np.linalg.solve(core, FU.T)
+            Lam = Finv - FU @ np.linalg.solve(core, FU.T)
             yaw_var = np.radians(p.yaw_sigma_deg) ** 2
             Lu = Lam @ u
             Lam = Lam - np.outer(Lu, Lu) / (1.0 / yaw_var + u @ Lu)
@@ -400,7 +416,7 @@ class Synthesizer:
             B = np.concatenate([Vt[:keep].T, u[:, None]], axis=1)
             lam_w = np.concatenate([1.0 / np.maximum(var[:keep], 1e-8), [1.0 / np.radians(p.yaw_sigma_deg) ** 2]])
             B = np.concatenate([np.eye(n)[:, :3], B], axis=1)  # root position free too
-            lam_w = np.concatenate([1.0 / floors[:3], lam_w]) * p.prior_scale
+            lam_w = np.concatenate([np.diag(self._floor_inv)[:3], lam_w]) * p.prior_scale
             wv = np.zeros(B.shape[1])
             if pred is not None:
                 wv = np.linalg.lstsq(B, pred - mu, rcond=None)[0]

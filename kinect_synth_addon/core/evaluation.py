@@ -1,0 +1,188 @@
+"""Measure the engine against held-out mocap (method.md, "How to measure").
+
+The control signal is synthesized from the test clips by FK (optionally
+noisy); every method runs on the same frames in one process, one thread.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .catalog import actor_of, file_class, file_fps
+from .control import calibrate_performer, control_signal_from_motion
+from .database import MotionDatabase, collect_motion_files
+from .errors import KinectSynthError
+from .metrics import pose_metrics
+from .motion import load_motion
+from .naming import PAPER_SIX
+from .signal import SkeletonSequence
+from .synthesis import METHODS, Synthesizer
+
+METRIC_KEYS = ("euler_deg", "euler_deg_major", "geodesic_deg", "mpjpe_cm", "jitter", "jitter_gt", "control_cm")
+
+
+def _concat(seqs) -> SkeletonSequence:
+    return SkeletonSequence(np.concatenate([s.timestamps for s in seqs]), np.concatenate([s.positions for s in seqs]),
+                            np.concatenate([s.confidence for s in seqs]), seqs[0].joint_names, "calibration")
+
+
+def split_holdout(sources, actor: str):
+    """Leave one actor out: (database files, test files) from the same sources."""
+    files = collect_motion_files(sources)
+    test = [f for f in files if actor_of(f) == actor]
+    if not test:
+        raise KinectSynthError(f"no clips of actor {actor!r} in the sources")
+    return [f for f in files if actor_of(f) != actor], test
+
+
+def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_cm: float = 0.0,
+             dropout: float = 0.0, outliers: float = 0.0, seed: int = 0, fps: float = 30.0, asf=None,
+             solve: str = "soft", calibrate: bool = True, use_graph: bool = True, cache=None,
+             max_frames: int | None = None, log=print, db: MotionDatabase | None = None, **options) -> dict:
+    """Run every method on the same held-out frames; returns the report dict."""
+    test_files = collect_motion_files(test_sources)
+    if not test_files:
+        raise KinectSynthError("no test clips")
+    db_files = collect_motion_files(db_sources) if db is None else []
+    tset = {f.resolve() for f in test_files}
+    overlap = [f for f in db_files if f.resolve() in tset]
+    if overlap:
+        log(f"excluding {len(overlap)} test clip(s) from the database")
+    db_files = [f for f in db_files if f.resolve() not in tset]
+    if db is None:
+        if not db_files:
+            raise KinectSynthError("the database has no clips once the test clips are excluded")
+        db = MotionDatabase.load_or_build(db_files, cache=cache, fps=fps,
+                                          progress=None)
+    else:
+        dbs = {Path(s).resolve() for s in db.clip_sources}
+        if dbs & tset:
+            raise KinectSynthError("the given database contains test clips: " +
+                                   ", ".join(str(f) for f in test_files if f.resolve() in dbs))
+    log(f"database: {db.summary()}")
+    clips = []
+    for i, f in enumerate(test_files):
+        m = load_motion(f, asf=asf) if f.suffix.lower() == ".amc" else load_motion(f)
+        if f.suffix.lower() == ".amc":
+            m.fps = file_fps(f)
+        gt = m.resampled(fps)
+        sig = control_signal_from_motion(gt, fps=None, noise_cm=noise_cm, dropout=dropout, outliers=outliers,
+                                         seed=seed + i)
+        clips.append((f, gt, sig, file_class(f)))
+    if max_frames:
+        clips = _limit(clips, max_frames)
+    n_frames = sum(len(c[1]) for c in clips)
+    log(f"test: {len(clips)} clips, {n_frames} frames, joints {','.join(joints)}, noise {noise_cm} cm, "
+        f"dropout {dropout}, outliers {outliers}")
+    # performer skeleton per test actor
+    performers = {}
+    for f, gt, sig, _ in clips:
+        a = actor_of(f)
+        performers.setdefault(a, []).append((gt, sig))
+    perf_skel = {}
+    for a, items in performers.items():
+        if calibrate:
+            perf_skel[a] = calibrate_performer(_concat([s for _, s in items]), db, joints)
+        else:
+            perf_skel[a] = items[0][0].skeleton
+    graph = None
+    if use_graph and "local" in methods or use_graph:
+        from .graph import NeighbourGraph
+
+        t0 = time.perf_counter()
+        graph = NeighbourGraph.build(db.rotvecs.reshape(len(db), -1), db.clip_stops)
+        log(f"neighbour graph: {graph.mean_degree():.1f} edges per frame, {time.perf_counter() - t0:.1f} s")
+    report = {"methods": {}, "frames": n_frames, "clips": len(clips), "classes": {},
+              "settings": {"joints": list(joints), "noise_cm": noise_cm, "dropout": dropout, "outliers": outliers,
+                           "seed": seed, "fps": fps, "solve": solve, "calibrate": calibrate,
+                           "use_graph": use_graph, "database_frames": len(db), "database_clips": db.n_clips,
+                           "test_files": [str(c[0]) for c in clips], **options}}
+    for method in methods:
+        rows = []
+        lat = []
+        for a in performers:
+            syn = Synthesizer(db, joints=joints, method=method, solve=solve, performer=perf_skel[a],
+                              graph=graph, use_graph=use_graph, **options)
+            for f, gt, sig, cls in clips:
+                if actor_of(f) != a:
+                    continue
+                syn.reset()
+                T = len(sig)
+                root = np.zeros((T, 3))
+                rv = np.zeros((T, 29, 3))
+                ctrl = np.full(T, np.nan)
+                for i in range(T):
+                    t0 = time.perf_counter()
+                    pose = syn.step(sig.frame(i))
+                    lat.append(time.perf_counter() - t0)
+                    root[i], rv[i] = pose.root_pos, pose.rotvecs
+                row = pose_metrics(gt.skeleton, gt.root_pos, gt.rotvecs, root, rv)
+                row["control_cm"] = _control_cm(perf_skel[a], root, rv, gt, joints)
+                row.update(frames=T, cls=cls, clip=str(f))
+                rows.append(row)
+        lat = np.array(lat)
+        summary = _aggregate(rows)
+        summary.update(fps=float(len(lat) / lat.sum()), latency_ms_p50=float(np.percentile(lat, 50) * 1e3),
+                       latency_ms_p99=float(np.percentile(lat, 99) * 1e3))
+        report["methods"][method] = summary
+        for cls in sorted({r["cls"] for r in rows}):
+            sub = [r for r in rows if r["cls"] == cls]
+            c = report["classes"].setdefault(cls, {"frames": sum(r["frames"] for r in sub), "methods": {}})
+            c["methods"][method] = _aggregate(sub)
+        log(f"{method}: " + ", ".join(f"{k} {summary[k]:.2f}" for k in METRIC_KEYS + ("fps",)))
+    report["ratios"] = _ratios(report["methods"])
+    return report
+
+
+def _limit(clips, max_frames):
+    out, n = [], 0
+    for c in clips:
+        if n >= max_frames:
+            break
+        out.append(c)
+        n += len(c[1])
+    return out
+
+
+def _control_cm(skel, root, rv, gt, joints):
+    """Mean distance of the synthesized control joints from the (clean) targets, cm."""
+    target = gt.skeleton.sensor_points(gt.root_pos, gt.rotvecs, joints)
+    synth = skel.sensor_points(root, rv, joints)
+    return float(np.linalg.norm(synth - target, axis=2).mean() * 100.0)
+
+
+def _aggregate(rows):
+    w = np.array([r["frames"] for r in rows], dtype=np.float64)
+    out = {k: float(np.nansum([r[k] * n for r, n in zip(rows, w)]) / w.sum()) for k in METRIC_KEYS}
+    out["frames"] = int(w.sum())
+    return out
+
+
+def _ratios(methods):
+    out = {}
+    if "local" in methods:
+        for base in ("nn", "lwr"):
+            if base in methods:
+                out[f"local/{base}"] = {k: methods["local"][k] / methods[base][k]
+                                        for k in ("euler_deg", "geodesic_deg", "mpjpe_cm", "control_cm")
+                                        if methods[base][k]}
+    return out
+
+
+def format_table(report) -> str:
+    keys = ("euler_deg", "euler_deg_major", "geodesic_deg", "mpjpe_cm", "control_cm", "jitter", "jitter_gt",
+            "fps", "latency_ms_p50", "latency_ms_p99")
+    head = f"{'method':8s}" + "".join(f"{k:>16s}" for k in keys)
+    lines = [head]
+    for m, r in report["methods"].items():
+        lines.append(f"{m:8s}" + "".join(f"{r.get(k, float('nan')):16.2f}" for k in keys))
+    for cls, c in report.get("classes", {}).items():
+        lines.append(f"-- {cls} ({c['frames']} frames)")
+        for m, r in c["methods"].items():
+            lines.append(f"{m:8s}" + "".join(f"{r.get(k, float('nan')):16.2f}" for k in keys[:7]))
+    for k, v in report.get("ratios", {}).items():
+        lines.append(f"{k}: " + ", ".join(f"{a} {b:.2f}x" for a, b in v.items()))
+    return "\n".join(lines)

@@ -1,0 +1,78 @@
+"""Evaluation metrics (method.md, "How to measure").
+
+* ``euler_deg``: the paper's metric, mean absolute joint-angle difference per
+  DOF per frame over the 87 DOFs, from canonical Euler angles (each joint's
+  rotation in its CMU ASF bone axes, decomposed as the AMC dofs rx ry rz) with
+  wrapped differences; ``euler_deg_major`` over the major joints only.
+* ``geodesic_deg``: the angle of the relative rotation, per joint.
+* ``mpjpe_cm``: joint position error after root alignment, both poses on
+  the ground truth's skeleton.
+* ``jitter``: mean norm of the third finite difference of joint positions
+  (cm per frame^3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._reference import REFERENCE_AXES
+from .naming import JOINT_INDEX
+from .rotations import Y_UP_TO_Z_UP, euler_to_matrix, matrix_to_euler, rotvec_to_matrix, wrap_deg
+from .skeleton import Skeleton
+
+MAJOR_JOINTS = ("root", "lowerback", "upperback", "thorax", "lowerneck", "head",
+                "lhumerus", "lradius", "rhumerus", "rradius",
+                "lfemur", "ltibia", "lfoot", "rfemur", "rtibia", "rfoot")
+MAJOR_INDEX = np.array([JOINT_INDEX[n] for n in MAJOR_JOINTS])
+
+# Z-up world-aligned rotation -> the ASF bone frame: C^T A^T L A C
+_AXES = euler_to_matrix(np.asarray(REFERENCE_AXES)[:, ::-1], "ZYX")  # (29, 3, 3)
+_TO_BONE = np.einsum("jba,cb->jac", _AXES, Y_UP_TO_Z_UP)  # C^T A^T
+
+
+def canonical_euler(rotvecs: np.ndarray) -> np.ndarray:
+    """(T, 29, 3) rotvecs -> (T, 29, 3) Euler angles (degrees) as AMC (rx, ry, rz)."""
+    L = rotvec_to_matrix(rotvecs)
+    M = _TO_BONE[None] @ L @ np.swapaxes(_TO_BONE, 1, 2)[None]
+    zyx = matrix_to_euler(M, "ZYX")  # M = Rz Ry Rx
+    return zyx[..., ::-1]
+
+
+def euler_error(gt_rv, out_rv) -> np.ndarray:
+    """(T, 29, 3) absolute wrapped Euler differences, degrees."""
+    return np.abs(wrap_deg(canonical_euler(out_rv) - canonical_euler(gt_rv)))
+
+
+def geodesic_error(gt_rv, out_rv) -> np.ndarray:
+    """(T, 29) rotation angle between the local rotations, degrees."""
+    Rg = rotvec_to_matrix(gt_rv)
+    Ro = rotvec_to_matrix(out_rv)
+    tr = np.einsum("...ij,...ij->...", Rg, Ro)  # trace(Rg^T Ro)
+    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def root_aligned_error(skeleton: Skeleton, gt_root, gt_rv, out_root, out_rv) -> np.ndarray:
+    """(T, 29) joint distances after root alignment, metres."""
+    Pg = skeleton.fk(gt_root, gt_rv)
+    Po = skeleton.fk(out_root, out_rv)
+    return np.linalg.norm((Pg - Pg[:, :1]) - (Po - Po[:, :1]), axis=2)
+
+
+def jitter(positions: np.ndarray) -> float:
+    """Mean norm of the third difference of joint positions (input metres, output cm)."""
+    if len(positions) < 4:
+        return float("nan")
+    d3 = np.diff(positions, n=3, axis=0)
+    return float(np.linalg.norm(d3, axis=-1).mean() * 100.0)
+
+
+def pose_metrics(skeleton: Skeleton, gt_root, gt_rv, out_root, out_rv) -> dict:
+    e = euler_error(gt_rv, out_rv)
+    return {
+        "euler_deg": float(e.mean()),
+        "euler_deg_major": float(e[:, MAJOR_INDEX].mean()),
+        "geodesic_deg": float(geodesic_error(gt_rv, out_rv).mean()),
+        "mpjpe_cm": float(root_aligned_error(skeleton, gt_root, gt_rv, out_root, out_rv).mean() * 100.0),
+        "jitter": jitter(skeleton.fk(out_root, out_rv)),
+        "jitter_gt": jitter(skeleton.fk(gt_root, gt_rv)),
+    }

@@ -1,0 +1,16 @@
+"""Shared bits of the command-line scripts: import path and argument handling."""
+
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def script_args(argv=None):
+    """Arguments after ``--`` when run inside Blender, else the usual ones."""
+    argv = list(sys.argv if argv is None else argv)
+    if "--" in argv:
+        return argv[argv.index("--") + 1:]
+    return argv[1:]

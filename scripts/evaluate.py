@@ -1,0 +1,68 @@
+#!/usr/bin/env python3
+"""Evaluate NN, LWR and the local model on held-out mocap.
+
+Example (the README's protocol: leave HDM05 actor bk out)::
+
+    python scripts/evaluate.py --holdout-actor bk --json out/eval_bk_clean.json
+    python scripts/evaluate.py --holdout-actor bk --noise-cm 2 --dropout 0.1 --json out/eval_bk_noisy.json
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from _common import script_args  # noqa: F401  (sets the import path)
+
+from kinect_synth_addon.core.control import parse_joint_set
+from kinect_synth_addon.core.errors import KinectSynthError
+from kinect_synth_addon.core.evaluation import evaluate, format_table, split_holdout
+from kinect_synth_addon.core.paths import data_dir
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--db", nargs="+", help="database files/folders (default: the data folder's CMU + HDM05)")
+    ap.add_argument("--test", nargs="+", help="held-out test files/folders")
+    ap.add_argument("--holdout-actor", help="leave this actor out of --db and test on it (e.g. bk)")
+    ap.add_argument("--asf", help="skeleton for AMC test files (default: found beside each)")
+    ap.add_argument("--joints", default="six", help="six (paper), all, or a comma list of Kinect v1 joints")
+    ap.add_argument("--methods", default="nn,lwr,local")
+    ap.add_argument("--solve", default="soft", choices=["soft", "hard"])
+    ap.add_argument("--noise-cm", type=float, default=0.0)
+    ap.add_argument("--dropout", type=float, default=0.0)
+    ap.add_argument("--outliers", type=float, default=0.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-graph", action="store_true", help="search the whole database every frame")
+    ap.add_argument("--oracle-skeleton", action="store_true", help="give the engine the test actor's true skeleton")
+    ap.add_argument("--max-frames", type=int, help="stop after this many test frames")
+    ap.add_argument("--cache", help="database cache file or folder")
+    ap.add_argument("--json", help="write the report here")
+    a = ap.parse_args(script_args(argv))
+    try:
+        mocap = data_dir(required=True) / "mocap"
+        db = a.db or [str(mocap / "cmu" / "asfamc"), str(mocap / "hdm05")]
+        if a.holdout_actor:
+            db_files, test = split_holdout(db + (a.test or []), a.holdout_actor)
+            db = db_files
+        else:
+            if not a.test:
+                ap.error("give --test or --holdout-actor")
+            test = a.test
+        report = evaluate(db, test, joints=parse_joint_set(a.joints), methods=a.methods.split(","),
+                          noise_cm=a.noise_cm, dropout=a.dropout, outliers=a.outliers, seed=a.seed, asf=a.asf,
+                          solve=a.solve, calibrate=not a.oracle_skeleton, use_graph=not a.no_graph, cache=a.cache,
+                          max_frames=a.max_frames, log=lambda s: print(s, flush=True))
+    except KinectSynthError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(format_table(report))
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(report, indent=1))
+        print(f"wrote {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
