@@ -1,11 +1,16 @@
 """Shared bits of the command-line scripts: import path and argument handling."""
 
+import os
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+# One BLAS thread before numpy loads: the engine's solves are small (see core/blas.py).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 
 def script_args(argv=None):

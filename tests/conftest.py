@@ -7,7 +7,11 @@ import os
 import sys
 from pathlib import Path
 
-import pytest
+# One BLAS thread before numpy loads (the engine's solves are small: core/blas.py).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import pytest  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:

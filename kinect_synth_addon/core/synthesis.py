@@ -33,6 +33,15 @@ from .signal import SkeletonFrame, SkeletonSequence
 from .skeleton import LEVEL_PARENTS, LEVELS, N_JOINTS, Skeleton, sensor_specs
 
 METHODS = ("nn", "lwr", "local")
+_THREADS_LIMITED = []
+
+
+def _limit_threads_once():
+    """The per-frame solves are tiny: one BLAS thread is much faster (core/blas.py)."""
+    if not _THREADS_LIMITED:
+        from .blas import limit_blas_threads
+
+        _THREADS_LIMITED.append(limit_blas_threads(1))
 SOLVES = ("soft", "hard")
 
 
@@ -80,6 +89,7 @@ class Synthesizer:
             raise KinectSynthError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
         if solve not in SOLVES:
             raise KinectSynthError(f"unknown solve {solve!r}; choose from {', '.join(SOLVES)}")
+        _limit_threads_once()
         self.db = db
         self.joints = tuple(joints)
         self.method = method
