@@ -64,6 +64,24 @@ def left_jacobian(rv: np.ndarray) -> np.ndarray:
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
+def rotvec_to_matrix_and_jacobian(rv: np.ndarray):
+    """Rodrigues' matrices and the left Jacobians of rotation vectors (n, 3), sharing the work."""
+    rv = np.asarray(rv, dtype=np.float64)
+    theta2 = np.einsum("ji,ji->j", rv, rv)
+    small = theta2 < 1e-10
+    th = np.sqrt(np.where(small, 1.0, theta2))
+    sin, cos = np.sin(th), np.cos(th)
+    a = np.where(small, 1.0 - theta2 / 6.0, sin / th)
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - cos) / (th * th))
+    c = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (th - sin) / (th ** 3))
+    K = skew(rv)
+    KK = K @ K
+    eye = np.eye(3)
+    R = eye + a[:, None, None] * K + b[:, None, None] * KK
+    J = eye + b[:, None, None] * K + c[:, None, None] * KK
+    return R, J
+
+
 def euler_to_matrix(angles_deg: np.ndarray, axes: str) -> np.ndarray:
     """Matrix product of elementary rotations in the order written.
 

@@ -28,11 +28,13 @@ from .database import MotionDatabase, body_heading
 from .errors import KinectSynthError
 from .motion import Motion
 from .naming import JOINT_INDEX, PAPER_SIX, PARENTS
-from .rotations import left_jacobian, matrix_to_rotvec, rotvec_to_matrix, skew, wrap_rad, yaw_matrix
+from .rotations import (left_jacobian, matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_and_jacobian, skew,
+                        wrap_rad, yaw_matrix)
 from .signal import SkeletonFrame, SkeletonSequence
 from .skeleton import LEVEL_PARENTS, LEVELS, N_JOINTS, Skeleton, sensor_specs
 
 METHODS = ("nn", "lwr", "local")
+_PARENTS_1 = np.array(PARENTS[1:])
 _THREADS_LIMITED = []
 
 
@@ -70,7 +72,7 @@ class SynthesisParams:
     prior_floor_deg: float = 0.5  # ... plus this isotropic floor
     pca_energy: float = 0.97  # local PCA: variance kept (hard solve)
     yaw_sigma_deg: float = 90.0  # the prior does not pin heading
-    iterations: int = 3
+    iterations: int = 2  # Gauss-Newton steps (a third changes nothing measurable)
     use_graph: bool = True
     fallback_ratio: float = 1.25  # neighbourhood fits worse than this x the last global fit -> global search
     fallback_cm: float = 1.0  # ... plus this (per joint)
@@ -117,6 +119,7 @@ class Synthesizer:
         self._heights = self.db.scaled_root_height(skeleton)
         self._tree = cKDTree(self._feats)
         self._offsets = skeleton.offsets
+        self._offsets_col = np.ascontiguousarray(skeleton.offsets[:, :, None])
         self._bones = skeleton.bone_vectors
 
     def _prior_floor(self) -> np.ndarray:
@@ -167,29 +170,35 @@ class Synthesizer:
         self._spec_t = np.array([s[1] for s in self.specs])
 
     # ------------------------------------------------------------------ FK (one pose)
-    def _fk1(self, root_pos, rv):
-        """Single-pose FK: global rotations, joint positions and the control points."""
-        R = rotvec_to_matrix(rv)
+    def _fk1(self, root_pos, rv, jac=False):
+        """Single-pose FK: global rotations, joint positions, the control points
+        (and, with ``jac``, their Jacobian)."""
+        if jac:
+            R, Jl = rotvec_to_matrix_and_jacobian(rv)
+        else:
+            R = rotvec_to_matrix(rv)
         G = np.empty((N_JOINTS, 3, 3))
         P = np.empty((N_JOINTS, 3))
         G[0] = R[0]
         P[0] = root_pos
-        off = self._offsets
+        off = self._offsets_col
         for idx, par in zip(LEVELS, LEVEL_PARENTS):
             Gp = G[par]
-            G[idx] = Gp @ R[idx]
-            P[idx] = P[par] + np.einsum("jab,jb->ja", Gp, off[idx])
+            G[idx] = np.matmul(Gp, R[idx])
+            P[idx] = P[par] + np.matmul(Gp, off[idx])[..., 0]
         C = P[self._spec_j]
         if np.any(self._spec_t):
             C = C + self._spec_t[:, None] * np.einsum("jab,jb->ja", G[self._spec_j], self._bones[self._spec_j])
+        if jac:
+            return G, P, C, self._jacobian(Jl, G, P, C)
         return G, P, C
 
-    def _jacobian(self, rv, G, P, C):
+    def _jacobian(self, Jl, G, P, C):
         """d control points / d [root_pos, rotvecs]: (3J, 90)."""
         Gpar = np.empty_like(G)
         Gpar[0] = np.eye(3)
-        Gpar[1:] = G[np.array(PARENTS[1:])]
-        A = Gpar @ left_jacobian(rv)  # world angular velocity per unit rotvec change
+        Gpar[1:] = G[_PARENTS_1]
+        A = np.matmul(Gpar, Jl)  # world angular velocity per unit rotvec change
         blocks = -skew(C[self._pc] - P[self._pj]) @ A[self._pj]
         Jm = np.zeros((self.J, 3, N_JOINTS, 3))
         Jm[self._pc, :, self._pj, :] = blocks
@@ -409,10 +418,9 @@ class Synthesizer:
                 x[3:] = 0.5 * (pred[3:] + mu[3:])
             for _ in range(p.iterations):
                 rv = x[3:].reshape(N_JOINTS, 3)
-                G, P, C = self._fk1(x[:3], rv)
+                G, P, C, Jc = self._fk1(x[:3], rv, jac=True)
                 r = (C - target).reshape(-1)
                 Wr = Wc * self._robust(r)
-                Jc = self._jacobian(rv, G, P, C)
                 H = Jc.T @ (Wr[:, None] * Jc) + Lam
                 g = Jc.T @ (Wr * r) + Lam @ (x - mu)
                 if pred is not None:
@@ -433,10 +441,10 @@ class Synthesizer:
             for _ in range(p.iterations):
                 x = mu + B @ wv
                 rv = x[3:].reshape(N_JOINTS, 3)
-                G, P, C = self._fk1(x[:3], rv)
+                G, P, C, Jc = self._fk1(x[:3], rv, jac=True)
                 r = (C - target).reshape(-1)
                 Wr = Wc * self._robust(r)
-                Jw = self._jacobian(rv, G, P, C) @ B
+                Jw = Jc @ B
                 H = Jw.T @ (Wr[:, None] * Jw) + np.diag(lam_w)
                 g = Jw.T @ (Wr * r) + lam_w * wv
                 if pred is not None:
