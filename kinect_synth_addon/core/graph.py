@@ -59,33 +59,34 @@ class NeighbourGraph:
         Y = (X - mean) @ B
         tree = cKDTree(Y)
         k = min(candidates + 1, N)
-        nbr_lists = []
+        rows = np.full((N, max_degree + temporal), -1, dtype=np.int64)
         chunk = 20000
         for a in range(0, N, chunk):
             b = min(a + chunk, N)
             _, idx = tree.query(Y[a:b], k=k, workers=workers)
-            idx = idx.astype(np.int64)
+            idx = np.asarray(idx, dtype=np.int64).reshape(b - a, k)
             d = np.abs(X[idx] - X[a:b, None, :]).sum(axis=2)  # exact L1 on full poses
             d[idx == np.arange(a, b)[:, None]] = np.inf
             d[d >= eps] = np.inf
             order = np.argsort(d, axis=1)[:, :max_degree]
             dd = np.take_along_axis(d, order, axis=1)
             ii = np.take_along_axis(idx, order, axis=1)
-            for row_i, row_d in zip(ii, dd):
-                nbr_lists.append(row_i[np.isfinite(row_d)])
+            ii[~np.isfinite(dd)] = -1
+            rows[a:b, :ii.shape[1]] = ii
             if progress:
                 progress(b / N, f"neighbour graph {b}/{N}")
-        # temporal successors within each clip
+        # temporal successors within each clip: motion goes on
         clip_of = np.searchsorted(clip_stops, np.arange(N), side="right")
         stops = np.asarray(clip_stops)[clip_of]
+        succ = np.arange(N)[:, None] + np.arange(1, temporal + 1)[None]
+        rows[:, max_degree:] = np.where(succ < stops[:, None], succ, -1)
+        # CSR without duplicates, vectorised
+        rows.sort(axis=1)
+        keep = rows >= 0
+        keep[:, 1:] &= rows[:, 1:] != rows[:, :-1]
         indptr = np.zeros(N + 1, dtype=np.int64)
-        out = []
-        for i in range(N):
-            succ = np.arange(i + 1, min(i + 1 + temporal, stops[i]))
-            row = np.unique(np.concatenate([nbr_lists[i], succ])).astype(np.int32)
-            out.append(row)
-            indptr[i + 1] = indptr[i] + len(row)
-        indices = np.concatenate(out) if out else np.zeros(0, dtype=np.int32)
+        np.cumsum(keep.sum(axis=1), out=indptr[1:])
+        indices = rows[keep].astype(np.int32)
         meta = {"build_seconds": time.perf_counter() - t0, "eps": eps, "max_degree": max_degree,
                 "bytes": int(indptr.nbytes + indices.nbytes)}
         return cls(indptr, indices, eps, meta)
