@@ -176,3 +176,67 @@ def swap_left_right_name(name: str) -> str:
     if name.endswith("Right"):
         return name[:-5] + "Left"
     return name
+
+
+# --- Other skeletons' bone names (joint maps and retarget bone maps) ----------
+# The presets in core/presets/ list names; the rules for reading them live here.
+
+MIXAMO_PREFIX = "mixamorig:"
+RIGIFY_PREFIXES = ("DEF-", "ORG-", "MCH-")
+# Which Rigify layer a retarget bakes onto when an armature has several: the
+# deforming bones, then the originals, then the bare metarig names.
+RIGIFY_BAKE_ORDER = ("DEF-", "ORG-", "")
+
+
+def strip_namespace(name: str) -> str:
+    """``mixamorig:LeftArm`` / ``Character1:LeftArm`` -> ``LeftArm`` (FBX/Mixamo namespaces)."""
+    return name.rsplit(":", 1)[-1]
+
+
+def rigify_split(name: str) -> tuple[str, str]:
+    """``DEF-thigh.L`` -> (``DEF-``, ``thigh.L``); names without a Rigify prefix -> ("", name)."""
+    for p in RIGIFY_PREFIXES:
+        if name.startswith(p):
+            return p, name[len(p):]
+    return "", name
+
+
+def canonical_bone_name(name: str) -> str:
+    """The name a preset is matched on: namespace and Rigify layer prefix dropped, case folded."""
+    return rigify_split(strip_namespace(name))[1].lower()
+
+
+def mirror_bone_name(name: str) -> str:
+    """The other side's bone name under the common conventions.
+
+    ``.L``/``.R`` and ``_L``/``_R`` suffixes (Rigify, Bandai), ``_l``/``_r``
+    (Unreal), ``Left``/``Right`` anywhere (Mixamo, Rokoko, CMU BVH) and a lower
+    ``l``/``r`` prefix before a capital (Daz: ``lThigh``).  Names with no side
+    come back unchanged.
+    """
+    import re
+
+    for a, b in ((".L", ".R"), ("_L", "_R"), ("_l", "_r"), (".l", ".r")):
+        if name.endswith(a):
+            return name[: -len(a)] + b
+        if name.endswith(b):
+            return name[: -len(b)] + a
+        # Rigify twist/segment bones: thigh.L.001
+        m = re.match(rf"^(.*){re.escape(a)}(\.\d+)$", name)
+        if m:
+            return m.group(1) + b + m.group(2)
+        m = re.match(rf"^(.*){re.escape(b)}(\.\d+)$", name)
+        if m:
+            return m.group(1) + a + m.group(2)
+    if "Left" in name:
+        return name.replace("Left", "Right")
+    if "Right" in name:
+        return name.replace("Right", "Left")
+    if re.match(r"^[lr][A-Z]", name):
+        return ("r" if name[0] == "l" else "l") + name[1:]
+    return name
+
+
+# Engine joints by side: the mirror of an engine joint (``lfemur`` <-> ``rfemur``).
+ENGINE_MIRROR = {n: ("r" + n[1:] if n[0] == "l" else "l" + n[1:])
+                 if n[0] in "lr" and n not in ("root", "lowerback", "lowerneck") else n for n in JOINTS}
