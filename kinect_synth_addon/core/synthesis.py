@@ -63,6 +63,8 @@ class Pose:
 @dataclass
 class SynthesisParams:
     k: int = 24  # neighbours for LWR and the local model
+    kernel_scale: float = 0.3  # local model kernel bandwidth: this x the median squared feature distance of the k
+    lwr_kernel_scale: float = 1.0  # the LWR baseline's (its best setting, measured)
     sigma_control_cm: float = 1.5  # control term: expected target noise
     robust_cm: float = 12.0  # residuals beyond this are down-weighted (outliers)
     smooth_rot_deg: float = 6.0  # smoothness: expected second difference per frame
@@ -79,7 +81,8 @@ class SynthesisParams:
     k_search: int = 16  # matches kept per frame to seed the next frame's neighbourhood
     global_every: int = 0  # force a global search every n frames (0: only on bad fit)
     candidates_from: int = 8  # matches of the last frames whose neighbourhoods are searched
-    start_headings: int = 12
+    start_headings: int = 12  # heading sweep at start-up when no left/right pair is tracked
+    kd_eps: float = 0.5  # approximate k-d search: neighbours within (1 + eps) of the true distance
 
 
 class Synthesizer:
@@ -118,6 +121,7 @@ class Synthesizer:
         self._feats = feats.reshape(len(self.db), -1).astype(np.float32)
         self._heights = self.db.scaled_root_height(skeleton)
         self._tree = cKDTree(self._feats)
+        self._feat_mean = self._feats.mean(axis=0).reshape(self.J, 3).astype(np.float64)
         self._offsets = skeleton.offsets
         self._offsets_col = np.ascontiguousarray(skeleton.offsets[:, :, None])
         self._bones = skeleton.bone_vectors
@@ -213,10 +217,10 @@ class Synthesizer:
         d = ((F - target[None]) ** 2).sum(axis=2)
         return (d * mask[None]).sum(axis=1)
 
-    def _global_search(self, target, mask, k):
+    def _global_search(self, target, mask, k, approx=None):
         q = np.where(mask[:, None] > 0, target, self._fill(target, mask)).reshape(-1)
         kk = min(len(self.db), k if mask.all() else 3 * k)
-        _, idx = self._tree.query(q, k=kk)
+        _, idx = self._tree.query(q, k=kk, eps=self.params.kd_eps if approx is None else approx)
         idx = np.atleast_1d(idx)
         d2 = self._masked_dist2(idx, target, mask)
         o = np.argsort(d2)[:k]
@@ -226,7 +230,7 @@ class Synthesizer:
         """Values for masked joints in a k-d tree query: the last pose's, else the database mean."""
         if self._hist and getattr(self, "_last_body_points", None) is not None:
             return self._last_body_points
-        return self._feats.mean(axis=0).reshape(self.J, 3)
+        return self._feat_mean
 
     def _search(self, target, mask, k):
         p = self.params
@@ -352,17 +356,27 @@ class Synthesizer:
         return r
 
     def _start_heading(self, world, origin, conf, k):
+        """Heading with no history: a guess from the body's left-right axis (or a sweep),
+        each candidate tried with a quick approximate search, the best searched exactly."""
+        guess = _lateral_heading(world, conf, self.joints)
+        if guess is None:
+            cands = np.linspace(-np.pi, np.pi, self.params.start_headings, endpoint=False)
+        else:
+            cands = guess + np.radians([-40.0, -20.0, 0.0, 20.0, 40.0])
         best = None
-        for h in np.linspace(-np.pi, np.pi, self.params.start_headings, endpoint=False):
+        for h in cands:
             target = (world - origin) @ yaw_matrix(h)
-            idx, d2 = self._global_search(target, conf, k)
-            if best is None or d2[0] < best[2][0]:
-                best = (h, idx, d2)
-        return best[0], best[1], best[2], True
+            _, d2 = self._global_search(target, conf, 1, approx=2.0)
+            if best is None or d2[0] < best[1]:
+                best = (h, d2[0])
+        h = best[0]
+        idx, d2 = self._global_search((world - origin) @ yaw_matrix(h), conf, k)
+        return h, idx, d2, True
 
     def _kernel(self, d2):
         d2 = np.asarray(d2, dtype=np.float64)
-        bw = max(np.median(d2), 1e-6)
+        scale = self.params.lwr_kernel_scale if self.method == "lwr" else self.params.kernel_scale
+        bw = max(scale * np.median(d2), 1e-6)
         return np.exp(-d2 / (2.0 * bw)) + 1e-12
 
     def _weighted_mean(self, idx, w):
@@ -495,6 +509,27 @@ class Synthesizer:
         m = Motion(self.performer, seq.fps, root, rvs, f"{self.method}:{seq.source}", seq.source,
                    {"fit_cm": fits, "seconds": time.perf_counter() - t0})
         return m
+
+
+_LR_PAIRS = (("HandLeft", "HandRight"), ("FootLeft", "FootRight"), ("ShoulderLeft", "ShoulderRight"),
+             ("HipLeft", "HipRight"), ("ElbowLeft", "ElbowRight"), ("KneeLeft", "KneeRight"),
+             ("AnkleLeft", "AnkleRight"), ("WristLeft", "WristRight"))
+
+
+def _lateral_heading(world, conf, joints):
+    """Heading whose left (+X at rest) best matches the tracked left-minus-right joint pairs."""
+    v = np.zeros(2)
+    for a, b in _LR_PAIRS:
+        if a in joints and b in joints:
+            i, j = joints.index(a), joints.index(b)
+            if conf[i] > 0 and conf[j] > 0:
+                d = world[i, :2] - world[j, :2]
+                nrm = np.linalg.norm(d)
+                if nrm > 0.05:
+                    v += d / nrm
+    if np.linalg.norm(v) < 0.5:
+        return None
+    return float(np.arctan2(v[1], v[0]))
 
 
 def _rigid2d(F, target, conf):
