@@ -56,8 +56,13 @@ class Motion:
         return Motion(self.skeleton, fps, root, rv, self.name, self.source, dict(self.meta))
 
 
-def load_motion(path, asf=None, **kw) -> Motion:
-    """Load a BVH or AMC file (AMC finds its ASF: see :func:`asfamc.find_asf`)."""
+def load_motion(path, asf=None, joint_map=None, **kw) -> Motion:
+    """Load a BVH or AMC file (AMC finds its ASF: see :func:`asfamc.find_asf`).
+
+    A BVH of another skeleton (Bandai, Daz, Mixamo, Rokoko...) goes through a
+    joint map (:mod:`.jointmap`): ``joint_map`` names a preset or a JSON file;
+    when None the preset is detected from the file's joint names.
+    """
     from pathlib import Path
 
     from .errors import MotionFileError
@@ -66,8 +71,16 @@ def load_motion(path, asf=None, **kw) -> Motion:
     ext = p.suffix.lower()
     if ext == ".bvh":
         from .bvh import load_bvh
+        from .jointmap import load_mapped_bvh
 
-        return load_bvh(p, **kw)
+        if joint_map is not None:
+            return load_mapped_bvh(p, joint_map, **kw)
+        try:
+            return load_bvh(p, **kw)
+        except MotionFileError as e:
+            if "not the CMU skeleton topology" not in e.problem:
+                raise
+        return load_mapped_bvh(p, None, **kw)
     if ext == ".amc":
         from .asfamc import find_asf, load_amc
 

@@ -1,0 +1,566 @@
+"""Joint maps: motion of other skeletons onto the engine's 87-DOF rig.
+
+A :class:`JointMap` is data (a preset file in ``core/presets/source/`` or the
+user's own JSON): which source joint drives each engine joint, the source's
+axes and units, and the source's T-pose.  :func:`map_bvh` turns a parsed BVH of
+that skeleton into an engine :class:`~.motion.Motion`.
+
+The maths, with every rotation a world-space rotation relative to a rest pose:
+
+* ``F_s(t)``: the source joint's global rotation from its BVH channels
+  (relative to the BVH rest pose, in the source's world axes).
+* ``W_s``: the source joint's global rotation in its *T-pose* relative to its
+  BVH rest pose (``rest`` in the preset; identity when the BVH rest pose already
+  is a T-pose, as for Daz, Mixamo and Rokoko exports).  Bandai's BVH rest
+  pose is every bone along its local X axis, so its preset spells each
+  joint's T-pose axes out.
+* ``A``: the source world axes -> the engine's (Z up, facing -Y, left +X).
+* ``S_j``: the rest alignment of engine joint ``j``: the smallest world
+  rotation taking the engine's reference bone direction (CMU rest) onto the
+  source's T-pose bone direction.  It keeps rotations meaning the same thing
+  in a database that mixes skeletons (a CMU rest pose has its legs apart, a
+  Bandai T-pose has them straight down).
+
+The engine global rotation is then ``H_j = A F_s W_s^T A^T S_j`` (so
+``Q_j = W_s^T A^T S_j`` in ``G_j = G^s_j Q_j``) and the local rotation
+``R_j = H_parent^T H_j``.  The clip's :class:`~.skeleton.Skeleton` is built
+from the source's T-pose with ``offsets_j = S_parent^T (p_j - p_parent)``:
+engine FK then puts every mapped joint exactly where the source had it.
+
+Engine joints without a source joint:
+
+* between two mapped joints (Bandai has one neck bone for our two): placed
+  on the source segment in the reference proportions and rigid with the
+  joint above (local identity), which keeps positions exact; or, listed in
+  the preset's ``spread``, sharing the rotation of the mapped joint above
+  equally (a curved chain; its end is slightly off the source's).
+* beyond the source's last joint (no fingers, no thumb): reference bones
+  scaled to the subject, identity rotation.
+
+Source joints the map does not name (Bandai's ground ``joint_Root``, Daz's
+buttocks and eyes) still move their children: positions and rotations come
+from the source's full forward kinematics.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import KinectSynthError, MotionFileError
+from .naming import JOINT_INDEX, JOINTS, PARENTS, canonical_bone_name, strip_namespace
+from .rotations import matrix_to_rotvec, rotvec_to_matrix
+
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
+
+# The child that continues each engine joint's chain (the rest have one child or none).
+MAIN_CHILD = {"root": "lowerback", "thorax": "lowerneck", "lwrist": "lhand", "rwrist": "rhand"}
+for _j, _p in enumerate(PARENTS):
+    if _p >= 0:
+        MAIN_CHILD.setdefault(JOINTS[_p], JOINTS[_j])
+del _j, _p
+CHILDREN = {n: [JOINTS[j] for j, p in enumerate(PARENTS) if p == JOINT_INDEX[n]] for n in JOINTS}
+
+_AXES = {"+X": (1, 0, 0), "-X": (-1, 0, 0), "+Y": (0, 1, 0), "-Y": (0, -1, 0), "+Z": (0, 0, 1), "-Z": (0, 0, -1)}
+
+
+class JointMapError(KinectSynthError):
+    """A joint map or bone map that cannot be used (bad preset, missing joints)."""
+
+
+def axis_vector(label: str) -> np.ndarray:
+    key = label.strip().upper()
+    if key in ("X", "Y", "Z"):
+        key = "+" + key
+    if key not in _AXES:
+        raise JointMapError(f"unknown axis {label!r}: one of {', '.join(_AXES)}")
+    return np.array(_AXES[key], dtype=np.float64)
+
+
+def axis_label(v) -> str:
+    v = np.asarray(v, dtype=np.float64)
+    k = int(np.argmax(np.abs(v)))
+    return ("+" if v[k] > 0 else "-") + "XYZ"[k]
+
+
+def world_to_engine(up: str, forward: str) -> np.ndarray:
+    """The rotation taking a source's world axes (its up and facing) to the engine's."""
+    u, f = axis_vector(up), axis_vector(forward)
+    if abs(u @ f) > 1e-9:
+        raise JointMapError(f"up {up!r} and forward {forward!r} must be perpendicular")
+    left = np.cross(u, f)  # left = up x forward in a right-handed frame
+    src = np.stack([left, f, u], axis=1)  # columns: left, forward, up in source axes
+    eng = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]).T  # left +X, forward -Y, up +Z
+    return eng @ src.T
+
+
+def axes_rotation(spec: dict, where: str = "") -> np.ndarray:
+    """A rotation from where two (or three) of its local axes point: {"x": "+Y", "y": "-X"}."""
+    cols = {}
+    for k, v in spec.items():
+        k = k.lower()
+        if k not in ("x", "y", "z"):
+            raise JointMapError(f"{where}: rest axes are given as x/y/z, got {k!r}")
+        cols["xyz".index(k)] = axis_vector(v)
+    if len(cols) < 2:
+        raise JointMapError(f"{where}: give at least two rest axes")
+    M = np.zeros((3, 3))
+    for i, v in cols.items():
+        M[:, i] = v
+    missing = [i for i in range(3) if i not in cols]
+    if missing:
+        i = missing[0]
+        M[:, i] = np.cross(M[:, (i + 1) % 3], M[:, (i + 2) % 3])
+    if not np.allclose(M.T @ M, np.eye(3), atol=1e-9) or np.linalg.det(M) < 0:
+        raise JointMapError(f"{where}: rest axes {spec} are not a right-handed frame")
+    return M
+
+
+def swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking direction ``a`` onto direction ``b`` (3x3)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na < 1e-9 or nb < 1e-9:
+        return np.eye(3)
+    a, b = a / na, b / nb
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.clip(a @ b, -1.0, 1.0))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(a, [0.0, 1.0, 0.0])
+        return rotvec_to_matrix(perp / np.linalg.norm(perp) * np.pi)
+    return rotvec_to_matrix(axis / s * np.arctan2(s, c))
+
+
+# --- the map as data ---------------------------------------------------------
+
+@dataclass
+class JointMap:
+    """How one source skeleton's joints drive the engine's (see the module docstring)."""
+
+    name: str
+    joints: dict  # engine joint -> source joint name, or None
+    up: str = "+Y"
+    forward: str = "+Z"
+    units: str = "auto"
+    rest: dict = field(default_factory=dict)  # source joint -> (3, 3) T-pose rotation relative to the BVH rest
+    spread: tuple = ()
+    description: str = ""
+    path: str = ""
+
+    def __post_init__(self):
+        unknown = [j for j in self.joints if j not in JOINT_INDEX]
+        if unknown:
+            raise JointMapError(f"joint map {self.name!r}: unknown engine joints {', '.join(unknown)}; "
+                                f"engine joints are {', '.join(JOINTS)}")
+        if not self.joints.get("root"):
+            raise JointMapError(f"joint map {self.name!r}: the engine root must have a source joint")
+        self.joints = {j: self.joints.get(j) for j in JOINTS}
+        for j in self.spread:
+            if j not in JOINT_INDEX or self.joints[j]:
+                raise JointMapError(f"joint map {self.name!r}: spread joint {j!r} must be an engine joint without a "
+                                    f"source joint")
+        world_to_engine(self.up, self.forward)  # validates
+
+    @property
+    def source_joints(self) -> list[str]:
+        return [s for s in self.joints.values() if s]
+
+    @classmethod
+    def from_dict(cls, d: dict, path: str = "") -> "JointMap":
+        where = path or d.get("name", "joint map")
+        if not isinstance(d.get("joints"), dict):
+            raise JointMapError(f"{where}: a joint map needs a 'joints' object (engine joint -> source joint)")
+        rest = {}
+        spec = d.get("rest", "tpose")
+        if isinstance(spec, dict):
+            for src, axes in spec.items():
+                rest[src] = axes_rotation(axes, f"{where}: rest of {src!r}")
+        elif spec != "tpose":
+            raise JointMapError(f"{where}: 'rest' is \"tpose\" or per-joint axes, got {spec!r}")
+        return cls(name=d.get("name") or Path(path).stem, joints=dict(d["joints"]), up=d.get("up", "+Y"),
+                   forward=d.get("forward", "+Z"), units=d.get("units", "auto"), rest=rest,
+                   spread=tuple(d.get("spread", ())), description=d.get("description", ""), path=str(path))
+
+    def to_dict(self) -> dict:
+        out = {"name": self.name, "kind": "source", "description": self.description, "up": self.up,
+               "forward": self.forward, "units": self.units,
+               "joints": {j: s for j, s in self.joints.items()}}
+        if self.spread:
+            out["spread"] = list(self.spread)
+        if self.rest:
+            out["rest"] = {s: {"x": axis_label(R[:, 0]), "y": axis_label(R[:, 1])} for s, R in self.rest.items()}
+        return out
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise JointMapError(f"{path}: cannot read: {e.strerror or e}") from None
+    except json.JSONDecodeError as e:
+        raise MotionFileError(path, f"not valid JSON: {e.msg}", e.lineno) from None
+
+
+def preset_names(kind: str = "source") -> list[str]:
+    return sorted(p.stem for p in (PRESET_DIR / kind).glob("*.json"))
+
+
+def preset_path(name_or_path, kind: str = "source") -> Path:
+    p = Path(str(name_or_path)).expanduser()
+    if p.suffix.lower() == ".json" and p.is_file():
+        return p
+    q = PRESET_DIR / kind / f"{name_or_path}.json"
+    if q.is_file():
+        return q
+    raise JointMapError(f"no {kind} preset or file {name_or_path!r}; presets: {', '.join(preset_names(kind))}")
+
+
+def load_joint_map(name_or_path) -> JointMap:
+    """A source joint map by preset name (``bandai``) or from a JSON file."""
+    if isinstance(name_or_path, JointMap):
+        return name_or_path
+    p = preset_path(name_or_path, "source")
+    return JointMap.from_dict(_read_json(p), str(p))
+
+
+def source_presets() -> list[JointMap]:
+    return [load_joint_map(n) for n in preset_names("source")]
+
+
+def match_names(wanted, available) -> dict:
+    """Wanted name -> available name: exact, then without namespace/prefix and case."""
+    available = list(available)
+    exact = set(available)
+    canon = {}
+    for a in available:
+        canon.setdefault(canonical_bone_name(a), a)
+    out = {}
+    for w in wanted:
+        if w in exact:
+            out[w] = w
+        elif canonical_bone_name(w) in canon:
+            out[w] = canon[canonical_bone_name(w)]
+    return out
+
+
+def detect_joint_map(names, presets=None) -> tuple[JointMap, float]:
+    """The source preset whose joint names best cover ``names``; (map, fraction of its joints found).
+
+    Raises :class:`JointMapError` when no preset finds all of its joints.
+    """
+    presets = list(presets) if presets is not None else source_presets()
+    names = list(names)
+    scored = []
+    for jm in presets:
+        want = jm.source_joints
+        found = match_names(want, names)
+        # a preset's joints all present, then the one that explains most of the file wins
+        cover = len(found) / len(want)
+        used = len(set(found.values())) / max(len(names), 1)
+        scored.append((cover, used, jm, [w for w in want if w not in found]))
+    scored.sort(key=lambda s: (s[0], s[1]), reverse=True)
+    cover, _, best, missing = scored[0]
+    if cover < 1.0:
+        raise JointMapError(
+            f"no joint map fits this skeleton ({len(names)} joints: {', '.join(names[:8])}...); closest preset "
+            f"{best.name!r} lacks {', '.join(missing[:6])}; write a joint map file (see core/presets/source/)")
+    return best, cover
+
+
+# --- mapping a parsed BVH ------------------------------------------------------
+
+@dataclass
+class SourceRig:
+    """A source skeleton in its T-pose, resolved against a joint map (engine world, metres)."""
+
+    jmap: JointMap
+    index: dict  # engine joint -> source joint index (mapped joints only)
+    A: np.ndarray  # source world -> engine world
+    scale: float  # metres per file unit
+    unit: str
+    W: np.ndarray  # (n_src, 3, 3) T-pose rotation of each source joint relative to its BVH rest
+    tpose: np.ndarray  # (n_src, 3) source T-pose joint positions, engine world, metres
+    tpose_end: np.ndarray  # (n_src, 3) end of each source joint's end site (= its position if none)
+    S: np.ndarray  # (29, 3, 3) rest alignment of each engine joint
+    skeleton: object  # engine Skeleton of this subject
+
+
+def _source_index(bvh, jmap: JointMap) -> dict:
+    names = [j.name for j in bvh.joints]
+    found = match_names(jmap.source_joints, names)
+    missing = [s for s in jmap.source_joints if s not in found]
+    if missing:
+        raise MotionFileError(bvh.path, f"joint map {jmap.name!r} needs joints this file lacks: {', '.join(missing)}")
+    by_name = {n: i for i, n in enumerate(names)}
+    return {j: by_name[found[s]] for j, s in jmap.joints.items() if s}
+
+
+def _rest_of(bvh, jmap: JointMap) -> np.ndarray:
+    W = np.broadcast_to(np.eye(3), (len(bvh.joints), 3, 3)).copy()
+    if jmap.rest:
+        found = match_names(list(jmap.rest), [j.name for j in bvh.joints])
+        by_name = {j.name: i for i, j in enumerate(bvh.joints)}
+        for s, R in jmap.rest.items():
+            if s in found:
+                W[by_name[found[s]]] = R
+    return W
+
+
+def source_rig(bvh, jmap: JointMap, units: str | None = None) -> SourceRig:
+    """Resolve a parsed BVH against a joint map: T-pose geometry, alignment, the engine skeleton."""
+    from .bvh import UNIT_SCALES, guess_unit
+    from .skeleton import Skeleton, default_skeleton
+
+    index = _source_index(bvh, jmap)
+    A = world_to_engine(jmap.up, jmap.forward)
+    W = _rest_of(bvh, jmap)
+    n = len(bvh.joints)
+    P = np.zeros((n, 3))
+    E = np.zeros((n, 3))
+    for i, j in enumerate(bvh.joints):
+        if j.parent >= 0:
+            P[i] = P[j.parent] + W[j.parent] @ j.offset
+        E[i] = P[i] + (W[i] @ j.end_site if j.end_site is not None else 0.0)
+    up = axis_vector(jmap.up)
+    heights = np.concatenate([P @ up, E @ up])
+    unit = units or jmap.units
+    if unit == "auto":
+        unit = guess_unit(float(heights.max() - heights.min()))
+    if unit not in UNIT_SCALES:
+        raise MotionFileError(bvh.path, f"unknown units {unit!r}; one of {', '.join(UNIT_SCALES)}")
+    s = UNIT_SCALES[unit]
+    tp = P @ A.T * s
+    te = E @ A.T * s
+
+    ref = default_skeleton()
+    ref_pos = ref.rest_positions()
+    m = {j: index.get(j) for j in JOINTS}
+
+    def leg(pos, a, b, c):
+        return np.linalg.norm(pos(b) - pos(a)) + np.linalg.norm(pos(c) - pos(b))
+
+    ratios = []
+    for side in "lr":
+        names = (side + "femur", side + "tibia", side + "foot")
+        if all(m[x] is not None for x in names):
+            ratios.append(leg(lambda x: tp[m[x]], *names) / leg(lambda x: ref_pos[JOINT_INDEX[x]], *names))
+    ratio = float(np.mean(ratios)) if ratios else 1.0
+
+    S = np.broadcast_to(np.eye(3), (len(JOINTS), 3, 3)).copy()
+    offsets = np.zeros((len(JOINTS), 3))
+    bones = np.zeros((len(JOINTS), 3))
+    pos = np.zeros((len(JOINTS), 3))  # engine joints at the source's T-pose, engine world
+    placed = set()
+
+    def chain_from(name):
+        """Unmapped joints after ``name`` on its main chain, and the mapped joint ending it (or None)."""
+        mids = []
+        c = MAIN_CHILD.get(name)
+        while c is not None and m[c] is None:
+            mids.append(c)
+            c = MAIN_CHILD.get(c)
+        return mids, c
+
+    for jn in JOINTS:  # parents first
+        j = JOINT_INDEX[jn]
+        par = PARENTS[j]
+        if jn in placed:
+            continue
+        if m[jn] is not None:
+            pos[j] = tp[m[jn]]
+            if par >= 0:
+                offsets[j] = S[par].T @ (pos[j] - pos[par])
+        else:  # a side branch beyond the source's joints (thumbs): reference bone, scaled
+            S[j] = S[par]
+            offsets[j] = ref.offsets[j] * ratio
+            pos[j] = pos[par] + S[par] @ offsets[j]
+            bones[j] = ref.bone_vectors[j] * ratio
+            placed.add(jn)
+            continue
+        placed.add(jn)
+        mids, end = chain_from(jn)
+        if end is not None:
+            src_vec = tp[m[end]] - pos[j]
+            ref_vec = ref_pos[JOINT_INDEX[end]] - ref_pos[j]
+        else:
+            last = mids[-1] if mids else jn
+            src_vec = te[m[jn]] - pos[j]
+            ref_vec = ref_pos[JOINT_INDEX[last]] + ref.bone_vectors[JOINT_INDEX[last]] - ref_pos[j]
+        has_dir = np.linalg.norm(src_vec) > 1e-6 and np.linalg.norm(ref_vec) > 1e-6
+        if jn != "root" and has_dir:
+            S[j] = swing(ref_vec, src_vec)
+        k = np.linalg.norm(src_vec) / np.linalg.norm(ref_vec) if has_dir else ratio
+        for c in mids:
+            ci = JOINT_INDEX[c]
+            S[ci] = S[j]
+            offsets[ci] = ref.offsets[ci] * k
+            pos[ci] = pos[PARENTS[ci]] + S[j] @ offsets[ci]
+            placed.add(c)
+        if end is None:  # the chain's last bone ends at the source's end site (or a scaled reference)
+            last = JOINT_INDEX[mids[-1] if mids else jn]
+            bones[last] = ref.bone_vectors[last] * k
+    for jn in JOINTS:
+        j = JOINT_INDEX[jn]
+        c = MAIN_CHILD.get(jn)
+        if c is not None:
+            bones[j] = offsets[JOINT_INDEX[c]]
+    skel = Skeleton(offsets, bones, Path(bvh.path).stem, {"source": bvh.path, "units": unit, "joint_map": jmap.name})
+    return SourceRig(jmap, index, A, s, unit, W, tp, te, S, skel)
+
+
+def source_globals(bvh):
+    """Global rotations (T, n, 3, 3) and positions (T, n, 3) of every source joint, file axes and units."""
+    from .bvh import joint_rotations, joint_translation
+
+    T = bvh.values.shape[0]
+    n = len(bvh.joints)
+    G = np.empty((T, n, 3, 3))
+    P = np.empty((T, n, 3))
+    for i, j in enumerate(bvh.joints):
+        R = joint_rotations(bvh, j)
+        t = joint_translation(bvh, j)
+        off = t if t is not None else np.broadcast_to(j.offset, (T, 3))
+        if j.parent < 0:  # position channels, where present, replace the offset (MotionBuilder exports)
+            G[:, i] = R
+            P[:, i] = off
+        else:
+            G[:, i] = G[:, j.parent] @ R
+            P[:, i] = P[:, j.parent] + np.einsum("tab,tb->ta", G[:, j.parent], off)
+    return G, P
+
+
+def engine_globals(rig: SourceRig, G_src: np.ndarray) -> np.ndarray:
+    """The engine joints' global rotations (T, 29, 3, 3) from the source's (T, n, 3, 3)."""
+    T = G_src.shape[0]
+    A, W, S = rig.A, rig.W, rig.S
+    H = np.empty((T, len(JOINTS), 3, 3))
+    spread = set(rig.jmap.spread)
+    for jn in JOINTS:
+        j = JOINT_INDEX[jn]
+        i = rig.index.get(jn)
+        if i is not None:
+            H[:, j] = A @ G_src[:, i] @ W[i].T @ A.T @ S[j]
+        else:
+            H[:, j] = H[:, PARENTS[j]]
+    # spread: a mapped joint and the unmapped joints listed after it share its local rotation equally
+    for jn in JOINTS:
+        if rig.index.get(jn) is None:
+            continue
+        group = [jn]
+        c = MAIN_CHILD.get(jn)
+        while c is not None and c in spread:
+            group.append(c)
+            c = MAIN_CHILD.get(c)
+        if len(group) == 1:
+            continue
+        j = JOINT_INDEX[jn]
+        Hp = H[:, PARENTS[j]] if PARENTS[j] >= 0 else np.eye(3)
+        # local total in the rest frame of the group's first joint, split equally
+        L = np.swapaxes(Hp, -1, -2) @ H[:, j]
+        part = rotvec_to_matrix(matrix_to_rotvec(L) / len(group))
+        acc = Hp
+        for g in group:
+            acc = acc @ part
+            H[:, JOINT_INDEX[g]] = acc
+    return H
+
+
+def map_bvh(bvh, jmap: JointMap | str | None = None, units: str | None = None):
+    """A parsed BVH of another skeleton as an engine :class:`~.motion.Motion` (metres, Z-up)."""
+    from .motion import Motion
+
+    if jmap is None:
+        jmap, _ = detect_joint_map([j.name for j in bvh.joints])
+    jmap = load_joint_map(jmap)
+    rig = source_rig(bvh, jmap, units)
+    G, P = source_globals(bvh)
+    H = engine_globals(rig, G)
+    Hp = H[:, [max(p, 0) for p in PARENTS]]
+    Hp[:, 0] = np.eye(3)
+    local = np.swapaxes(Hp, -1, -2) @ H
+    root_pos = P[:, rig.index["root"]] @ rig.A.T * rig.scale
+    p = Path(bvh.path)
+    meta = {"units": rig.unit, "joint_map": jmap.name, "origin": jmap.name}
+    return Motion(rig.skeleton, 1.0 / bvh.frame_time, root_pos, matrix_to_rotvec(local), p.stem, str(p), meta)
+
+
+def load_mapped_bvh(path, joint_map=None, units: str | None = None):
+    """Load a BVH of any skeleton through a joint map (auto-detected from its joint names when None)."""
+    from .bvh import parse_bvh
+
+    bvh = parse_bvh(path)
+    if joint_map is None:
+        try:
+            joint_map, _ = detect_joint_map([j.name for j in bvh.joints])
+        except JointMapError as e:
+            raise MotionFileError(path, str(e)) from None
+    return map_bvh(bvh, joint_map, units)
+
+
+def source_positions(bvh, jmap: JointMap | str, units: str | None = None) -> tuple[np.ndarray, dict]:
+    """The source's own joint positions (T, n, 3) in engine world metres, and engine joint -> source index."""
+    jmap = load_joint_map(jmap)
+    rig = source_rig(bvh, jmap, units)
+    _, P = source_globals(bvh)
+    return P @ rig.A.T * rig.scale, rig.index
+
+
+# --- writing presets for a new library ----------------------------------------
+
+def suggest_rest(bvh, jmap: JointMap, frame: int = 0) -> tuple[dict, float]:
+    """Estimate a library's T-pose axes from a frame where the performer stands with arms down.
+
+    Each mapped joint's global rotation at ``frame`` is swung so its bone
+    points along the engine's reference direction (arms raised sideways, legs
+    and spine straight), then rounded to the nearest axis-aligned frame.  For
+    libraries whose BVH rest pose is not a T-pose (Bandai's).  Returns
+    ``{source joint: {"x": ..., "y": ...}}`` for the preset's ``rest`` and the
+    largest angle (degrees) rounding had to absorb: above ~30 the frame was not
+    a neutral stance or the library's axes are not axis-aligned.
+    """
+    from .skeleton import default_skeleton
+
+    index = _source_index(bvh, jmap)
+    A = world_to_engine(jmap.up, jmap.forward)
+    G, P = source_globals(bvh)
+    G, P = G[frame], P[frame]
+    ref = default_skeleton()
+    ref_pos = ref.rest_positions()
+    out, corr, worst = {}, {}, 0.0
+    for jn in JOINTS:  # parents first
+        if jn not in index:
+            continue
+        i = index[jn]
+        end = MAIN_CHILD.get(jn)
+        while end is not None and index.get(end) is None:
+            end = MAIN_CHILD.get(end)
+        if jn == "root":
+            C = np.eye(3)
+        elif end is None:  # a leaf: swung with its mapped parent
+            par = PARENTS[JOINT_INDEX[jn]]
+            while par >= 0 and JOINTS[par] not in index:
+                par = PARENTS[par]
+            C = corr[JOINTS[par]]
+        else:
+            cur = P[index[end]] - P[i]
+            want = A.T @ (ref_pos[JOINT_INDEX[end]] - ref_pos[JOINT_INDEX[jn]])
+            C = swing(cur, want)
+        Wt = C @ G[i]
+        R = np.zeros((3, 3))
+        for col in range(3):
+            R[:, col] = axis_vector(axis_label(Wt[:, col]))
+        if not np.allclose(R.T @ R, np.eye(3)) or np.linalg.det(R) < 0:
+            R = Wt  # not roundable: leave it for the caller to see
+        ang = np.degrees(np.linalg.norm(matrix_to_rotvec(R.T @ Wt)))
+        worst = max(worst, float(ang))
+        corr[jn] = C
+        out[bvh.joints[i].name] = {"x": axis_label(R[:, 0]), "y": axis_label(R[:, 1])}
+    return out, worst
