@@ -288,6 +288,13 @@ class Synthesizer:
         ks = max(k, p.k_search)
         if h_ref is None:
             h_ref, idx, d2, used_global = self._start_heading(world, origin, conf, ks)
+            # refine: rigid fit to the best match, then search again (exactly) in that frame
+            for _ in range(2):
+                dyaw, dxy = _rigid2d(self._feats[idx[0]].reshape(self.J, 3), (world - origin) @ yaw_matrix(h_ref),
+                                     conf)
+                origin = origin + yaw_matrix(h_ref) @ np.array([dxy[0], dxy[1], 0.0])
+                h_ref = h_ref + dyaw
+                idx, d2 = self._global_search((world - origin) @ yaw_matrix(h_ref), conf, ks, approx=0.0)
         else:
             target = (world - origin) @ yaw_matrix(h_ref)  # rows: R(-h) x
             idx, d2, used_global = self._search(target, conf, ks)
@@ -296,7 +303,10 @@ class Synthesizer:
         target = (world - origin) @ yaw_matrix(h_ref)
         # -- 2-D rigid fit of the matches to the targets -> refine the reference frame
         w = self._kernel(d2)
-        F = (w[:, None, None] * self._feats[idx].reshape(len(idx), self.J, 3)).sum(0) / w.sum()
+        if self.method == "nn":
+            F = self._feats[idx[0]].reshape(self.J, 3)
+        else:
+            F = (w[:, None, None] * self._feats[idx].reshape(len(idx), self.J, 3)).sum(0) / w.sum()
         dyaw, dxy = _rigid2d(F, target, conf)
         h = h_ref + dyaw
         origin = origin + yaw_matrix(h_ref) @ np.array([dxy[0], dxy[1], 0.0])

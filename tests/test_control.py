@@ -1,0 +1,77 @@
+import numpy as np
+import pytest
+
+from kinect_synth_addon.core.control import (calibrate_performer, control_signal_from_motion, parse_joint_set)
+from kinect_synth_addon.core.errors import KinectSynthError
+from kinect_synth_addon.core.motion import load_motion
+from kinect_synth_addon.core.naming import KINECT_V1_JOINTS, PAPER_SIX
+from kinect_synth_addon.core.signal import SkeletonSequence
+
+from engine_data import held_out_clips, small_db
+
+
+@pytest.fixture(scope="module")
+def clip():
+    return load_motion(held_out_clips()[0])
+
+
+def test_clean_signal_is_fk(clip):
+    seq = control_signal_from_motion(clip)
+    assert seq.fps == 30 and len(seq) == len(clip.resampled(30))
+    m = clip.resampled(30)
+    assert np.allclose(seq.positions, m.skeleton.sensor_points(m.root_pos, m.rotvecs, KINECT_V1_JOINTS))
+    assert (seq.confidence == 1).all()
+    assert np.allclose(np.diff(seq.timestamps), 1 / 30)
+
+
+def test_noise_model(clip):
+    clean = control_signal_from_motion(clip)
+    noisy = control_signal_from_motion(clip, noise_cm=2.0, dropout=0.1, seed=5)
+    ok = noisy.confidence > 0
+    d = (noisy.positions - clean.positions)[ok]
+    assert np.std(d) == pytest.approx(0.02, rel=0.1)
+    share = 1 - ok.mean()
+    assert 0.08 < share < 0.2
+    assert np.isnan(noisy.positions[~ok]).all()
+    # dropped in stretches, not single frames
+    runs = []
+    for j in range(noisy.confidence.shape[1]):
+        z = np.flatnonzero(np.diff(np.r_[1, noisy.confidence[:, j], 1] > 0))
+        runs += list(np.diff(z)[::2])
+    assert np.median(runs) >= 5
+    # the same seed gives the same signal
+    again = control_signal_from_motion(clip, noise_cm=2.0, dropout=0.1, seed=5)
+    assert np.array_equal(np.nan_to_num(again.positions), np.nan_to_num(noisy.positions))
+    out = control_signal_from_motion(clip, outliers=0.05, seed=2)
+    far = np.linalg.norm(out.positions - clean.positions, axis=2) > 0.14
+    assert 0.03 < far.mean() < 0.07 and (out.confidence == 1).all()
+
+
+def test_joint_sets():
+    assert parse_joint_set("six") == PAPER_SIX
+    assert parse_joint_set("all") == KINECT_V1_JOINTS
+    assert parse_joint_set("HipCenter, HandLeft") == ("HipCenter", "HandLeft")
+    with pytest.raises(KinectSynthError, match="Hnad"):
+        parse_joint_set("HipCenter,Hnad")
+    with pytest.raises(KinectSynthError, match="once"):
+        parse_joint_set("Head,Head")
+
+
+def test_calibration_recovers_proportions(tmp_path):
+    db = small_db(tmp_path)
+    clips = [load_motion(f) for f in held_out_clips()]
+    seqs = [control_signal_from_motion(m) for m in clips]
+    seq = SkeletonSequence(np.concatenate([s.timestamps for s in seqs]), np.concatenate([s.positions for s in seqs]),
+                           np.concatenate([s.confidence for s in seqs]))
+    truth = clips[0].skeleton
+    ref = db.reference_skeleton()
+    cal = calibrate_performer(seq, db, frames=40)
+
+    def err(s):
+        return np.abs(np.linalg.norm(s.offsets, axis=1) - np.linalg.norm(truth.offsets, axis=1)).mean()
+
+    assert err(cal) < 0.8 * err(ref)
+    assert abs(cal.height() - truth.height()) < abs(ref.height() - truth.height())
+    assert set(cal.meta["scales"]) >= {"thigh", "shin", "spine", "upperarm"}
+    with pytest.raises(KinectSynthError, match="HipCenter"):
+        calibrate_performer(seq, db, joints=("Head", "HandLeft"))

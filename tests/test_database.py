@@ -1,0 +1,142 @@
+import os
+
+import numpy as np
+import pytest
+
+from kinect_synth_addon.core import database as dbmod
+from kinect_synth_addon.core.database import BuildCancelled, MotionDatabase, body_heading
+from kinect_synth_addon.core.errors import KinectSynthError
+from kinect_synth_addon.core.motion import load_motion
+from kinect_synth_addon.core.naming import KINECT_V1_JOINTS
+from kinect_synth_addon.core.rotations import rotvec_to_matrix
+
+from conftest import require_data
+from engine_data import hdm05_files
+
+
+@pytest.fixture(scope="module")
+def files():
+    return hdm05_files(("bd", "mm"), patterns=("*squat*", "*jog*"), per_pattern=2) + [
+        require_data("mocap", "cmu", "asfamc", "35_01.amc")]
+
+
+@pytest.fixture(scope="module")
+def db(files):
+    return MotionDatabase.build(files)
+
+
+def test_build_arrays_and_clips(db, files):
+    assert db.n_clips == len(files)
+    assert db.clip_starts[0] == 0 and db.clip_stops[-1] == len(db)
+    assert np.all(db.clip_starts[1:] == db.clip_stops[:-1])
+    for i, f in enumerate(files):
+        m = load_motion(f).resampled(30)
+        assert db.clip_stops[i] - db.clip_starts[i] == len(m)
+        assert db.clip_sources[i] == str(f)
+    assert db.rotvecs.shape == (len(db), 29, 3)
+    assert db.features.shape == (len(db), len(KINECT_V1_JOINTS), 3)
+    assert set(db.clip_actors) == {"bd", "mm", "35"}
+    assert set(db.clip_classes) >= {"run", "walk"}  # jog is run, 35_01 is walk (CMU's description)
+
+
+def test_heading_normalised_and_features_are_fk(db):
+    h = body_heading(rotvec_to_matrix(db.rotvecs[:, 0].astype(np.float64)))
+    assert np.abs(h).max() < 1e-3
+    # features are FK of the stored poses with each clip's own skeleton, root above the origin
+    c = 1
+    a, b = db.clip_starts[c], db.clip_stops[c]
+    skel = db.skeletons[db.clip_skeleton[c]]
+    root = np.zeros((b - a, 3))
+    root[:, 2] = db.root_height[a:b]
+    P = skel.sensor_points(root, db.rotvecs[a:b].astype(np.float64), KINECT_V1_JOINTS)
+    assert np.abs(P - db.features[a:b]).max() < 1e-4
+    # the pelvis feature sits above the origin; feet near the ground for a standing clip start
+    assert np.abs(db.features[a, 0, :2]).max() < 1e-6
+
+
+def test_performer_features_rescale(db):
+    skel = db.reference_skeleton()
+    same = db.features_for(skel.scaled(1.0), ("Head", "FootLeft"))
+    big = db.features_for(skel.scaled(1.2), ("Head", "FootLeft"))
+    assert np.allclose(big, same * 1.2, atol=1e-4)
+
+
+def test_cache_round_trip_and_rebuild(files, tmp_path):
+    msgs = []
+    db1 = MotionDatabase.load_or_build(files, cache=tmp_path, progress=lambda f, m: msgs.append((f, m)))
+    assert not db1.meta["from_cache"]
+    fr = [f for f, _ in msgs]
+    assert fr == sorted(fr) and fr[-1] == pytest.approx(1.0)
+    db2 = MotionDatabase.load_or_build(files, cache=tmp_path)
+    assert db2.meta["from_cache"]
+    assert db2.meta["cache_path"] == db1.meta["cache_path"]
+    for k in ("rotvecs", "features", "root_height", "clip_starts", "clip_stops"):
+        assert np.array_equal(getattr(db1, k), getattr(db2, k))
+    assert db2.clip_names == db1.clip_names
+    assert [s.offsets.tolist() for s in db2.skeletons] == [s.offsets.tolist() for s in db1.skeletons]
+    # a different rate is another cache entry
+    db3 = MotionDatabase.load_or_build(files, cache=tmp_path, fps=60)
+    assert not db3.meta["from_cache"] and len(db3) > len(db1)
+    # a source that changes makes the cache stale
+    src = tmp_path / "src"
+    src.mkdir()
+    local = [src / f.name for f in files[:2]] + [src / "HDM_bd.asf"]
+    for f in files[:2]:
+        (src / f.name).write_bytes(f.read_bytes())
+    (src / "HDM_bd.asf").write_bytes((f.parent / "HDM_bd.asf").read_bytes())
+    cache = tmp_path / "one.npz"
+    a = MotionDatabase.load_or_build([src], cache=cache)
+    assert MotionDatabase.load_or_build([src], cache=cache).meta["from_cache"]
+    st = os.stat(local[0])
+    os.utime(local[0], ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    b = MotionDatabase.load_or_build([src], cache=cache)
+    assert not b.meta["from_cache"] and len(b) == len(a)
+
+
+def test_stale_version_rejected(db, tmp_path, monkeypatch):
+    path = tmp_path / "db.npz"
+    db.save(path, key="k")
+    assert len(MotionDatabase.load(path, key="k")) == len(db)
+    with pytest.raises(KinectSynthError, match="out of date"):
+        MotionDatabase.load(path, key="other")
+    monkeypatch.setattr(dbmod, "DB_VERSION", dbmod.DB_VERSION + 1)
+    with pytest.raises(KinectSynthError, match="version"):
+        MotionDatabase.load(path)
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(KinectSynthError, match="junk.npz"):
+        MotionDatabase.load(tmp_path / "junk.npz")
+
+
+def test_bad_file_is_skipped_with_its_name(files, tmp_path):
+    good = files[0]
+    (tmp_path / good.name).write_bytes(good.read_bytes())
+    (tmp_path / "HDM_bd.asf").write_bytes((good.parent / "HDM_bd.asf").read_bytes())
+    bad = tmp_path / "HDM_bd_broken_001_120.amc"
+    bad.write_text(":FULLY-SPECIFIED\n:DEGREES\n1\nroot 1 2 3 4 5 6\nnosuchbone 1 2 3\n")
+    db = MotionDatabase.build([tmp_path])
+    assert db.n_clips == 1
+    assert len(db.meta["warnings"]) == 1 and "HDM_bd_broken_001_120.amc:5" in db.meta["warnings"][0]
+    with pytest.raises(KinectSynthError, match="nosuchbone"):
+        MotionDatabase.build([tmp_path], strict=True)
+
+
+def test_cancel_and_exclude(files):
+    with pytest.raises(BuildCancelled):
+        MotionDatabase.build(files, cancel=lambda: True)
+    db = MotionDatabase.build(files, exclude=[files[0]])
+    assert str(files[0]) not in db.clip_sources
+    assert db.meta["excluded"] == [str(files[0])]
+
+
+def test_missing_sources_are_clear(tmp_path):
+    with pytest.raises(KinectSynthError, match="does not exist"):
+        MotionDatabase.build([tmp_path / "nope"])
+    with pytest.raises(KinectSynthError, match="no motion files"):
+        MotionDatabase.build([tmp_path])
+
+
+def test_default_database_loads(tmp_path):
+    require_data("mocap", "hdm05")
+    db = MotionDatabase.load_or_build(dbmod.default_sources(), cache=tmp_path)
+    assert db.n_clips > 200 and len(db) > 10000
+    assert not db.meta["warnings"]

@@ -1,0 +1,65 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from kinect_synth_addon.core.errors import KinectSynthError
+from kinect_synth_addon.core.evaluation import METRIC_KEYS, evaluate, split_holdout
+
+from conftest import ROOT, require_data
+from engine_data import hdm05_files, held_out_clips, small_db
+
+
+def test_evaluate_report(tmp_path):
+    db = small_db(tmp_path)
+    test = held_out_clips()[:2]
+    rep = evaluate([], test, db=db, log=lambda s: None, max_frames=150)
+    assert set(rep["methods"]) == {"nn", "lwr", "local"}
+    for m, r in rep["methods"].items():
+        for k in METRIC_KEYS + ("fps", "latency_ms_p50", "latency_ms_p99", "frames"):
+            assert k in r, (m, k)
+        assert r["frames"] == rep["frames"]
+        assert r["latency_ms_p99"] >= r["latency_ms_p50"] > 0
+    # every method ran on the same frames; classes add up
+    assert sum(c["frames"] for c in rep["classes"].values()) == rep["frames"]
+    loc, nn = rep["methods"]["local"], rep["methods"]["nn"]
+    assert loc["control_cm"] < nn["control_cm"]
+    assert rep["ratios"]["local/nn"]["mpjpe_cm"] == pytest.approx(loc["mpjpe_cm"] / nn["mpjpe_cm"])
+    assert rep["methods"]["nn"]["jitter_gt"] == rep["methods"]["local"]["jitter_gt"]
+
+
+def test_test_clips_never_in_the_database(tmp_path):
+    db = small_db(tmp_path)
+    with pytest.raises(KinectSynthError, match="contains test clips"):
+        evaluate([], [db.clip_sources[0]], db=db, log=lambda s: None)
+    logged = []
+    files = hdm05_files(("bd",), patterns=("*squat*",), per_pattern=3)
+    rep = evaluate(files, files[:1], methods=("nn",), log=logged.append, cache=tmp_path, use_graph=False)
+    assert any("excluding 1 test clip" in s for s in logged)
+    assert rep["settings"]["database_clips"] == 2
+
+
+def test_holdout_split():
+    root = require_data("mocap", "hdm05")
+    db, test = split_holdout([root], "bk")
+    assert test and all("_bk_" in t.name for t in test)
+    assert not any("_bk_" in d.name for d in db)
+    with pytest.raises(KinectSynthError, match="zz"):
+        split_holdout([root], "zz")
+
+
+def test_evaluate_script(tmp_path):
+    files = hdm05_files(("bd", "mm"), patterns=("*squat*", "*jog*"), per_pattern=2)
+    test = held_out_clips()[0]
+    out = tmp_path / "eval.json"
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), "--db", *map(str, files),
+                        "--test", str(test), "--noise-cm", "2", "--dropout", "0.1", "--max-frames", "60",
+                        "--cache", str(tmp_path), "--json", str(out)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(out.read_text())
+    assert rep["settings"]["noise_cm"] == 2 and rep["settings"]["dropout"] == 0.1
+    assert "local" in r.stdout and "mpjpe_cm" in r.stdout
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), "--db", str(tmp_path / "none"),
+                          "--test", str(test)], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 1 and "none" in bad.stderr and "Traceback" not in bad.stderr

@@ -1,0 +1,132 @@
+import numpy as np
+import pytest
+
+from kinect_synth_addon.core.control import control_signal_from_motion
+from kinect_synth_addon.core.errors import KinectSynthError
+from kinect_synth_addon.core.graph import NeighbourGraph
+from kinect_synth_addon.core.motion import load_motion
+from kinect_synth_addon.core.naming import KINECT_V1_JOINTS, PAPER_SIX
+from kinect_synth_addon.core.synthesis import Synthesizer
+
+from engine_data import held_out_clips, small_db
+
+
+@pytest.fixture(scope="module")
+def db(tmp_path_factory):
+    return small_db(tmp_path_factory.mktemp("db"))
+
+
+@pytest.fixture(scope="module")
+def graph(db):
+    return NeighbourGraph.build(db.rotvecs.reshape(len(db), -1), db.clip_stops)
+
+
+@pytest.fixture(scope="module")
+def clip():
+    # a held-out actor (bk is not in the database), resampled to the database rate
+    return load_motion(held_out_clips()[0]).resampled(30)
+
+
+def mpjpe(gt, out):
+    Pg = gt.skeleton.fk(gt.root_pos, gt.rotvecs)
+    Po = gt.skeleton.fk(out.root_pos, out.rotvecs)
+    return np.linalg.norm((Pg - Pg[:, :1]) - (Po - Po[:, :1]), axis=2).mean() * 100
+
+
+def control_cm(skel, out, gt, joints=PAPER_SIX):
+    a = skel.sensor_points(out.root_pos, out.rotvecs, joints)
+    b = gt.skeleton.sensor_points(gt.root_pos, gt.rotvecs, joints)
+    return np.linalg.norm(a - b, axis=2).mean() * 100
+
+
+def test_each_method_on_a_held_out_clip(db, graph, clip):
+    seq = control_signal_from_motion(clip, fps=None)
+    res = {}
+    for method in ("nn", "lwr", "local"):
+        syn = Synthesizer(db, method=method, performer=clip.skeleton, graph=graph)
+        out = syn.run(seq)
+        assert len(out) == len(clip) and np.isfinite(out.rotvecs).all()
+        res[method] = (mpjpe(clip, out), control_cm(clip.skeleton, out, clip))
+    # the local model reaches the control joints; the baselines cannot
+    assert res["local"][1] < 3.0
+    assert res["local"][1] < 0.5 * res["nn"][1]
+    assert res["local"][0] < res["nn"][0] and res["local"][0] < res["lwr"][0]
+
+
+def test_hard_constraint_mode(db, graph, clip):
+    seq = control_signal_from_motion(clip, fps=None)
+    nn = Synthesizer(db, method="nn", performer=clip.skeleton, graph=graph).run(seq)
+    hard = Synthesizer(db, method="local", solve="hard", performer=clip.skeleton, graph=graph).run(seq)
+    assert np.isfinite(hard.rotvecs).all()
+    assert control_cm(clip.skeleton, hard, clip) < control_cm(clip.skeleton, nn, clip)
+
+
+def test_a_database_clip_is_found_exactly(db):
+    c = 2
+    a, b = db.clip_starts[c], db.clip_stops[c]
+    src = load_motion(db.clip_sources[c]).resampled(30)
+    seq = control_signal_from_motion(src, fps=None)
+    syn = Synthesizer(db, method="nn", performer=src.skeleton, use_graph=False)
+    out = syn.run(seq)
+    assert np.nanmax(out.meta["fit_cm"]) < 0.01
+    # its own poses, placed on the clip's root trajectory
+    assert np.abs(out.root_pos - src.root_pos).max() < 1e-4
+
+
+def test_streaming_equals_batch(db, graph, clip):
+    seq = control_signal_from_motion(clip.slice(0, 60), fps=None, noise_cm=1.0, dropout=0.1, seed=3)
+    batch = Synthesizer(db, performer=clip.skeleton, graph=graph).run(seq)
+    syn = Synthesizer(db, performer=clip.skeleton, graph=graph)
+    poses = [syn.step(f) for f in seq.frames()]
+    assert np.array_equal(np.stack([p.rotvecs for p in poses]), batch.rotvecs)
+    assert np.array_equal(np.stack([p.root_pos for p in poses]), batch.root_pos)
+
+
+def test_masked_joints_are_ignored(db, graph, clip):
+    seq = control_signal_from_motion(clip.slice(0, 40), fps=None, joints=KINECT_V1_JOINTS)
+    hand = KINECT_V1_JOINTS.index("HandLeft")
+    seq.confidence[10:30, hand] = 0.0
+    moved = control_signal_from_motion(clip.slice(0, 40), fps=None, joints=KINECT_V1_JOINTS)
+    moved.confidence[10:30, hand] = 0.0
+    moved.positions[10:30, hand] += 0.5  # an untracked joint's position means nothing
+    a = Synthesizer(db, performer=clip.skeleton, graph=graph).run(seq)
+    b = Synthesizer(db, performer=clip.skeleton, graph=graph).run(moved)
+    assert np.array_equal(a.rotvecs, b.rotvecs)
+    # and a NaN position with confidence kept is treated as missing too
+    nan = control_signal_from_motion(clip.slice(0, 40), fps=None, joints=KINECT_V1_JOINTS)
+    nan.positions[10:30, hand] = np.nan
+    c = Synthesizer(db, performer=clip.skeleton, graph=graph).run(nan)
+    assert np.array_equal(a.rotvecs, c.rotvecs)
+
+
+def test_dropout_and_total_loss_keep_the_take(db, graph, clip):
+    seq = control_signal_from_motion(clip, fps=None, noise_cm=2.0, dropout=0.1, seed=1)
+    seq.confidence[20:25] = 0.0  # the sensor lost the performer for five frames
+    seq.positions[20:25] = np.nan
+    out = Synthesizer(db, performer=clip.skeleton, graph=graph).run(seq)
+    assert np.isfinite(out.rotvecs).all() and np.isfinite(out.root_pos).all()
+    assert np.array_equal(out.rotvecs[20], out.rotvecs[19])  # held, not broken
+    clean = Synthesizer(db, method="nn", performer=clip.skeleton, graph=graph).run(seq)
+    assert mpjpe(clip, out) < mpjpe(clip, clean)
+
+
+def test_joint_sets(db, graph, clip):
+    seq = control_signal_from_motion(clip.slice(0, 30), fps=None)
+    for joints in (KINECT_V1_JOINTS, ("HipCenter", "HandLeft", "HandRight")):
+        out = Synthesizer(db, joints=joints, performer=clip.skeleton, graph=graph).run(seq)
+        assert np.isfinite(out.rotvecs).all()
+    with pytest.raises(KinectSynthError, match="Elbow"):
+        Synthesizer(db, joints=("HipCenter", "Elbow"))
+    short = control_signal_from_motion(clip.slice(0, 5), fps=None, joints=PAPER_SIX)
+    syn = Synthesizer(db, joints=KINECT_V1_JOINTS, performer=clip.skeleton)
+    with pytest.raises(KinectSynthError, match="ShoulderLeft"):
+        syn.step(short.frame(0))
+
+
+def test_bad_options(db):
+    with pytest.raises(KinectSynthError, match="method"):
+        Synthesizer(db, method="magic")
+    with pytest.raises(KinectSynthError, match="solve"):
+        Synthesizer(db, solve="maybe")
+    with pytest.raises(KinectSynthError, match="option"):
+        Synthesizer(db, kk=3)
