@@ -12,12 +12,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .errors import MotionFileError
-from .motion import Motion
+from .motion import Motion, read_text_file
 from .naming import CMU_BVH_TO_ASF, FOLDED_ASF_BONES, JOINTS, PARENT_NAMES
 from .rotations import Y_UP_TO_Z_UP, euler_to_matrix, matrix_to_rotvec
-from .skeleton import N_JOINTS, Skeleton
+from .skeleton import N_JOINTS, Skeleton, default_skeleton
 
 _CHANNELS = {"xposition", "yposition", "zposition", "xrotation", "yrotation", "zrotation"}
 
@@ -82,17 +83,17 @@ class _Tokens:
     def number(self, what):
         t, line = self.next(what)
         try:
-            return float(t), line
+            v = float(t)
         except ValueError:
             raise MotionFileError(self.path, f"non-numeric {what}: {t!r}", line) from None
+        if not np.isfinite(v):
+            raise MotionFileError(self.path, f"non-finite {what}: {t!r}", line)
+        return v, line
 
 
 def parse_bvh(path) -> Bvh:
     path = Path(path)
-    try:
-        text = path.read_text(encoding="latin-1")
-    except OSError as e:
-        raise MotionFileError(path, f"cannot read: {e.strerror or e}") from None
+    text = read_text_file(path, "BVH")
     if not text.lstrip().upper().startswith("HIERARCHY"):
         raise MotionFileError(path, "not a BVH file (no HIERARCHY header)", 1)
     toks = _Tokens(path, text)
@@ -103,6 +104,10 @@ def parse_bvh(path) -> Bvh:
     def parse_joint(parent):
         nonlocal n_channels
         name, line = toks.next("a joint name")
+        if name in ("{", "}"):
+            raise MotionFileError(path, f"expected a joint name, got {name!r}", line)
+        if any(o.name == name for o in joints):
+            raise MotionFileError(path, f"duplicate joint name {name!r}", line)
         toks.expect("{")
         j = BvhJoint(name, parent, np.zeros(3), line=line)
         idx = len(joints)
@@ -114,11 +119,16 @@ def parse_bvh(path) -> Bvh:
                 j.offset = np.array([toks.number("OFFSET value")[0] for _ in range(3)])
             elif u == "CHANNELS":
                 n, nline = toks.number("channel count")
+                if n != int(n) or not 0 <= n <= 6:
+                    raise MotionFileError(path, f"channel count of joint {name!r} must be a whole number 0-6, "
+                                          f"got {n:g}", nline)
                 chans = []
                 for _ in range(int(n)):
                     c, cline = toks.next("a channel name")
                     if c.lower() not in _CHANNELS:
                         raise MotionFileError(path, f"unknown channel {c!r} for joint {name!r}", cline)
+                    if c.lower() in chans:
+                        raise MotionFileError(path, f"channel {c!r} listed twice for joint {name!r}", cline)
                     chans.append(c.lower())
                 j.channels = tuple(chans)
                 j.channel_start = n_channels
@@ -138,6 +148,10 @@ def parse_bvh(path) -> Bvh:
 
     toks.expect("ROOT")
     parse_joint(-1)
+    if toks.pos < len(toks.items):
+        t, tline = toks.items[toks.pos]
+        raise MotionFileError(path, f"unexpected {t!r} after the root joint's closing brace "
+                              f"(one ROOT per file, then MOTION)", tline)
     if toks.motion_line is None:
         raise MotionFileError(path, "no MOTION section (file truncated?)", len(toks.lines))
     # MOTION header
@@ -150,37 +164,50 @@ def parse_bvh(path) -> Bvh:
         if not s:
             continue
         key, _, val = s.partition(":")
+        key = " ".join(key.split())
         try:
             if key.strip().lower() == "frames":
                 n_frames = int(val)
+                if n_frames < 1:
+                    raise MotionFileError(path, f"'Frames:' must be at least 1, got {n_frames}", i)
             elif key.strip().lower() == "frame time":
                 frame_time = float(val)
+                if not np.isfinite(frame_time) or frame_time <= 0:
+                    raise MotionFileError(path, f"frame time must be a positive number, got {val.strip()!r}", i)
             else:
                 raise MotionFileError(path, f"expected 'Frames:' and 'Frame Time:', got {s[:40]!r}", i)
         except ValueError:
-            raise MotionFileError(path, f"bad number in {s!r}", i) from None
+            raise MotionFileError(path, f"bad number in {s[:60]!r}", i) from None
     if n_frames is None or frame_time is None:
         raise MotionFileError(path, "MOTION section lacks 'Frames:' or 'Frame Time:'", i)
-    if frame_time <= 0:
-        raise MotionFileError(path, f"frame time must be positive, got {frame_time}", i)
     data = [(k + 1, l) for k, l in enumerate(lines[i:], start=i) if l.strip()]
-    if len(data) < n_frames:
-        last = data[-1][0] if data else i
-        raise MotionFileError(path, f"file truncated: header says {n_frames} frames, found {len(data)}", last)
-    values = np.empty((n_frames, n_channels))
-    for f, (lineno, l) in enumerate(data[:n_frames]):
+    n_read = min(n_frames, len(data))
+    values = np.empty((n_read, n_channels))
+
+    def fault(problem, line, n_good):
+        # Keep the frames read before the fault: err.partial is a Bvh of them.
+        err = MotionFileError(path, problem, line)
+        err.partial = Bvh(str(path), joints, frame_time, values[:n_good].copy())
+        return err
+
+    for f, (lineno, l) in enumerate(data[:n_read]):
         tok = l.split()
         if len(tok) != n_channels:
-            raise MotionFileError(path, f"frame {f} has {len(tok)} values, the hierarchy has {n_channels} channels",
-                                  lineno)
+            if f == len(data) - 1 and len(tok) < n_channels and len(data) < n_frames:
+                raise fault(f"file truncated in frame {f + 1}: {len(tok)} of {n_channels} values "
+                            f"(header says {n_frames} frames)", lineno, f)
+            raise fault(f"frame {f + 1} has {len(tok)} values, the hierarchy has {n_channels} channels",
+                        lineno, f)
         try:
             values[f] = [float(t) for t in tok]
         except ValueError:
             bad = next(t for t in tok if not _isfloat(t))
-            raise MotionFileError(path, f"non-numeric value {bad!r} in frame {f}", lineno) from None
-    if not np.all(np.isfinite(values)):
-        f = int(np.argwhere(~np.isfinite(values))[0, 0])
-        raise MotionFileError(path, f"non-finite value in frame {f}", data[f][0])
+            raise fault(f"non-numeric value {bad[:40]!r} in frame {f + 1}", lineno, f) from None
+        if not np.all(np.isfinite(values[f])):
+            raise fault(f"non-finite value in frame {f + 1}", lineno, f)
+    if len(data) < n_frames:
+        last = data[-1][0] if data else i
+        raise fault(f"file truncated: header says {n_frames} frames, found {len(data)}", last, n_read)
     return Bvh(str(path), joints, frame_time, values)
 
 
@@ -210,6 +237,13 @@ def joint_translation(bvh: Bvh, j: BvhJoint) -> np.ndarray | None:
     for axis, col in cols.items():
         out[:, "xyz".index(axis)] = bvh.values[:, col]
     return out
+
+
+def _mean_rotation(R: np.ndarray) -> np.ndarray:
+    """The chordal mean of rotation matrices (T, 3, 3) -> (3, 3)."""
+    if np.allclose(R, np.eye(3)):
+        return np.eye(3)
+    return Rotation.from_matrix(R).mean().as_matrix()
 
 
 def guess_unit(height_in_file_units: float) -> str:
@@ -244,8 +278,26 @@ def _cmu_names(bvh: Bvh):
 
 
 def load_bvh(path, units: str = "auto") -> Motion:
-    """A BVH clip on the CMU topology as a :class:`Motion` (metres, Z-up)."""
-    bvh = parse_bvh(path)
+    """A BVH clip on the CMU topology as a :class:`Motion` (metres, Z-up).
+
+    On a fault in the frame data the :class:`MotionFileError` carries the
+    frames read before it as ``err.partial`` (a :class:`Motion`, or None).
+    """
+    try:
+        bvh = parse_bvh(path)
+    except MotionFileError as e:
+        part = getattr(e, "partial", None)
+        e.partial = None
+        if isinstance(part, Bvh) and len(part.values):
+            try:
+                e.partial = _motion_from_bvh(part, path, units)
+            except MotionFileError:
+                pass
+        raise
+    return _motion_from_bvh(bvh, path, units)
+
+
+def _motion_from_bvh(bvh: Bvh, path, units: str) -> Motion:
     names = _cmu_names(bvh)
     by_name = {v: k for k, v in names.items()}
     A = Y_UP_TO_Z_UP
@@ -276,9 +328,13 @@ def load_bvh(path, units: str = "auto") -> Motion:
             if names.get(par) not in FOLDED_ASF_BONES:
                 raise MotionFileError(path, f"joint {j.name!r} does not hang from the CMU parent "
                                       f"{PARENT_NAMES[name]!r}", j.line)
-            # Fold a fixed hip joint: its rotation goes into its child.
-            local[:, jn] = (A @ joint_rotations(bvh, bvh.joints[par]) @ A.T) @ local[:, jn]
-            off = off + bvh.joints[par].offset
+            # Fold a fixed hip joint: its rotation goes into its child.  Where the
+            # file animates it (cgspeed's BVH do, by up to ~13 degrees, so the
+            # pelvis is not rigid there) the child's offset is turned by its
+            # mean rotation: the closest fixed hip the 87-DOF rig can hold.
+            Rp = joint_rotations(bvh, bvh.joints[par])
+            local[:, jn] = (A @ Rp @ A.T) @ local[:, jn]
+            off = _mean_rotation(Rp) @ off + bvh.joints[par].offset
             par = bvh.joints[par].parent
         offsets[jn] = A @ (off * s)
     for jn, name in enumerate(JOINTS):
@@ -288,10 +344,20 @@ def load_bvh(path, units: str = "auto") -> Motion:
             bones[jn] = offsets[JOINTS.index(names[child])]
         elif j.end_site is not None:
             bones[jn] = A @ (j.end_site * s)
+    # Leaf bones the file gives no length (cgspeed's End Sites are all zero): the
+    # reference skeleton's, scaled to this subject, so that end points such as
+    # the middle of the head sit where they do on ASF skeletons.
+    leaves = set(JOINTS) - set(PARENT_NAMES.values())
+    filled = [n for jn, n in enumerate(JOINTS) if n in leaves and np.linalg.norm(bones[jn]) < 1e-9]
+    if filled:
+        ref = default_skeleton()
+        size = np.linalg.norm(offsets, axis=1).sum() / np.linalg.norm(ref.offsets, axis=1).sum()
+        for n in filled:
+            bones[JOINTS.index(n)] = ref.bone_vectors[JOINTS.index(n)] * size
     root = bvh.joints[by_name["root"]]
     tr = joint_translation(bvh, root)
     root_pos = ((tr if tr is not None else np.zeros((T, 3))) + root.offset) * s @ A.T
     p = Path(path)
-    skel = Skeleton(offsets, bones, p.stem, {"source": str(p), "units": unit})
+    skel = Skeleton(offsets, bones, p.stem, {"source": str(p), "units": unit, "filled_bones": filled})
     return Motion(skel, 1.0 / bvh.frame_time, root_pos, matrix_to_rotvec(local), p.stem, str(p),
                   {"units": unit})

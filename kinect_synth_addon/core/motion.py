@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -54,6 +55,29 @@ class Motion:
         root = self.root_pos[i0] * (1 - a)[:, None] + self.root_pos[i1] * a[:, None]
         rv = slerp_rotvecs(self.rotvecs[i0], self.rotvecs[i1], np.repeat(a[:, None], N_JOINTS, axis=1))
         return Motion(self.skeleton, fps, root, rv, self.name, self.source, dict(self.meta))
+
+
+def read_text_file(path, kind: str) -> str:
+    """The text of a motion file: UTF-8 (a leading BOM dropped) or Latin-1.
+
+    Raises :class:`MotionFileError` if the file cannot be read or holds binary
+    data (NUL bytes) rather than ``kind`` text.
+    """
+    from .errors import MotionFileError
+
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise MotionFileError(path, f"cannot read: {e.strerror or e}") from None
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]
+    if b"\x00" in raw[:65536]:
+        line = raw[: raw.index(b"\x00")].count(b"\n") + 1
+        raise MotionFileError(path, f"binary data (NUL bytes), not a text {kind} file", line)
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")
 
 
 def load_motion(path, asf=None, joint_map=None, **kw) -> Motion:
