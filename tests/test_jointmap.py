@@ -1,0 +1,244 @@
+"""Joint maps: Bandai, Daz, Mixamo and Rokoko skeletons onto the 87-DOF rig, on real files."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from conftest import require_data
+from kinect_synth_addon.core.bvh import UNIT_SCALES, load_bvh, parse_bvh
+from kinect_synth_addon.core.errors import KinectSynthError, MotionFileError
+from kinect_synth_addon.core.jointmap import (JointMap, JointMapError, axes_rotation, detect_joint_map, load_joint_map, map_bvh,
+                                              preset_names, source_globals, source_positions, suggest_rest)
+from kinect_synth_addon.core.motion import load_motion
+from kinect_synth_addon.core.naming import CMU_BVH_TO_ASF, JOINT_INDEX, JOINTS
+from kinect_synth_addon.core.rotations import Y_UP_TO_Z_UP, rotvec_to_matrix
+
+BANDAI1 = ("mocap", "bandai", "dataset-1", "data")
+BANDAI2 = ("mocap", "bandai", "dataset-2", "data")
+DAZ = ("mocap", "cmu-daz", "SheffieldML-GPmat-bvh")
+CMU_BVH = ("mocap", "cmu", "bvh", "02_01.bvh")
+
+
+def bandai_files(n_per_set=4):
+    out = []
+    for parts in (BANDAI1, BANDAI2):
+        files = sorted(require_data(*parts).glob("*.bvh"))
+        step = max(1, len(files) // n_per_set)
+        out += files[::step][:n_per_set]
+    return out
+
+
+def exact_position_error(path, preset):
+    bvh = parse_bvh(path)
+    jm = load_joint_map(preset)
+    m = map_bvh(bvh, jm)
+    P = m.positions()
+    Ps, idx = source_positions(bvh, jm)
+    return m, max(float(np.abs(P[:, JOINT_INDEX[j]] - Ps[:, i]).max()) for j, i in idx.items())
+
+
+def test_presets_are_data_files():
+    assert {"bandai", "cmu_daz", "mixamo", "rokoko"} <= set(preset_names("source"))
+    for name in preset_names("source"):
+        jm = load_joint_map(name)
+        assert jm.joints["root"]
+        # a preset round-trips through its dict form
+        again = JointMap.from_dict(json.loads(json.dumps(jm.to_dict())))
+        assert again.joints == jm.joints
+        for s, R in jm.rest.items():
+            np.testing.assert_allclose(again.rest[s], R)
+
+
+def test_bandai_clips_map_exactly_and_stand_upright():
+    for path in bandai_files():
+        bvh = parse_bvh(path)
+        jm, cover = detect_joint_map([j.name for j in bvh.joints])
+        assert jm.name == "bandai" and cover == 1.0
+        m, err = exact_position_error(path, jm)
+        assert err < 1e-6, (path.name, err)  # every mapped joint exactly where the source had it
+        assert abs(m.fps - 30.0) < 1e-3
+        assert m.meta["origin"] == "bandai"
+        P = m.positions()
+        head, toes = P[:, JOINT_INDEX["head"]], P[:, [JOINT_INDEX["ltoes"], JOINT_INDEX["rtoes"]]]
+        assert np.all(head[:, 2] > 1.0), path.name  # Z up, metres
+        assert -0.05 < toes[..., 2].min() < 0.15, path.name  # on the floor
+        # left is +X in the body frame: the left hip sits on the root's left
+        R0 = rotvec_to_matrix(m.rotvecs[:, 0])
+        lat = np.einsum("tba,tb->ta", R0, P[:, JOINT_INDEX["lfemur"]] - P[:, JOINT_INDEX["rfemur"]])
+        assert np.all(lat[:, 0] > 0.05), path.name
+
+
+def test_bandai_walk_goes_forward():
+    path = require_data(*BANDAI1, "dataset-1_walk_normal_001.bvh")
+    m = load_motion(path)
+    d = m.root_pos[-1] - m.root_pos[0]
+    assert d[1] < -1.0 and abs(d[0]) < 0.5 * abs(d[1])  # the engine's rest pose faces -Y
+    # the body faces where it walks: the root's forward axis
+    fwd = rotvec_to_matrix(m.rotvecs[:, 0]) @ np.array([0.0, -1.0, 0.0])
+    assert np.mean(fwd[:, 1]) < -0.9
+
+
+def test_bandai_rest_axes_found_from_a_standing_frame():
+    path = require_data(*BANDAI2, "dataset-2_walk_normal_001.bvh")
+    bvh = parse_bvh(path)
+    jm = load_joint_map("bandai")
+    guess_map = JointMap(jm.name, dict(jm.joints), jm.up, jm.forward, jm.units)  # no rest axes
+    rest, worst = suggest_rest(bvh, guess_map, frame=0)
+    assert worst < 35
+    for name, axes in rest.items():
+        np.testing.assert_allclose(axes_rotation(axes), jm.rest[name], err_msg=name)
+
+
+def test_daz_clips_map_exactly():
+    files = sorted(require_data(*DAZ).glob("*.bvh"))
+    assert len(files) == 4
+    for path in files:
+        m = load_motion(path)
+        assert m.meta["joint_map"] == "cmu_daz"
+        _, err = exact_position_error(path, "cmu_daz")
+        assert err < 1e-6
+        assert abs(m.fps - 120.0) < 1e-3
+        P = m.positions()
+        assert 1.2 < m.skeleton.height() < 2.1
+        assert -0.05 < P[:, [JOINT_INDEX["lfoot"], JOINT_INDEX["rfoot"]], 2].min() < 0.2
+
+
+def test_rest_alignment_makes_rotations_comparable_across_libraries():
+    """Aligned to the CMU rest, a walk's mean knee flexion and hip adduction agree across skeletons."""
+    clips = {
+        "cmu": require_data(*CMU_BVH),
+        "bandai": require_data(*BANDAI2, "dataset-2_walk_normal_001.bvh"),
+        "daz": require_data(*DAZ, "14_19.bvh"),
+    }
+    mean = {}
+    for k, p in clips.items():
+        R = rotvec_to_matrix(load_motion(p).rotvecs)
+        M = {}
+        for j in ("lfemur", "rfemur"):
+            u, _, vt = np.linalg.svd(R[:, JOINT_INDEX[j]].mean(0))
+            M[j] = u @ vt
+        mean[k] = M
+    for k in ("bandai", "daz"):
+        for j in ("lfemur", "rfemur"):
+            ang = np.degrees(np.arccos(np.clip((np.trace(mean[k][j].T @ mean["cmu"][j]) - 1) / 2, -1, 1)))
+            assert ang < 25, (k, j, ang)
+
+
+def _renamed_cmu(tmp_path, mapping, prefix=""):
+    """The real CMU 02_01 BVH with its joints renamed (another library's naming, same motion)."""
+    src = require_data(*CMU_BVH)
+    text = src.read_text(encoding="latin-1")
+
+    def sub(mo):
+        name = mo.group(2)
+        return f"{mo.group(1)}{prefix}{mapping.get(name, name)}"
+
+    out = re.sub(r"^(\s*(?:ROOT|JOINT)\s+)(\S+)", sub, text, flags=re.M)
+    p = tmp_path / "renamed.bvh"
+    p.write_text(out, encoding="latin-1")
+    return src, p
+
+
+MIXAMO_NAMES = {"LowerBack": "Spine", "Spine": "Spine1", "Spine1": "Spine2"}
+ROKOKO_NAMES = {"LowerBack": "Spine1", "Spine": "Spine2", "Spine1": "Spine4", "LeftUpLeg": "LeftThigh",
+                "LeftLeg": "LeftShin", "LeftToeBase": "LeftToe", "RightUpLeg": "RightThigh", "RightLeg": "RightShin",
+                "RightToeBase": "RightToe"}
+
+
+@pytest.mark.parametrize("preset,names,prefix", [("mixamo", MIXAMO_NAMES, "mixamorig:"), ("rokoko", ROKOKO_NAMES, "")])
+def test_mixamo_and_rokoko_naming_on_a_real_clip(tmp_path, preset, names, prefix):
+    src, renamed = _renamed_cmu(tmp_path, names, prefix)
+    m = load_motion(renamed)  # detected from the names
+    assert m.meta["joint_map"] == preset
+    # against the original file's own forward kinematics, by its CMU names
+    bvh = parse_bvh(src)
+    _, Pfile = source_globals(bvh)
+    ref = load_bvh(src)
+    assert m.meta["units"] == ref.meta["units"] == "cmu"  # same unit guess
+    Q = Pfile @ Y_UP_TO_Z_UP.T * UNIT_SCALES[ref.meta["units"]]
+    by_asf = {asf: bvh.index(name) for name, asf in CMU_BVH_TO_ASF.items()}
+    P = m.positions()
+    for j in JOINTS:
+        if load_joint_map(preset).joints[j] is None:
+            continue
+        err = np.abs(P[:, JOINT_INDEX[j]] - Q[:, by_asf[j]]).max()
+        # the legs hang from CMU's hip joints, which rotate a little and have no engine joint
+        tol = 0.03 if j[1:] in ("femur", "tibia", "foot", "toes") else 1e-6
+        assert err < tol, (j, err)
+    # the CMU loader (which folds the hip joints) agrees to within its folding
+    assert np.abs(P - ref.positions()).max() < 0.05
+
+
+def test_spread_shares_a_rotation_and_keeps_the_chain_end(tmp_path):
+    base = load_joint_map("mixamo").to_dict()
+    _, renamed = _renamed_cmu(tmp_path, MIXAMO_NAMES)
+    rigid = map_bvh(parse_bvh(renamed), JointMap.from_dict(base))
+    d = dict(base, spread=["upperneck"])
+    spread = map_bvh(parse_bvh(renamed), JointMap.from_dict(d))
+    Rr = rotvec_to_matrix(rigid.rotvecs)
+    Rs = rotvec_to_matrix(spread.rotvecs)
+    ln, un, hd = JOINT_INDEX["lowerneck"], JOINT_INDEX["upperneck"], JOINT_INDEX["head"]
+    # two equal halves that compose to the rigid neck rotation, the head's global rotation unchanged
+    np.testing.assert_allclose(Rs[:, ln] @ Rs[:, un], Rr[:, ln] @ Rr[:, un], atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(spread.rotvecs[:, ln], axis=1),
+                               np.linalg.norm(spread.rotvecs[:, un], axis=1), atol=1e-9)
+    np.testing.assert_allclose(Rs[:, hd], Rr[:, hd], atol=1e-9)
+    moved = np.linalg.norm(spread.positions()[:, hd] - rigid.positions()[:, hd], axis=1)
+    assert moved.max() < 0.03 and moved.max() > 0
+
+
+def test_unknown_skeleton_names_the_file_and_the_missing_joints(tmp_path):
+    src = require_data(*BANDAI1, "dataset-1_walk_normal_001.bvh")
+    text = src.read_text().replace("UpperLeg_L", "Thigh_Left").replace("Chest", "Torso")
+    bad = tmp_path / "odd.bvh"
+    bad.write_text(text)
+    with pytest.raises(MotionFileError) as e:
+        load_motion(bad)
+    msg = str(e.value)
+    assert "odd.bvh" in msg and "bandai" in msg and "UpperLeg_L" in msg
+    # an explicit map says which joints the file lacks
+    with pytest.raises(MotionFileError, match="Chest"):
+        load_motion(bad, joint_map="bandai")
+
+
+def test_bad_joint_map_files(tmp_path):
+    with pytest.raises(JointMapError, match="unknown engine joints"):
+        JointMap.from_dict({"name": "x", "joints": {"root": "Hips", "pelvis": "Hips"}})
+    with pytest.raises(JointMapError, match="root"):
+        JointMap.from_dict({"name": "x", "joints": {"lfemur": "LeftUpLeg"}})
+    with pytest.raises(JointMapError, match="right-handed"):
+        JointMap.from_dict({"name": "x", "joints": {"root": "Hips"}, "rest": {"Hips": {"x": "+Y", "y": "+Y"}}})
+    p = tmp_path / "broken.json"
+    p.write_text('{"name": "x", "joints": {')
+    with pytest.raises(KinectSynthError, match="broken.json"):
+        load_joint_map(p)
+    with pytest.raises(JointMapError, match="presets"):
+        load_joint_map("no_such_preset")
+
+
+def test_user_joint_map_file(tmp_path):
+    """A library's own map as a JSON file, passed by path."""
+    d = load_joint_map("bandai").to_dict()
+    d["name"] = "my_bandai"
+    p = tmp_path / "my_bandai.json"
+    p.write_text(json.dumps(d))
+    m = load_motion(require_data(*BANDAI1, "dataset-1_run_normal_001.bvh"), joint_map=str(p))
+    assert m.meta["joint_map"] == "my_bandai"
+
+
+def test_database_accepts_mixed_sources(tmp_path):
+    from kinect_synth_addon.core.database import MotionDatabase
+
+    files = [require_data(*CMU_BVH), require_data(*BANDAI1, "dataset-1_walk_normal_001.bvh"),
+             require_data(*BANDAI2, "dataset-2_run_normal_001.bvh"), require_data(*DAZ, "14_19.bvh")]
+    db = MotionDatabase.build(files, fps=30.0, strict=True)
+    assert len(db.clip_starts) == 4
+    assert [s for s in db.clip_sources] == [str(f) for f in files]
+    assert len(db.skeletons) == 4
+    assert np.all(np.isfinite(db.features)) and np.all(np.isfinite(db.rotvecs))
+    # every clip's frames are there, at the database rate
+    b = load_motion(files[1])
+    k = 1
+    assert abs(int(db.clip_stops[k] - db.clip_starts[k]) - len(b)) <= 1  # 30.00003 fps resampled to 30
