@@ -164,8 +164,9 @@ def test_mixamo_and_rokoko_naming_on_a_real_clip(tmp_path, preset, names, prefix
         if load_joint_map(preset).joints[j] is None:
             continue
         err = np.abs(P[:, JOINT_INDEX[j]] - Q[:, by_asf[j]]).max()
-        # the legs hang from CMU's hip joints, which rotate a little and have no engine joint
-        tol = 0.03 if j[1:] in ("femur", "tibia", "foot", "toes") else 1e-6
+        # the legs hang from CMU's hip joints and the head from Neck1, which rotate a little and
+        # which these presets do not name: exact elsewhere
+        tol = 0.03 if j[1:] in ("femur", "tibia", "foot", "toes") or j == "head" else 1e-6
         assert err < tol, (j, err)
     # the CMU loader (which folds the hip joints) agrees to within its folding
     assert np.abs(P - ref.positions()).max() < 0.05
