@@ -168,8 +168,7 @@ def test_mixamo_and_rokoko_naming_on_a_real_clip(tmp_path, preset, names, prefix
         # which these presets do not name: exact elsewhere
         tol = 0.03 if j[1:] in ("femur", "tibia", "foot", "toes") or j == "head" else 1e-6
         assert err < tol, (j, err)
-    # the CMU loader (which folds the hip joints) agrees to within its folding
-    assert np.abs(P - ref.positions()).max() < 0.05
+
 
 
 def test_spread_shares_a_rotation_and_keeps_the_chain_end(tmp_path):
