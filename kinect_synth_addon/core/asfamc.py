@@ -9,6 +9,7 @@ Parse, then map onto the engine's skeleton.  An ASF bone's motion is
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import MotionFileError
-from .motion import Motion
+from .motion import Motion, read_text_file
 from .naming import FOLDED_ASF_BONES, JOINTS, PARENT_NAMES
 from .rotations import Y_UP_TO_Z_UP, euler_to_matrix, matrix_to_rotvec
 from .skeleton import N_JOINTS, Skeleton
@@ -54,19 +55,42 @@ class Asf:
         return INCH / self.length_unit
 
 
-def _floats(tokens, path, lineno, what):
+def _floats(tokens, path, lineno, what, n=None):
+    if n is not None and len(tokens) < n:
+        raise MotionFileError(path, f"{what} needs {n} number{'s' if n > 1 else ''}, got {len(tokens)}", lineno)
+    tokens = tokens[:n] if n is not None else tokens
     try:
-        return np.array([float(t) for t in tokens], dtype=np.float64)
+        out = np.array([float(t) for t in tokens], dtype=np.float64)
     except ValueError:
-        raise MotionFileError(path, f"non-numeric value in {what}: {' '.join(tokens)!r}", lineno) from None
+        raise MotionFileError(path, f"non-numeric value in {what}: {' '.join(tokens)[:60]!r}", lineno) from None
+    if not np.all(np.isfinite(out)):
+        raise MotionFileError(path, f"non-finite value in {what}: {' '.join(tokens)[:60]!r}", lineno)
+    return out
+
+
+_BONE_DOFS = ("rx", "ry", "rz", "tx", "ty", "tz", "l")
+_ROOT_DOFS = ("TX", "TY", "TZ", "RX", "RY", "RZ")
+
+
+def _axis_order(tok, path, lineno, what):
+    order = tok.upper()
+    if sorted(order) != ["X", "Y", "Z"]:
+        raise MotionFileError(path, f"{what} order must be a permutation of XYZ, got {tok!r}", lineno)
+    return order
+
+
+def _dof_list(tokens, allowed, path, lineno, what):
+    for t in tokens:
+        if t not in allowed:
+            raise MotionFileError(path, f"unknown {what} {t!r} (expected some of {' '.join(allowed)})", lineno)
+    if len(set(tokens)) != len(tokens):
+        raise MotionFileError(path, f"{what} listed twice: {' '.join(tokens)}", lineno)
+    return tuple(tokens)
 
 
 def parse_asf(path) -> Asf:
     path = Path(path)
-    try:
-        text = path.read_text(encoding="latin-1")
-    except OSError as e:
-        raise MotionFileError(path, f"cannot read: {e.strerror or e}") from None
+    text = read_text_file(path, "ASF")
     asf = Asf(str(path))
     section = None
     bone = None
@@ -79,6 +103,8 @@ def parse_asf(path) -> Asf:
         tok = line.split()
         key = tok[0].lower()
         if key.startswith(":"):
+            if bone is not None:
+                raise MotionFileError(path, f"bone block opened at line {bone['line']} has no 'end'", lineno)
             section = key
             if key == ":name" and len(tok) > 1:
                 asf.name = tok[1]
@@ -86,27 +112,35 @@ def parse_asf(path) -> Asf:
                 saw_bonedata = True
             continue
         if section == ":units":
-            if key == "length" and len(tok) > 1:
-                asf.length_unit = float(_floats(tok[1:2], path, lineno, "units")[0])
+            if key == "length":
+                asf.length_unit = float(_floats(tok[1:], path, lineno, "units length", 1)[0])
                 if asf.length_unit <= 0:
                     raise MotionFileError(path, "units length must be positive", lineno)
             elif key == "angle" and len(tok) > 1:
                 asf.angle_deg = tok[1].lower().startswith("deg")
         elif section == ":root":
             if key == "order":
-                asf.root_order = tuple(t.upper() for t in tok[1:])
+                asf.root_order = _dof_list(tuple(t.upper() for t in tok[1:]), _ROOT_DOFS, path, lineno,
+                                           "root order channel")
             elif key == "axis":
-                asf.root_axis_order = tok[1].upper() if len(tok) > 1 else "XYZ"
+                asf.root_axis_order = _axis_order(tok[1], path, lineno, "root axis") if len(tok) > 1 else "XYZ"
             elif key == "position":
-                asf.root_position = _floats(tok[1:4], path, lineno, "root position")
+                asf.root_position = _floats(tok[1:], path, lineno, "root position", 3)
             elif key == "orientation":
-                asf.root_orientation = _floats(tok[1:4], path, lineno, "root orientation")
+                asf.root_orientation = _floats(tok[1:], path, lineno, "root orientation", 3)
         elif section == ":bonedata":
             if key == "begin":
+                if bone is not None:
+                    raise MotionFileError(path, f"'begin' inside the bone block opened at line {bone['line']} "
+                                          f"(missing 'end'?)", lineno)
                 bone = {"line": lineno, "dofs": ()}
             elif key == "end":
-                if bone is None or "name" not in bone:
-                    raise MotionFileError(path, "bone block without a name", lineno)
+                if bone is None:
+                    raise MotionFileError(path, "'end' without 'begin'", lineno)
+                if "name" not in bone:
+                    raise MotionFileError(path, "bone block without a name", bone["line"])
+                if bone["name"] in asf.bones or bone["name"] == "root":
+                    raise MotionFileError(path, f"bone {bone['name']!r} defined twice", bone["line"])
                 for req in ("direction", "length"):
                     if req not in bone:
                         raise MotionFileError(path, f"bone {bone['name']!r} has no {req}", bone["line"])
@@ -116,37 +150,54 @@ def parse_asf(path) -> Asf:
                 bone = None
             elif bone is not None:
                 if key == "name":
+                    if len(tok) < 2:
+                        raise MotionFileError(path, "'name' without a bone name", lineno)
                     bone["name"] = tok[1]
                 elif key == "direction":
-                    d = _floats(tok[1:4], path, lineno, "direction")
-                    if d.shape != (3,):
-                        raise MotionFileError(path, "direction needs 3 numbers", lineno)
-                    bone["direction"] = d
+                    bone["direction"] = _floats(tok[1:], path, lineno, "direction", 3)
                 elif key == "length":
-                    bone["length"] = float(_floats(tok[1:2], path, lineno, "length")[0])
+                    bone["length"] = float(_floats(tok[1:], path, lineno, "length", 1)[0])
+                    if bone["length"] < 0:
+                        raise MotionFileError(path, f"negative bone length {bone['length']:g}", lineno)
                 elif key == "axis":
-                    a = _floats(tok[1:4], path, lineno, "axis")
-                    if a.shape != (3,):
+                    if len(tok) < 4:
                         raise MotionFileError(path, "axis needs 3 angles and an order", lineno)
-                    bone["axis"] = a
-                    bone["axis_order"] = tok[4].upper() if len(tok) > 4 else "XYZ"
+                    bone["axis"] = _floats(tok[1:], path, lineno, "axis", 3)
+                    bone["axis_order"] = _axis_order(tok[4], path, lineno, "axis") if len(tok) > 4 else "XYZ"
                 elif key == "dof":
-                    bone["dofs"] = tuple(t.lower() for t in tok[1:])
+                    bone["dofs"] = _dof_list(tuple(t.lower() for t in tok[1:]), _BONE_DOFS, path, lineno, "dof")
         elif section == ":hierarchy":
             if key == "begin":
                 in_hier = True
             elif key == "end":
                 in_hier = False
             elif in_hier:
+                if tok[0] != "root" and tok[0] not in asf.bones:
+                    raise MotionFileError(path, f"hierarchy names unknown parent {tok[0]!r}", lineno)
                 for child in tok[1:]:
+                    if child not in asf.bones:
+                        raise MotionFileError(path, f"hierarchy names unknown bone {child!r}", lineno)
+                    if child in asf.parent:
+                        raise MotionFileError(path, f"bone {child!r} has two parents in the hierarchy "
+                                              f"({asf.parent[child]!r} and {tok[0]!r})", lineno)
                     asf.parent[child] = tok[0]
+    if bone is not None:
+        raise MotionFileError(path, f"bone block opened at line {bone['line']} has no 'end' (file truncated?)",
+                              bone["line"])
     if not saw_bonedata or not asf.bones:
         raise MotionFileError(path, "not an ASF skeleton: no :bonedata section with bones")
-    for child, par in asf.parent.items():
-        if child not in asf.bones:
-            raise MotionFileError(path, f"hierarchy names unknown bone {child!r}")
-        if par != "root" and par not in asf.bones:
-            raise MotionFileError(path, f"hierarchy names unknown parent {par!r}")
+    # Every bone must reach the root (no orphans, no cycles).
+    for name, b in asf.bones.items():
+        seen = [name]
+        par = asf.parent.get(name)
+        while par is not None and par != "root":
+            if par in seen:
+                raise MotionFileError(path, f"hierarchy has a cycle: {' -> '.join(seen + [par])}", b.line)
+            seen.append(par)
+            par = asf.parent.get(par)
+        if par is None:
+            raise MotionFileError(path, f"bone {seen[-1]!r} is not attached in the :hierarchy section",
+                                  asf.bones[seen[-1]].line)
     return asf
 
 
@@ -202,12 +253,13 @@ _FRAME_RE = re.compile(r"^\d+$")
 
 
 def parse_amc(path, asf: Asf):
-    """Raw dof values per bone: dict bone -> (T, ndof) and the frame numbers."""
+    """Raw dof values per bone: dict bone -> (T, ndof) and the frame numbers.
+
+    A :class:`MotionFileError` carries the complete frames read before the
+    fault as ``err.partial`` (``(values, frames, angle_deg)`` like the result).
+    """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="latin-1")
-    except OSError as e:
-        raise MotionFileError(path, f"cannot read: {e.strerror or e}") from None
+    text = read_text_file(path, "AMC")
     ndof = {n: len(b.dofs) for n, b in asf.bones.items()}
     ndof["root"] = len(asf.root_order)
     values = {n: [] for n in ndof}
@@ -216,16 +268,31 @@ def parse_amc(path, asf: Asf):
     frame_line = 0
     angle_deg = True
     header_done = False
+    lines = text.splitlines()
+    last_line = max((k for k, l in enumerate(lines, 1) if l.strip()), default=0)
 
-    def close_frame(lineno):
+    def result(n):
+        out = {b: np.array(v[:n], dtype=np.float64).reshape(n, ndof[b]) for b, v in values.items() if ndof[b] > 0}
+        return out, np.array(frames[:n], dtype=np.int64), angle_deg
+
+    n_complete = 0
+
+    def fault(problem, line):
+        err = MotionFileError(path, problem, line)
+        err.partial = result(n_complete)  # the frame in progress is dropped
+        return err
+
+    def close_frame():
+        nonlocal n_complete
         if current is None:
             return
         missing = [n for n in ndof if ndof[n] > 0 and n not in current]
         if missing:
-            raise MotionFileError(path, f"frame {frames[-1]} is incomplete (missing {', '.join(missing[:4])}"
-                                  f"{'...' if len(missing) > 4 else ''}): file truncated?", frame_line)
+            raise fault(f"frame {frames[-1]} is incomplete (missing {', '.join(missing[:4])}"
+                        f"{'...' if len(missing) > 4 else ''}): file truncated?", frame_line)
+        n_complete = len(frames)
 
-    for lineno, raw in enumerate(text.splitlines(), 1):
+    for lineno, raw in enumerate(lines, 1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
@@ -234,36 +301,39 @@ def parse_amc(path, asf: Asf):
                 angle_deg = False
             continue
         if _FRAME_RE.match(line):
-            close_frame(lineno)
+            close_frame()
+            if len(line) > 12:
+                raise fault(f"implausible frame number {line[:40]!r}", lineno)
             frames.append(int(line))
             current = set()
             frame_line = lineno
             header_done = True
             continue
         if not header_done:
-            raise MotionFileError(path, f"expected a frame number, got {line[:40]!r}", lineno)
+            raise fault(f"expected a frame number, got {line[:40]!r}", lineno)
         tok = line.split()
         name = tok[0]
         if name not in ndof:
-            raise MotionFileError(path, f"unknown joint {name!r} (not in {Path(asf.path).name})", lineno)
+            raise fault(f"unknown joint {name[:40]!r} in frame {frames[-1]} (not in {Path(asf.path).name})", lineno)
         if len(tok) - 1 != ndof[name]:
-            raise MotionFileError(path, f"joint {name!r} has {len(tok) - 1} values, the skeleton gives it "
-                                  f"{ndof[name]} dof", lineno)
+            cut = " (file truncated?)" if lineno == last_line and len(tok) - 1 < ndof[name] else ""
+            raise fault(f"joint {name!r} has {len(tok) - 1} values in frame {frames[-1]}, the skeleton gives it "
+                        f"{ndof[name]} dof{cut}", lineno)
         if name in current:
-            raise MotionFileError(path, f"joint {name!r} appears twice in frame {frames[-1]}", lineno)
+            raise fault(f"joint {name!r} appears twice in frame {frames[-1]}", lineno)
         try:
             vals = [float(t) for t in tok[1:]]
         except ValueError:
-            raise MotionFileError(path, f"non-numeric value for joint {name!r}: {' '.join(tok[1:])!r}", lineno) from None
-        if not all(np.isfinite(vals)):
-            raise MotionFileError(path, f"non-finite value for joint {name!r}", lineno)
+            raise fault(f"non-numeric value for joint {name!r} in frame {frames[-1]}: {' '.join(tok[1:])[:60]!r}",
+                        lineno) from None
+        if not math.isfinite(sum(vals)):  # a NaN or inf anywhere (or values near 1e308: garbage too)
+            raise fault(f"non-finite value for joint {name!r} in frame {frames[-1]}", lineno)
         values[name].append(vals)
         current.add(name)
-    close_frame(None)
+    close_frame()
     if not frames:
-        raise MotionFileError(path, "no frames (empty or not an AMC file)")
-    out = {n: np.array(v, dtype=np.float64).reshape(len(frames), ndof[n]) for n, v in values.items() if ndof[n] > 0}
-    return out, np.array(frames), angle_deg
+        raise fault("no frames (empty or not an AMC file)", None)
+    return result(len(frames))
 
 
 def load_asf(path) -> Skeleton:
@@ -271,17 +341,32 @@ def load_asf(path) -> Skeleton:
 
 
 def load_amc(amc_path, asf_path, fps: float = 120.0) -> Motion:
-    """An AMC clip on the engine's skeleton (with the ASF subject's bone lengths)."""
+    """An AMC clip on the engine's skeleton (with the ASF subject's bone lengths).
+
+    On a fault in the AMC file the :class:`MotionFileError` carries the
+    complete frames read before it as ``err.partial`` (a :class:`Motion`, or None).
+    """
     asf = parse_asf(asf_path) if not isinstance(asf_path, Asf) else asf_path
     skel = skeleton_from_asf(asf)
-    vals, frames, angle_deg = parse_amc(amc_path, asf)
+    try:
+        parsed = parse_amc(amc_path, asf)
+    except MotionFileError as e:
+        part = getattr(e, "partial", None)
+        e.partial = None
+        if part is not None and len(part[1]):
+            e.partial = _motion_from_amc(asf, skel, *part, amc_path, fps)
+        raise
+    return _motion_from_amc(asf, skel, *parsed, amc_path, fps)
+
+
+def _motion_from_amc(asf: Asf, skel: Skeleton, vals, frames, angle_deg, amc_path, fps) -> Motion:
     deg = asf.angle_deg and angle_deg
     T = len(frames)
     A = Y_UP_TO_Z_UP
     local = np.empty((T, N_JOINTS, 3, 3))
     # Root: translation and rotation from its ``order``.
     order = [o.lower() for o in asf.root_order]
-    rv = vals["root"]
+    rv = vals.get("root", np.zeros((T, 0)))
     trans = np.zeros((T, 3))
     for i, o in enumerate(order):
         if o in ("tx", "ty", "tz"):
