@@ -1,0 +1,359 @@
+"""Retargeting: an engine take onto another armature's bones (pure numpy).
+
+The target is described by its rest pose in armature space (what Blender's
+``bone.matrix_local`` / ``head_local`` / ``tail_local`` give, or a BVH's rest
+pose) and a bone map (target bone -> engine joint; presets in
+``core/presets/target/``: Rigify, Mixamo, Unreal mannequin).
+
+Per mapped bone ``b`` driven by engine joint ``j``:
+
+* rest alignment ``C_b`` (a T-pose/rest alignment step): the target's rest
+  pose, taken to its T-pose when the map gives one (``tpose``, for BVH-style
+  rests that are not T-poses), then swung so each bone points where the
+  engine's rest pose points the corresponding segment (an A-pose rig's arms
+  come up, a Rigify rig's straight legs open to the CMU stance).  The bone's
+  roll never matters: everything is a world-space rotation.
+* world rotation relative to the bone's rest ``g_b(t) = G_j(t) C_b`` with
+  ``G_j`` the engine joint's global rotation; unmapped bones follow their
+  parent (``g_b = g_parent``), and several bones may follow one joint (twist
+  bones, extra spine bones).
+* Blender's pose basis ``B_b^T (g_parent^T g_b) B_b`` (``B_b`` the bone's rest
+  rotation), as quaternions made continuous over time.
+* root motion: the engine root's path scaled by the ratio of leg lengths
+  (target / engine), written as the location of the bone mapped to the root.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import KinectSynthError
+from .jointmap import MAIN_CHILD, PRESET_DIR, JointMapError, _read_json, preset_names, swing
+from .naming import (ENGINE_MIRROR, JOINT_INDEX, JOINTS, canonical_bone_name, mirror_bone_name)
+from .rotations import matrix_to_quat
+
+CORE_JOINTS = ("root", "lowerback", "thorax", "head", "lhumerus", "lradius", "lwrist", "rhumerus", "rradius",
+               "rwrist", "lfemur", "ltibia", "lfoot", "rfemur", "rtibia", "rfoot")
+
+
+@dataclass
+class TargetSkeleton:
+    """A target armature's rest pose, armature space (metres as the armature has them)."""
+
+    names: list
+    parents: np.ndarray  # (B,) index of each bone's parent, -1 for none
+    heads: np.ndarray  # (B, 3)
+    tails: np.ndarray  # (B, 3)
+    rest: np.ndarray  # (B, 3, 3) bone rest rotations (Blender: matrix_local's 3x3)
+    tpose: np.ndarray | None = None  # (B, 3, 3) world rotation from the rest pose to the T-pose
+    name: str = "target"
+
+    def __post_init__(self):
+        self.parents = np.asarray(self.parents, dtype=np.int64)
+        self.heads = np.asarray(self.heads, dtype=np.float64).reshape(-1, 3)
+        self.tails = np.asarray(self.tails, dtype=np.float64).reshape(-1, 3)
+        u, _, vt = np.linalg.svd(np.asarray(self.rest, dtype=np.float64).reshape(-1, 3, 3))
+        self.rest = u @ vt
+        if self.tpose is None:
+            self.tpose = np.broadcast_to(np.eye(3), self.rest.shape).copy()
+        for b, p in enumerate(self.parents):
+            if p >= b:
+                raise KinectSynthError(f"target skeleton {self.name!r}: bones must be listed parents first "
+                                       f"({self.names[b]!r} comes before its parent)")
+
+    @property
+    def index(self) -> dict:
+        return {n: i for i, n in enumerate(self.names)}
+
+    def children(self, b: int) -> list[int]:
+        return [int(c) for c in np.flatnonzero(self.parents == b)]
+
+    def tpose_points(self):
+        """Heads and tails (B, 3) with the skeleton in its T-pose."""
+        H = np.empty_like(self.heads)
+        for b, p in enumerate(self.parents):
+            H[b] = self.heads[b] if p < 0 else H[p] + self.tpose[p] @ (self.heads[b] - self.heads[p])
+        T = H + np.einsum("bij,bj->bi", self.tpose, self.tails - self.heads)
+        return H, T
+
+    def leg_length(self, bone_map: dict) -> float | None:
+        H, _ = self.tpose_points()
+        idx = self.index
+        by_joint = {}
+        for b, j in bone_map.items():
+            by_joint.setdefault(j, idx[b])
+        out = []
+        for s in "lr":
+            chain = [s + "femur", s + "tibia", s + "foot"]
+            if all(c in by_joint for c in chain):
+                a, k, f = (H[by_joint[c]] for c in chain)
+                out.append(np.linalg.norm(k - a) + np.linalg.norm(f - k))
+        return float(np.mean(out)) if out else None
+
+    @classmethod
+    def from_bvh(cls, bvh, jmap):
+        """A BVH skeleton (in engine world axes and metres) as a target, T-pose from its joint map."""
+        from .jointmap import load_joint_map, source_rig
+
+        jmap = load_joint_map(jmap)
+        rig = source_rig(bvh, jmap)
+        A, s = rig.A, rig.scale
+        n = len(bvh.joints)
+        P = np.zeros((n, 3))
+        for i, j in enumerate(bvh.joints):
+            P[i] = j.offset + (P[j.parent] if j.parent >= 0 else 0.0)
+        heads = P @ A.T * s
+        tails = heads.copy()
+        for i, j in enumerate(bvh.joints):
+            if j.end_site is not None and np.linalg.norm(j.end_site) > 0:
+                tails[i] = heads[i] + A @ j.end_site * s
+            elif j.children:
+                tails[i] = heads[j.children[0]]
+        rest = np.broadcast_to(A, (n, 3, 3)).copy()
+        tpose = A @ rig.W @ A.T
+        return cls([j.name for j in bvh.joints], [j.parent for j in bvh.joints], heads, tails, rest, tpose,
+                   Path(bvh.path).stem)
+
+
+# --- bone maps -----------------------------------------------------------------
+
+@dataclass
+class BoneMap:
+    """Target bone names -> engine joints, as a preset gives them (before resolving on an armature)."""
+
+    name: str
+    bones: dict  # preset bone name -> engine joint
+    prefixes: tuple = ("",)  # tried in order on the armature (Rigify: DEF-, ORG-, none)
+    root_bone: str | None = None  # a ground-level root-motion bone (Unreal "root"), left in place
+    description: str = ""
+
+    @classmethod
+    def from_dict(cls, d: dict, path: str = "") -> "BoneMap":
+        where = path or d.get("name", "bone map")
+        bones = d.get("bones")
+        if not isinstance(bones, dict) or not bones:
+            raise JointMapError(f"{where}: a bone map needs a 'bones' object (target bone -> engine joint)")
+        bones = dict(bones)
+        if d.get("mirror"):
+            for b, j in list(bones.items()):
+                mb, mj = mirror_bone_name(b), ENGINE_MIRROR[j] if j in ENGINE_MIRROR else j
+                if mb != b:
+                    bones.setdefault(mb, mj)
+        bad = sorted({j for j in bones.values() if j not in JOINT_INDEX})
+        if bad:
+            raise JointMapError(f"{where}: unknown engine joints {', '.join(bad)}")
+        if "root" not in bones.values():
+            raise JointMapError(f"{where}: some bone must follow the engine root")
+        return cls(d.get("name") or Path(path).stem, bones, tuple(d.get("prefixes", [""])), d.get("root_bone"),
+                   d.get("description", ""))
+
+    def resolve(self, bone_names) -> tuple[dict, list]:
+        """(armature bone -> engine joint, preset bones not found) on an armature's bone names."""
+        names = list(bone_names)
+        exact = set(names)
+        canon = {}
+        for n in names:
+            canon.setdefault(canonical_bone_name(n), []).append(n)
+        out, missing = {}, []
+        for b, j in self.bones.items():
+            hit = None
+            for p in self.prefixes:
+                if p + b in exact:
+                    hit = p + b
+                    break
+            if hit is None:
+                cands = canon.get(canonical_bone_name(b), [])
+                # prefer the layer the preset asks for (DEF- before ORG-)
+                for p in self.prefixes:
+                    hit = next((c for c in cands if c.startswith(p) and (p or ":" in c or c.lower() == b.lower())), None)
+                    if hit:
+                        break
+                if hit is None and cands:
+                    hit = cands[0]
+            if hit is None:
+                missing.append(b)
+            else:
+                out[hit] = j
+        return out, missing
+
+
+def load_bone_map(name_or_path) -> BoneMap:
+    if isinstance(name_or_path, BoneMap):
+        return name_or_path
+    p = Path(str(name_or_path)).expanduser()
+    if not (p.suffix.lower() == ".json" and p.is_file()):
+        p = PRESET_DIR / "target" / f"{name_or_path}.json"
+        if not p.is_file():
+            raise JointMapError(f"no bone map preset or file {name_or_path!r}; presets: "
+                                f"{', '.join(preset_names('target'))}")
+    return BoneMap.from_dict(_read_json(p), str(p))
+
+
+def detect_bone_map(bone_names, presets=None) -> tuple[BoneMap, dict]:
+    """The target preset that finds the engine's core joints on these bones; (preset, resolved map)."""
+    presets = [load_bone_map(n) for n in (presets or preset_names("target"))]
+    best = None
+    for bm in presets:
+        resolved, missing = bm.resolve(bone_names)
+        covered = {j for j in resolved.values()}
+        core = sum(j in covered for j in CORE_JOINTS) / len(CORE_JOINTS)
+        score = (core, len(resolved) / max(len(bm.bones), 1))
+        if best is None or score > best[0]:
+            best = (score, bm, resolved, missing)
+    (core, _), bm, resolved, missing = best
+    if core < 1.0:
+        lacking = [j for j in CORE_JOINTS if j not in set(resolved.values())]
+        raise JointMapError(f"no bone map preset fits this armature: closest {bm.name!r} finds no bone for "
+                            f"{', '.join(lacking)}; pass a bone map file (see core/presets/target/)")
+    return bm, resolved
+
+
+# --- the retarget --------------------------------------------------------------
+
+@dataclass
+class RetargetResult:
+    bone_names: list  # bones that get keys (mapped bones and those below them)
+    quats: np.ndarray  # (T, K, 4) pose basis rotations (w, x, y, z), continuous over time
+    root_bone: str  # the bone that gets the location keys
+    location: np.ndarray  # (T, 3) its pose basis location
+    scale: float  # target / engine leg length
+    world_rotations: np.ndarray = field(repr=False, default=None)  # (T, B, 3, 3) g_b for every bone
+
+
+def _alignment(target: TargetSkeleton, mapping: dict, skeleton) -> np.ndarray:
+    """C_b (B, 3, 3) for every bone (identity for unmapped ones)."""
+    H, Tl = target.tpose_points()
+    eng = skeleton.rest_positions()
+    idx = target.index
+    by_bone = {idx[b]: JOINT_INDEX[j] for b, j in mapping.items()}
+    C = target.tpose.copy()
+
+    def chain(j):
+        out, c = [], MAIN_CHILD.get(JOINTS[j])
+        while c is not None:
+            out.append(JOINT_INDEX[c])
+            c = MAIN_CHILD.get(c)
+        return out
+
+    for b, j in by_bone.items():
+        if JOINTS[j] == "root":
+            continue
+        below = chain(j)
+        # the nearest mapped descendant bone whose joint continues j's chain
+        found, stack = None, list(target.children(b))
+        best = None
+        while stack:
+            c = stack.pop(0)
+            jc = by_bone.get(c)
+            if jc is None:
+                stack += target.children(c)
+                continue
+            if jc in below and (best is None or below.index(jc) < best):
+                best, found = below.index(jc), c
+        if found is not None:
+            t_dir = H[found] - H[b]
+            e_dir = eng[by_bone[found]] - eng[j]
+        else:
+            t_dir = Tl[b] - H[b]
+            last = below[-1] if below else j
+            e_dir = eng[last] + skeleton.bone_vectors[last] - eng[j]
+        C[b] = swing(t_dir, e_dir) @ target.tpose[b]
+    return C
+
+
+def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "auto") -> RetargetResult:
+    """Bone rotations (and root location) that put ``target`` in the poses of an engine ``motion``."""
+    if isinstance(bone_map, BoneMap):
+        mapping, missing = bone_map.resolve(target.names)
+    else:
+        mapping = dict(bone_map)
+    unknown = [b for b in mapping if b not in target.index]
+    if unknown:
+        raise KinectSynthError(f"bone map names bones the armature lacks: {', '.join(unknown[:6])}")
+    roots = [b for b, j in mapping.items() if j == "root"]
+    if not roots:
+        raise KinectSynthError("the bone map has no bone for the engine root")
+    idx = target.index
+    root_b = min((idx[b] for b in roots))
+    by_bone = {idx[b]: JOINT_INDEX[j] for b, j in mapping.items()}
+
+    if scale == "auto":
+        lt = target.leg_length(mapping)
+        scale = lt / engine_leg_length(motion.skeleton) if lt else 1.0
+    scale = float(scale)
+
+    _, G = motion.skeleton.fk(motion.root_pos, motion.rotvecs, return_rotations=True)
+    C = _alignment(target, mapping, motion.skeleton)
+    T, B = len(motion), len(target.names)
+    g = np.empty((T, B, 3, 3))
+    active = np.zeros(B, dtype=bool)  # bones at or below a mapped bone
+    for b, p in enumerate(target.parents):
+        if b in by_bone:
+            g[:, b] = G[:, by_bone[b]] @ C[b]
+            active[b] = True
+        elif p >= 0:
+            g[:, b] = g[:, p]
+            active[b] = active[p]
+        else:
+            g[:, b] = np.eye(3)
+    gp = np.empty_like(g)
+    for b, p in enumerate(target.parents):
+        gp[:, b] = g[:, p] if p >= 0 else np.eye(3)
+    L = np.swapaxes(gp, -1, -2) @ g
+    basis = np.swapaxes(target.rest, -1, -2)[None] @ L @ target.rest[None]
+    keep = np.flatnonzero(active)
+    q = continuous_quats(matrix_to_quat(basis[:, keep]))
+    p = motion.root_pos * scale
+    loc = (p - target.heads[root_b]) @ target.rest[root_b]  # B^T (p - head) per frame
+    return RetargetResult([target.names[b] for b in keep], q, target.names[root_b], loc, scale, g)
+
+
+def engine_leg_length(skeleton) -> float:
+    """Hip to knee to ankle bone lengths (mean of both legs), as :meth:`TargetSkeleton.leg_length` measures."""
+    p = skeleton.rest_positions()
+    out = []
+    for s in "lr":
+        a, k, f = (p[JOINT_INDEX[s + n]] for n in ("femur", "tibia", "foot"))
+        out.append(np.linalg.norm(k - a) + np.linalg.norm(f - k))
+    return float(np.mean(out))
+
+
+def continuous_quats(q: np.ndarray) -> np.ndarray:
+    """Quaternions (T, ..., 4) with w >= 0 on the first frame and no sign flips over time."""
+    q = np.array(q, dtype=np.float64, copy=True)
+    q *= np.where(q[:1, ..., :1] < 0, -1.0, 1.0)
+    if len(q) > 1:
+        d = np.einsum("t...i,t...i->t...", q[1:], q[:-1])
+        flips = np.concatenate([np.ones((1,) + d.shape[1:]), np.cumprod(np.where(d < 0, -1.0, 1.0), axis=0)])
+        q *= flips[..., None]
+    return q
+
+
+def target_fk(target: TargetSkeleton, result: RetargetResult) -> np.ndarray:
+    """Posed bone head positions (T, B, 3) in armature space, from a retarget's world rotations."""
+    g = result.world_rotations
+    T, B = g.shape[:2]
+    r = target.index[result.root_bone]
+    P = np.empty((T, B, 3))
+    for b, p in enumerate(target.parents):
+        if p < 0:
+            P[:, b] = target.heads[b]
+        else:
+            P[:, b] = P[:, p] + np.einsum("tij,j->ti", g[:, p], target.heads[b] - target.heads[p])
+        if b == r:
+            base = P[:, p] if p >= 0 else 0.0
+            par_g = g[:, p] if p >= 0 else np.eye(3)
+            rel = target.heads[b] - (target.heads[p] if p >= 0 else 0.0)
+            # location basis is in the bone's rest frame, under its (unposed) parent
+            P[:, b] = base + np.einsum("...ij,...j->...i", par_g, rel + result.location @ target.rest[b].T)
+    return P
+
+
+def quats_to_matrices(q):
+    from .rotations import quat_to_matrix
+
+    return quat_to_matrix(q)

@@ -1,0 +1,322 @@
+"""Retargeting engine takes onto other armatures: Bandai round trip, Rigify and Mixamo rigs, detection."""
+
+import numpy as np
+import pytest
+
+from conftest import require_data
+from kinect_synth_addon.core.bvh import parse_bvh
+from kinect_synth_addon.core.errors import KinectSynthError
+from kinect_synth_addon.core.jointmap import JointMapError, load_joint_map, map_bvh, source_positions
+from kinect_synth_addon.core.motion import load_motion
+from kinect_synth_addon.core.naming import JOINT_INDEX
+from kinect_synth_addon.core.retarget import (BoneMap, TargetSkeleton, detect_bone_map, load_bone_map, retarget,
+                                              target_fk)
+from kinect_synth_addon.core.rotations import quat_to_matrix, rotvec_to_matrix
+
+BANDAI1 = ("mocap", "bandai", "dataset-1", "data")
+BANDAI2 = ("mocap", "bandai", "dataset-2", "data")
+DAZ = ("mocap", "cmu-daz", "SheffieldML-GPmat-bvh")
+CMU_BVH = ("mocap", "cmu", "bvh")
+MAJOR = ("root", "lfemur", "ltibia", "lfoot", "rfemur", "rtibia", "rfoot", "upperback", "thorax", "lowerneck", "head",
+         "lhumerus", "lradius", "lwrist", "rhumerus", "rradius", "rwrist")
+
+
+@pytest.mark.parametrize("parts", [BANDAI1 + ("dataset-1_walk_normal_001.bvh",),
+                                   BANDAI1 + ("dataset-1_punch_normal_001.bvh",),
+                                   BANDAI2 + ("dataset-2_run_exhausted_001.bvh",)])
+def test_bandai_round_trip_within_a_centimetre(parts):
+    path = require_data(*parts)
+    bvh = parse_bvh(path)
+    jm = load_joint_map("bandai")
+    motion = map_bvh(bvh, jm)  # into the 87-DOF rig
+    target = TargetSkeleton.from_bvh(bvh, jm)  # a Bandai-skeleton armature
+    back = {s: j for j, s in jm.joints.items() if s}
+    res = retarget(motion, target, back)
+    assert abs(res.scale - 1.0) < 1e-9
+    P = target_fk(target, res)
+    Ps, idx = source_positions(bvh, jm)
+    for j in MAJOR:
+        if j in idx:
+            err = np.linalg.norm(P[:, idx[j]] - Ps[:, idx[j]], axis=-1).max()
+            assert err < 0.01, (j, err)
+    # the basis rotations are the file's own channel rotations again
+    from kinect_synth_addon.core.bvh import joint_rotations
+
+    k = res.bone_names.index("UpperLeg_L")
+    R = quat_to_matrix(res.quats[:, k])
+    np.testing.assert_allclose(R, joint_rotations(bvh, bvh.joints[bvh.index("UpperLeg_L")]), atol=1e-6)
+
+
+# --- programmatic target armatures ---------------------------------------------
+
+def bone_frame(head, tail, roll):
+    """A Blender-style bone rest rotation: Y along the bone, X/Z turned by ``roll``."""
+    y = np.asarray(tail, float) - np.asarray(head, float)
+    y /= np.linalg.norm(y)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(y[2]) < 0.9 else np.array([0.0, -1.0, 0.0])
+    x = np.cross(y, ref)
+    x /= np.linalg.norm(x)
+    z = np.cross(x, y)
+    c, s = np.cos(roll), np.sin(roll)
+    x, z = c * x + s * z, -s * x + c * z
+    return np.stack([x, y, z], axis=1)
+
+
+def humanoid(names, height=1.8, arm_drop_deg=0.0, legs_apart=0.0, extra=()):
+    """Rest heads/tails of a human in armature space (Z up, facing -Y, left +X).
+
+    ``names``: our logical bones -> the rig's bone names; ``arm_drop_deg`` lowers the arms
+    (45 = an A-pose), ``extra`` adds (name, parent logical, fraction) twist bones."""
+    k = height / 1.8
+    pts = {
+        "hips": (0, 0.0, 1.0), "spine1": (0, 0.01, 1.1), "spine2": (0, 0.015, 1.22), "chest": (0, 0.01, 1.35),
+        "neck": (0, 0.0, 1.52), "neck2": (0, -0.01, 1.58), "head": (0, -0.02, 1.64), "head_top": (0, -0.02, 1.82),
+        "thigh.L": (0.1, 0.0, 0.95), "shin.L": (0.1 + legs_apart, -0.01, 0.52), "foot.L": (0.1 + 2 * legs_apart, 0.02, 0.09),
+        "toe.L": (0.1 + 2 * legs_apart, -0.11, 0.02), "toe_end.L": (0.1 + 2 * legs_apart, -0.18, 0.02),
+        "shoulder.L": (0.03, 0.0, 1.47), "upper_arm.L": (0.19, 0.02, 1.47),
+    }
+    a = np.radians(arm_drop_deg)
+    d = np.array([np.cos(a), 0.0, -np.sin(a)])
+    ua = np.array(pts["upper_arm.L"], float)
+    pts["forearm.L"] = tuple(ua + 0.29 * d)
+    pts["hand.L"] = tuple(ua + 0.55 * d)
+    pts["fingers.L"] = tuple(ua + 0.64 * d)
+    pts["fingers2.L"] = tuple(ua + 0.68 * d)
+    pts["fingers_end.L"] = tuple(ua + 0.72 * d)
+    pts["thumb.L"] = tuple(ua + 0.57 * d + np.array([0, -0.03, 0]))
+    pts["thumb_end.L"] = tuple(ua + 0.61 * d + np.array([0, -0.05, 0]))
+    for n in list(pts):
+        if n.endswith(".L"):
+            x, y, z = pts[n]
+            pts[n[:-2] + ".R"] = (-x, y, z)
+    chain = [  # logical bone, parent, head point, tail point
+        ("hips", None, "hips", "spine1"), ("spine1", "hips", "spine1", "spine2"), ("spine2", "spine1", "spine2", "chest"),
+        ("chest", "spine2", "chest", "neck"), ("neck", "chest", "neck", "neck2"), ("neck2", "neck", "neck2", "head"),
+        ("head", "neck2", "head", "head_top"),
+    ]
+    for s in "LR":
+        chain += [
+            (f"thigh.{s}", "hips", f"thigh.{s}", f"shin.{s}"), (f"shin.{s}", f"thigh.{s}", f"shin.{s}", f"foot.{s}"),
+            (f"foot.{s}", f"shin.{s}", f"foot.{s}", f"toe.{s}"), (f"toe.{s}", f"foot.{s}", f"toe.{s}", f"toe_end.{s}"),
+            (f"shoulder.{s}", "chest", f"shoulder.{s}", f"upper_arm.{s}"),
+            (f"upper_arm.{s}", f"shoulder.{s}", f"upper_arm.{s}", f"forearm.{s}"),
+            (f"forearm.{s}", f"upper_arm.{s}", f"forearm.{s}", f"hand.{s}"),
+            (f"hand.{s}", f"forearm.{s}", f"hand.{s}", f"fingers.{s}"),
+            (f"fingers.{s}", f"hand.{s}", f"fingers.{s}", f"fingers2.{s}"),
+            (f"fingers2.{s}", f"fingers.{s}", f"fingers2.{s}", f"fingers_end.{s}"),
+            (f"thumb.{s}", f"hand.{s}", f"thumb.{s}", f"thumb_end.{s}"),
+        ]
+    out_names, parents, heads, tails = [], [], [], []
+    logical_index = {}
+    rng = np.random.default_rng(7)
+    for logical, parent, h, t in chain:
+        if logical not in names:
+            continue
+        logical_index[logical] = len(out_names)
+        out_names.append(names[logical])
+        while parent is not None and parent not in logical_index:  # a rig without this bone: its parent's
+            parent = next(c[1] for c in chain if c[0] == parent)
+        parents.append(logical_index[parent] if parent else -1)
+        heads.append(np.array(pts[h]) * k)
+        tails.append(np.array(pts[t]) * k)
+        for ename, elog, frac in extra:  # a twist bone on the second half of this bone
+            if elog == logical:
+                mid = heads[-1] + frac * (tails[-1] - heads[-1])
+                out_names.append(ename)
+                parents.append(logical_index[logical])
+                heads.append(mid)
+                tails.append(tails[-2])
+                tails[-2] = mid.copy()
+                logical_index[ename] = len(out_names) - 1
+    rest = [bone_frame(h, t, rng.uniform(-np.pi, np.pi)) for h, t in zip(heads, tails)]
+    return TargetSkeleton(out_names, parents, heads, tails, rest, name="humanoid")
+
+
+RIGIFY_NAMES = {"hips": "DEF-spine", "spine1": "DEF-spine.001", "spine2": "DEF-spine.002", "chest": "DEF-spine.003",
+                "neck": "DEF-spine.004", "neck2": "DEF-spine.005", "head": "DEF-spine.006"}
+MIXAMO_NAMES = {"hips": "mixamorig:Hips", "spine1": "mixamorig:Spine", "spine2": "mixamorig:Spine1",
+                "chest": "mixamorig:Spine2", "neck": "mixamorig:Neck", "head": "mixamorig:Head"}
+for _s, _side in (("L", "Left"), ("R", "Right")):
+    RIGIFY_NAMES.update({f"{b}.{_s}": f"DEF-{b}.{_s}" for b in ("thigh", "shin", "foot", "toe", "shoulder", "upper_arm",
+                                                                   "forearm", "hand")})
+    RIGIFY_NAMES.update({f"fingers.{_s}": f"DEF-f_middle.01.{_s}", f"fingers2.{_s}": f"DEF-f_middle.02.{_s}",
+                         f"thumb.{_s}": f"DEF-thumb.01.{_s}"})
+    MIXAMO_NAMES.update({f"thigh.{_s}": f"mixamorig:{_side}UpLeg", f"shin.{_s}": f"mixamorig:{_side}Leg",
+                         f"foot.{_s}": f"mixamorig:{_side}Foot", f"toe.{_s}": f"mixamorig:{_side}ToeBase",
+                         f"shoulder.{_s}": f"mixamorig:{_side}Shoulder", f"upper_arm.{_s}": f"mixamorig:{_side}Arm",
+                         f"forearm.{_s}": f"mixamorig:{_side}ForeArm", f"hand.{_s}": f"mixamorig:{_side}Hand",
+                         f"fingers.{_s}": f"mixamorig:{_side}HandMiddle1",
+                         f"fingers2.{_s}": f"mixamorig:{_side}HandMiddle2", f"thumb.{_s}": f"mixamorig:{_side}HandThumb1"})
+RIGIFY_TWIST = [(f"DEF-{b}.{s}.001", f"{b}.{s}", 0.5) for b in ("thigh", "shin", "upper_arm", "forearm") for s in "LR"]
+
+
+def rigify_rig():
+    return humanoid(RIGIFY_NAMES, height=1.9, arm_drop_deg=40.0, extra=RIGIFY_TWIST)  # A-pose, twist bones
+
+
+def mixamo_rig():
+    return humanoid(MIXAMO_NAMES, height=1.6)  # T-pose, smaller
+
+
+EFFECTORS = {  # end effector: (engine base joint, engine tip joint, rig base bone, rig tip bone)
+    "left hand": ("lhumerus", "lwrist", "upper_arm.L", "hand.L"),
+    "right hand": ("rhumerus", "rwrist", "upper_arm.R", "hand.R"),
+    "left foot": ("lfemur", "lfoot", "thigh.L", "foot.L"),
+    "right foot": ("rfemur", "rfoot", "thigh.R", "foot.R"),
+    "head": ("root", "head", "hips", "head"),
+}
+
+
+def take(name):
+    if name == "cmu":
+        return load_motion(require_data(*CMU_BVH, "02_01.bvh"))
+    if name == "bandai":
+        return load_motion(require_data(*BANDAI1, "dataset-1_kick_normal_001.bvh"))
+    return load_motion(require_data(*DAZ, "10_01.bvh"))
+
+
+@pytest.mark.parametrize("rig_name", ["rigify", "mixamo"])
+@pytest.mark.parametrize("clip", ["cmu", "bandai", "daz"])
+def test_end_effectors_follow_the_source(rig_name, clip):
+    rig = rigify_rig() if rig_name == "rigify" else mixamo_rig()
+    names = RIGIFY_NAMES if rig_name == "rigify" else MIXAMO_NAMES
+    bm, mapping = detect_bone_map(rig.names)
+    assert bm.name == rig_name
+    m = take(clip)
+    res = retarget(m, rig, bm)
+    P = target_fk(rig, res)
+    E = m.positions()
+    idx = rig.index
+    s = res.scale
+    assert 0.5 < s < 1.5
+    root_t = P[:, idx[names["hips"]]]
+    root_e = E[:, 0]
+    # the root follows the take's path, scaled
+    np.testing.assert_allclose(root_t, root_e * s, atol=1e-6)
+    rest_t = rig.tpose_points()[0]
+    rest_e = m.skeleton.rest_positions()
+    worst = {}
+    for what, (eb, et, tb, tt) in EFFECTORS.items():
+        # each effector relative to its limb's base, in units of that limb's rest length on each rig
+        lt = np.linalg.norm(rest_t[idx[names[tt]]] - rest_t[idx[names[tb]]])
+        le = np.linalg.norm(rest_e[JOINT_INDEX[et]] - rest_e[JOINT_INDEX[eb]])
+        pt = (P[:, idx[names[tt]]] - P[:, idx[names[tb]]]) / lt
+        pe = (E[:, JOINT_INDEX[et]] - E[:, JOINT_INDEX[eb]]) / le
+        err = np.linalg.norm(pt - pe, axis=-1)
+        worst[what] = float(err.max())
+        # within 15% of the limb (the rigs' elbow/knee proportions differ from the take's)
+        assert err.max() < 0.15, (rig_name, clip, what, err.max())
+        assert np.median(err) < 0.06, (rig_name, clip, what, np.median(err))
+    print(rig_name, clip, "effector error / limb length:", {k: round(v, 3) for k, v in worst.items()})
+
+
+@pytest.mark.parametrize("rig_name", ["rigify", "mixamo"])
+def test_no_bone_flips(rig_name):
+    """Every mapped bone points where its engine segment points; knees and elbows bend the same way."""
+    rig = rigify_rig() if rig_name == "rigify" else mixamo_rig()
+    names = RIGIFY_NAMES if rig_name == "rigify" else MIXAMO_NAMES
+    bm, _ = detect_bone_map(rig.names)
+    m = take("daz")  # soccer kicks: big knee and hip angles
+    res = retarget(m, rig, bm)
+    P = target_fk(rig, res)
+    E = m.positions()
+    idx = rig.index
+    for a, b, c, ja, jb, jc in (("thigh.L", "shin.L", "foot.L", "lfemur", "ltibia", "lfoot"),
+                                ("thigh.R", "shin.R", "foot.R", "rfemur", "rtibia", "rfoot"),
+                                ("upper_arm.L", "forearm.L", "hand.L", "lhumerus", "lradius", "lwrist"),
+                                ("upper_arm.R", "forearm.R", "hand.R", "rhumerus", "rradius", "rwrist")):
+        ta, tb, tc = (P[:, idx[names[x]]] for x in (a, b, c))
+        ea, eb, ec = (E[:, JOINT_INDEX[x]] for x in (ja, jb, jc))
+        for (t0, t1), (e0, e1) in (((ta, tb), (ea, eb)), ((tb, tc), (eb, ec))):
+            dt, de = t1 - t0, e1 - e0
+            cos = np.einsum("ti,ti->t", dt, de) / (np.linalg.norm(dt, axis=1) * np.linalg.norm(de, axis=1))
+            assert cos.min() > 0.97, (rig_name, a, cos.min())
+        nt = np.cross(tb - ta, tc - tb)
+        ne = np.cross(eb - ea, ec - eb)
+        bent = np.linalg.norm(ne, axis=1) > 0.3 * np.linalg.norm(eb - ea, axis=1) * np.linalg.norm(ec - eb, axis=1)
+        cos = np.einsum("ti,ti->t", nt, ne)[bent] / (np.linalg.norm(nt, axis=1) * np.linalg.norm(ne, axis=1))[bent]
+        assert bent.sum() > 10 and cos.min() > 0.9, (rig_name, a, cos.min())
+    # keys are continuous: no quaternion sign flips frame to frame
+    d = np.einsum("tbi,tbi->tb", res.quats[1:], res.quats[:-1])
+    assert d.min() > 0
+    # twist bones follow their limb
+    if rig_name == "rigify":
+        g = res.world_rotations
+        np.testing.assert_allclose(g[:, idx["DEF-thigh.L.001"]] @ np.swapaxes(g[:, idx["DEF-thigh.L"]], -1, -2) @
+                                   g[:, idx["DEF-thigh.L"]], g[:, idx["DEF-thigh.L.001"]], atol=1e-9)
+
+
+def test_rest_pose_lands_on_the_engine_rest():
+    """An A-pose Rigify rig retargeted at the engine's rest pose has its arms raised to the engine's."""
+    rig = rigify_rig()
+    bm, _ = detect_bone_map(rig.names)
+    m = take("cmu").slice(0, 2)
+    m.rotvecs[:] = 0.0
+    res = retarget(m, rig, bm)
+    P = target_fk(rig, res)
+    idx = rig.index
+    arm = P[0, idx["DEF-hand.L"]] - P[0, idx["DEF-upper_arm.L"]]
+    skel = m.skeleton.rest_positions()
+    ref = skel[JOINT_INDEX["lwrist"]] - skel[JOINT_INDEX["lhumerus"]]
+    cos = arm @ ref / np.linalg.norm(arm) / np.linalg.norm(ref)
+    assert cos > 0.999
+
+
+def test_bone_map_detection_and_resolution():
+    rig = rigify_rig()
+    bm, mapping = detect_bone_map(rig.names)
+    assert bm.name == "rigify"
+    assert mapping["DEF-thigh.R"] == "rfemur" and mapping["DEF-upper_arm.R.001"] == "rhumerus"
+    # ORG- names are taken when there are no DEF- bones; bare metarig names too
+    for prefix in ("ORG-", ""):
+        names = [n.replace("DEF-", prefix) for n in rig.names]
+        bm2, mapping2 = detect_bone_map(names)
+        assert bm2.name == "rigify" and mapping2[prefix + "spine"] == "root"
+    # DEF- wins over ORG- when both exist
+    both, _ = load_bone_map("rigify").resolve(rig.names + [n.replace("DEF-", "ORG-") for n in rig.names])
+    assert "DEF-spine" in both and "ORG-spine" not in both
+    m_rig = mixamo_rig()
+    bm3, mapping3 = detect_bone_map(m_rig.names)
+    assert bm3.name == "mixamo" and mapping3["mixamorig:RightUpLeg"] == "rfemur"
+    # another namespace (mixamorig1:) still resolves
+    bm4, mapping4 = detect_bone_map([n.replace("mixamorig:", "mixamorig1:") for n in m_rig.names])
+    assert bm4.name == "mixamo" and mapping4["mixamorig1:Hips"] == "root"
+    ue = ["root", "pelvis", "spine_01", "spine_02", "spine_03", "neck_01", "head"] + [
+        f"{b}_{s}" for s in "lr" for b in ("clavicle", "upperarm", "lowerarm", "hand", "thigh", "calf", "foot", "ball")]
+    bm5, mapping5 = detect_bone_map(ue)
+    assert bm5.name == "unreal" and "root" not in mapping5 and mapping5["pelvis"] == "root"
+    with pytest.raises(JointMapError, match="no bone map preset fits"):
+        detect_bone_map(["Bone", "Bone.001", "Bone.002"])
+
+
+def test_unreal_root_bone_stays_and_pelvis_moves():
+    ue_names = {"hips": "pelvis", "spine1": "spine_01", "spine2": "spine_02", "chest": "spine_03", "neck": "neck_01",
+                "head": "head"}
+    for s, t in (("L", "l"), ("R", "r")):
+        ue_names.update({f"thigh.{s}": f"thigh_{t}", f"shin.{s}": f"calf_{t}", f"foot.{s}": f"foot_{t}",
+                         f"toe.{s}": f"ball_{t}", f"shoulder.{s}": f"clavicle_{t}", f"upper_arm.{s}": f"upperarm_{t}",
+                         f"forearm.{s}": f"lowerarm_{t}", f"hand.{s}": f"hand_{t}"})
+    rig = humanoid(ue_names, arm_drop_deg=45.0)
+    # a ground-level root bone above the pelvis
+    rig = TargetSkeleton(["root"] + rig.names, [-1] + [p + 1 if p >= 0 else 0 for p in rig.parents],
+                         np.vstack([[0, 0, 0], rig.heads]), np.vstack([[0, 0.2, 0], rig.tails]),
+                         np.concatenate([np.eye(3)[None], rig.rest]), name="ue")
+    bm, mapping = detect_bone_map(rig.names)
+    m = take("bandai")
+    res = retarget(m, rig, bm)
+    assert res.root_bone == "pelvis" and "root" not in res.bone_names
+    P = target_fk(rig, res)
+    np.testing.assert_allclose(P[:, 0], 0.0)
+    np.testing.assert_allclose(P[:, rig.index["pelvis"]], m.root_pos * res.scale, atol=1e-6)
+
+
+def test_bad_bone_maps(tmp_path):
+    with pytest.raises(JointMapError, match="unknown engine joints"):
+        BoneMap.from_dict({"bones": {"Hips": "root", "Arm": "elbow"}})
+    with pytest.raises(JointMapError, match="engine root"):
+        BoneMap.from_dict({"bones": {"Arm": "lhumerus"}})
+    with pytest.raises(JointMapError, match="presets"):
+        load_bone_map("no_such_rig")
+    rig = mixamo_rig()
+    with pytest.raises(KinectSynthError, match="lacks"):
+        retarget(take("cmu").slice(0, 3), rig, {"NotABone": "root"})
