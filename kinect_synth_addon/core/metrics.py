@@ -38,9 +38,27 @@ def canonical_euler(rotvecs: np.ndarray) -> np.ndarray:
     return zyx[..., ::-1]
 
 
+def equivalent_euler(e: np.ndarray) -> np.ndarray:
+    """The other Euler triple of the same rotations: for ``M = Rz Ry Rx``,
+    (rx, ry, rz) and (rx + 180, 180 - ry, rz + 180) are one rotation."""
+    e = np.asarray(e, dtype=np.float64)
+    return wrap_deg(np.stack([e[..., 0] + 180.0, 180.0 - e[..., 1], e[..., 2] + 180.0], axis=-1))
+
+
 def euler_error(gt_rv, out_rv) -> np.ndarray:
-    """(T, 29, 3) absolute wrapped Euler differences, degrees."""
-    return np.abs(wrap_deg(canonical_euler(out_rv) - canonical_euler(gt_rv)))
+    """(T, 29, 3) absolute wrapped Euler differences, degrees.
+
+    Per joint, the output's canonical triple or its equivalent (see
+    :func:`equivalent_euler`), whichever is closer to the ground truth's: a
+    rotation whose middle angle crosses +-90 degrees (a 1-DOF ``ry`` wrist at
+    91 against 89) is a small error, not a 180-degree flip of the other two.
+    """
+    g = canonical_euler(gt_rv)
+    o = canonical_euler(out_rv)
+    d1 = np.abs(wrap_deg(o - g))
+    d2 = np.abs(wrap_deg(equivalent_euler(o) - g))
+    use2 = d2.sum(axis=-1) < d1.sum(axis=-1)
+    return np.where(use2[..., None], d2, d1)
 
 
 def geodesic_error(gt_rv, out_rv) -> np.ndarray:
