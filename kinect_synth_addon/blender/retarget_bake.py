@@ -1,0 +1,100 @@
+"""Bake an engine take onto the user's own armature through a bone map.
+
+Reads the armature's rest pose (``bone.matrix_local``, ``head_local``,
+``tail_local``), lets :mod:`core.retarget` do the maths, and writes every
+key in bulk through :mod:`.bake` (``ActionChannels`` + ``write_keys``): one
+quaternion per mapped bone per frame plus the root bone's location, as plain
+keyframes (no constraints are added).
+
+A linked character must have a library override (Object > Library Override >
+Make): keys go on the override's own Action; a plain linked object cannot be
+animated and is refused with a clear error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..core.errors import KinectSynthError
+from ..core.retarget import TargetSkeleton, detect_bone_map, load_bone_map, retarget
+from .bake import ActionChannels, BakeResult, write_keys
+from .convert import _escape
+
+
+def read_target(obj) -> TargetSkeleton:
+    """An armature object's rest pose as a :class:`TargetSkeleton` (bones parents first)."""
+    if obj is None or obj.type != "ARMATURE":
+        raise KinectSynthError("the retarget target must be an armature object")
+    bones = list(obj.data.bones)
+    if not bones:
+        raise KinectSynthError(f"armature {obj.name!r} has no bones")
+
+    def depth(b):
+        d = 0
+        while b.parent is not None:
+            b, d = b.parent, d + 1
+        return d
+
+    bones.sort(key=depth)  # stable: parents before children
+    index = {b.name: i for i, b in enumerate(bones)}
+    parents = [index[b.parent.name] if b.parent is not None else -1 for b in bones]
+    heads = np.array([tuple(b.head_local) for b in bones])
+    tails = np.array([tuple(b.tail_local) for b in bones])
+    rest = np.array([[list(r) for r in b.matrix_local.to_3x3()] for b in bones])
+    return TargetSkeleton([b.name for b in bones], parents, heads, tails, rest, name=obj.name)
+
+
+def check_animatable(obj):
+    if obj.library is not None and obj.override_library is None:
+        raise KinectSynthError(
+            f"{obj.name!r} is linked from {obj.library.filepath!r} and cannot be keyed: make a library override "
+            f"first (Object > Library Override > Make)")
+
+
+def resolve_map(obj, bone_map=None):
+    """(preset, resolved armature bone -> engine joint) for a preset name, JSON file or auto-detection."""
+    names = obj.data.bones.keys()
+    if bone_map in (None, "", "auto", "AUTO"):
+        return detect_bone_map(names)
+    bm = load_bone_map(bone_map)
+    resolved, missing = bm.resolve(names)
+    if "root" not in resolved.values():
+        raise KinectSynthError(f"bone map {bm.name!r} finds no bone for the engine root on {obj.name!r} "
+                               f"(missing {', '.join(missing[:6])})")
+    return bm, resolved
+
+
+def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, frame_start: int = 1,
+                    fps: float | None = None, assign: bool = True, fake_user: bool = True) -> BakeResult:
+    """Retarget an engine :class:`Motion` onto armature ``obj`` and bake it as a new Action."""
+    check_animatable(obj)
+    if fps and motion.fps and abs(fps - motion.fps) > 1e-6:
+        motion = motion.resampled(fps)
+    if len(motion) == 0:
+        raise KinectSynthError("nothing to bake: the take has no frames")
+    bm, mapping = resolve_map(obj, bone_map)
+    target = read_target(obj)
+    res = retarget(motion, target, mapping)
+    for name in res.bone_names:
+        obj.pose.bones[name].rotation_mode = "QUATERNION"
+    curves = []
+    for k, name in enumerate(res.bone_names):
+        path = f'pose.bones["{_escape(name)}"].rotation_quaternion'
+        for i in range(4):
+            curves.append((path, i, name, res.quats[:, k, i]))
+    path = f'pose.bones["{_escape(res.root_bone)}"].location'
+    for i in range(3):
+        curves.append((path, i, res.root_bone, res.location[:, i]))
+    frames = frame_start + np.arange(len(motion), dtype=np.float64)
+    import bpy
+
+    action = bpy.data.actions.new(action_name or (motion.name or "KinectSynthTake") + "_" + bm.name)
+    action.use_fake_user = fake_user
+    channels = ActionChannels(action, obj)
+    write_keys(channels, curves, frames)
+    action["kinect_synth_source"] = motion.source or motion.name
+    action["kinect_synth_bone_map"] = bm.name
+    action["kinect_synth_scale"] = float(res.scale)
+    if assign:
+        channels.assign(obj)
+    return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves))

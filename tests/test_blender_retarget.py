@@ -1,0 +1,145 @@
+"""Baking retargeted takes onto Rigify- and Mixamo-named armatures with the bpy module, incl. a linked override."""
+
+import os
+
+import numpy as np
+import pytest
+
+from conftest import require_data
+from kinect_synth_addon.core.errors import KinectSynthError
+from kinect_synth_addon.core.motion import load_motion
+from kinect_synth_addon.core.naming import JOINT_INDEX
+from kinect_synth_addon.core.retarget import retarget, target_fk
+from test_retarget import MIXAMO_NAMES, RIGIFY_NAMES, mixamo_rig, rigify_rig
+
+BANDAI_KICK = ("mocap", "bandai", "dataset-1", "data", "dataset-1_kick_normal_001.bvh")
+DAZ = ("mocap", "cmu-daz", "SheffieldML-GPmat-bvh", "11_01.bvh")
+
+
+@pytest.fixture(scope="module")
+def bpy(tmp_path_factory):
+    os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))
+    try:
+        import bpy as _bpy
+    except ImportError:
+        if os.environ.get("CI"):
+            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
+        pytest.skip("the bpy module is not installed")
+    return _bpy
+
+
+@pytest.fixture
+def scene(bpy):
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    return bpy.context.scene
+
+
+def build_armature(bpy, skel, name):
+    """A real armature with the skeleton's bones (heads, tails, and rolls as the skeleton's rest frames)."""
+    arm = bpy.data.armatures.new(name)
+    obj = bpy.data.objects.new(name, arm)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    ebs = []
+    from mathutils import Matrix
+
+    for i, n in enumerate(skel.names):
+        eb = arm.edit_bones.new(n)
+        eb.head = skel.heads[i].tolist()
+        eb.tail = skel.tails[i].tolist()
+        m = Matrix([list(r) for r in skel.rest[i]]).to_4x4()
+        m.translation = skel.heads[i].tolist()
+        eb.matrix = m
+        eb.length = float(np.linalg.norm(skel.tails[i] - skel.heads[i]))
+        ebs.append(eb)
+    for i, p in enumerate(skel.parents):
+        if p >= 0:
+            ebs[i].parent = ebs[p]
+    bpy.ops.object.mode_set(mode="OBJECT")
+    return obj
+
+
+def posed_heads(bpy, obj, names, frames):
+    out = np.empty((len(frames), len(names), 3))
+    for k, f in enumerate(frames):
+        bpy.context.scene.frame_set(int(f))
+        for i, n in enumerate(names):
+            out[k, i] = tuple(obj.pose.bones[n].head)
+    return out
+
+
+@pytest.mark.parametrize("rig_name", ["rigify", "mixamo"])
+def test_bake_onto_named_rigs_matches_the_retarget(scene, bpy, rig_name):
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted, read_target
+
+    skel = rigify_rig() if rig_name == "rigify" else mixamo_rig()
+    names = RIGIFY_NAMES if rig_name == "rigify" else MIXAMO_NAMES
+    obj = build_armature(bpy, skel, rig_name.title() + "Rig")
+    target = read_target(obj)
+    assert set(target.names) == set(skel.names)
+    m = load_motion(require_data(*BANDAI_KICK))
+    res = bake_retargeted(obj, m, bone_map=None if rig_name == "mixamo" else "rigify")  # auto-detect for Mixamo
+    assert res.action["kinect_synth_bone_map"] == rig_name
+    assert res.frame_end - res.frame_start + 1 == len(m)
+    # plain keys, nothing left behind
+    assert all(len(pb.constraints) == 0 for pb in obj.pose.bones)
+    ref = retarget(m, target, __import__("kinect_synth_addon.core.retarget", fromlist=["x"]).detect_bone_map(
+        target.names)[1])
+    expect = target_fk(target, ref)
+    frames = np.linspace(0, len(m) - 1, 6).astype(int)
+    got = posed_heads(bpy, obj, target.names, frames + res.frame_start)
+    np.testing.assert_allclose(got, expect[frames], atol=2e-4)
+    # end effectors follow the take, scaled by the size ratio
+    E = m.positions()
+    for bone, joint in (("hand.L", "lwrist"), ("foot.R", "rfoot"), ("head", "head")):
+        k = target.index[names[bone]]
+        pt = (got[:, k] - got[:, target.index[names["hips"]]]) / ref.scale
+        pe = E[frames, JOINT_INDEX[joint]] - E[frames, 0]
+        assert np.linalg.norm(pt - pe, axis=1).max() < 0.15 * m.skeleton.height()
+
+
+def test_bake_onto_a_linked_character_with_library_override(scene, bpy, tmp_path):
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+
+    skel = rigify_rig()
+    build_armature(bpy, skel, "Hero")
+    lib = tmp_path / "hero.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(lib))
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    with bpy.data.libraries.load(str(lib), link=True) as (src, dst):
+        dst.objects = ["Hero"]
+    linked = dst.objects[0]
+    bpy.context.scene.collection.objects.link(linked)
+    m = load_motion(require_data(*DAZ)).slice(0, 120)
+    with pytest.raises(KinectSynthError, match="library override"):
+        bake_retargeted(linked, m)
+    over = linked.override_create(remap_local_usages=True)
+    assert over.override_library is not None and over.library is None
+    res = bake_retargeted(over, m, frame_start=10)
+    assert over.animation_data.action == res.action
+    action_name = res.action.name
+    bpy.context.scene.frame_set(70)
+    head = np.array(over.pose.bones["DEF-spine.006"].head)
+    rest = np.array(over.data.bones["DEF-spine.006"].head_local)
+    assert np.linalg.norm(head - rest) > 0.05  # the character moves
+    # the override and its keys survive a save and reload
+    out = tmp_path / "shot.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(out))
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    o = bpy.data.objects["Hero"]
+    assert o.override_library is not None and o.animation_data.action.name == action_name
+    bpy.context.scene.frame_set(70)
+    np.testing.assert_allclose(np.array(o.pose.bones["DEF-spine.006"].head), head, atol=1e-5)
+
+
+def test_unknown_armature_is_refused(scene, bpy):
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+    from kinect_synth_addon.core.jointmap import JointMapError
+
+    skel = mixamo_rig()
+    skel.names = [f"Bone.{i:03d}" for i in range(len(skel.names))]
+    obj = build_armature(bpy, skel, "Odd")
+    m = load_motion(require_data(*BANDAI_KICK)).slice(0, 5)
+    with pytest.raises(JointMapError, match="no bone map preset fits"):
+        bake_retargeted(obj, m)
