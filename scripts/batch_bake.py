@@ -56,7 +56,29 @@ def parse(argv):
     ap.add_argument("--fps", type=float, default=30.0, help="scene frame rate; takes are resampled to it")
     ap.add_argument("--noise-cm", type=float, default=0.0, help="stand-in performer: sensor noise (cm)")
     ap.add_argument("--frame-start", type=int, default=1)
+    ap.add_argument("--target-rig", type=Path, default=None,
+                    help="retarget onto your own character: a .blend holding its armature (linked, with a library "
+                         "override; keys go on its bones through a bone map)")
+    ap.add_argument("--target-object", default=None, help="armature object name in --target-rig (default: the first)")
+    ap.add_argument("--bone-map", default="auto",
+                    help="bone map preset (rigify, mixamo, unreal), a bone map .json, or auto (detect from bone names)")
     return ap.parse_args(argv)
+
+
+def load_target_rig(bpy, args):
+    """Link the character's armature from --target-rig and make a library override to key."""
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    if not args.target_rig.is_file():
+        raise KinectSynthError(f"{args.target_rig}: target rig file does not exist")
+    with bpy.data.libraries.load(str(args.target_rig), link=True) as (src, dst):
+        dst.objects = [n for n in src.objects if args.target_object in (None, n)]
+    arms = [o for o in dst.objects if o is not None and o.type == "ARMATURE"]
+    if not arms:
+        raise KinectSynthError(f"{args.target_rig}: no armature"
+                               f"{' named ' + args.target_object if args.target_object else ''}")
+    bpy.context.scene.collection.objects.link(arms[0])
+    return arms[0].override_create(remap_local_usages=True)
 
 
 def collect_inputs(paths, log):
@@ -135,8 +157,11 @@ def run(argv=None) -> int:
     scene.render.fps = max(1, int(round(fps)))
     scene.render.fps_base = scene.render.fps / fps
     try:
-        obj = load_rig(bpy, args)
-        binding = bind_armature(obj)
+        if args.target_rig is not None:
+            obj, binding = load_target_rig(bpy, args), None
+        else:
+            obj = load_rig(bpy, args)
+            binding = bind_armature(obj)
     except KinectSynthError as e:
         log(f"batch_bake: error: {e}")
         return 1
@@ -160,7 +185,12 @@ def run(argv=None) -> int:
             motion = pipeline.take_from_file(f, mode=args.mode, db=db, joints=args.joints, method=args.method,
                                              noise_cm=args.noise_cm)
             name = action_name_for(args.action_name, f, len(files))
-            res = bake.bake_motion(obj, motion, name, args.frame_start, fps=fps, binding=binding)
+            if binding is None:  # retarget onto the user's character
+                from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+
+                res = bake_retargeted(obj, motion, name, args.bone_map, args.frame_start, fps=fps)
+            else:
+                res = bake.bake_motion(obj, motion, name, args.frame_start, fps=fps, binding=binding)
         except KinectSynthError as e:
             failed.append((f, str(e)))
             log(f"{tag}: FAILED: {e}")

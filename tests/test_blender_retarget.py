@@ -143,3 +143,31 @@ def test_unknown_armature_is_refused(scene, bpy):
     m = load_motion(require_data(*BANDAI_KICK)).slice(0, 5)
     with pytest.raises(JointMapError, match="no bone map preset fits"):
         bake_retargeted(obj, m)
+
+
+def test_batch_bake_onto_a_linked_rigify_character(scene, bpy, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    build_armature(bpy, rigify_rig(), "Hero")
+    lib = tmp_path / "hero.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(lib))
+    clip = require_data(*BANDAI_KICK)
+    out = tmp_path / "shot.blend"
+    env = dict(os.environ, HOME=str(tmp_path))
+    r = subprocess.run([sys.executable, str(root / "scripts" / "batch_bake.py"), "--input", str(clip), "--output",
+                        str(out), "--mode", "clip", "--target-rig", str(lib), "--target-object", "Hero",
+                        "--bone-map", "rigify"], capture_output=True, text=True, timeout=300, env=env, cwd=root)
+    assert r.returncode == 0, r.stdout + r.stderr
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    o = bpy.data.objects["Hero"]
+    assert o.override_library is not None
+    act = o.animation_data.action
+    assert act["kinect_synth_bone_map"] == "rigify"
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    paths = {fc.data_path for fc in action_fcurves(act, o)}
+    assert 'pose.bones["DEF-thigh.L"].rotation_quaternion' in paths
+    assert 'pose.bones["DEF-spine"].location' in paths
