@@ -46,7 +46,7 @@ def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
     """(..., 3, 3) -> (..., 3), angle in [0, pi]."""
     R = np.asarray(R, dtype=np.float64)
     shape = R.shape[:-2]
-    out = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec()
+    out = Rotation.from_matrix(np.ascontiguousarray(R.reshape(-1, 3, 3))).as_rotvec()
     return out.reshape(shape + (3,))
 
 
@@ -107,7 +107,7 @@ def matrix_to_euler(R: np.ndarray, axes: str) -> np.ndarray:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # gimbal lock warnings: the result is still a valid decomposition
-        e = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler(axes.upper(), degrees=True)
+        e = Rotation.from_matrix(np.ascontiguousarray(R.reshape(-1, 3, 3))).as_euler(axes.upper(), degrees=True)
     return e.reshape(shape + (3,))
 
 
@@ -120,7 +120,7 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """(..., 3, 3) -> (..., 4) as (w, x, y, z), w >= 0."""
     R = np.asarray(R, dtype=np.float64)
     shape = R.shape[:-2]
-    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()  # x y z w
+    q = Rotation.from_matrix(np.ascontiguousarray(R.reshape(-1, 3, 3))).as_quat()  # x y z w
     q = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
     return q.reshape(shape + (4,))
