@@ -149,3 +149,63 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
         skel = ref.scaled(scales, name="performer")
     skel.meta = {"scales": {k: float(v) for k, v in scales.items()}, "frames": int(len(pick))}
     return skel
+
+
+class TargetFilter:
+    """Causal, noise-adaptive smoothing of the sensor joints (an alpha-beta filter per coordinate).
+
+    The noise level is estimated online from the signal itself: the third
+    difference of a smooth trajectory is tiny, that of white noise of std s
+    has std s * sqrt(20), so ``s = median|d3| / 0.6745 / sqrt(20)`` over the
+    recent frames.  The filter's gains are the steady-state Kalman gains of
+    a constant-velocity model for that noise and ``accel_cm`` (the expected
+    change of velocity per frame); a clean signal (mocap, a good sensor)
+    passes through untouched.
+    """
+
+    def __init__(self, accel_cm: float = 0.2, window: int = 90, bypass_cm: float = 0.3):
+        self.accel = accel_cm / 100.0
+        self.window = window
+        self.bypass = bypass_cm / 100.0
+        self.reset()
+
+    def reset(self):
+        self.x = None
+        self.v = None
+        self.hist = []  # last raw positions (for the third difference)
+        self.d3 = []  # recent |third differences|, pooled over joints and axes
+        self.noise = 0.0
+
+    def gains(self):
+        if self.noise <= self.bypass:
+            return 1.0, 0.0
+        lam = self.accel / self.noise
+        r = (4.0 + lam - np.sqrt(8.0 * lam + lam * lam)) / 4.0
+        alpha = 1.0 - r * r
+        beta = 2.0 * (2.0 - alpha) - 4.0 * np.sqrt(1.0 - alpha)
+        return alpha, beta
+
+    def update(self, z: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        z = np.asarray(z, dtype=np.float64)
+        self.hist = (self.hist + [np.where(ok[:, None], z, np.nan)])[-4:]
+        if len(self.hist) == 4:
+            h = self.hist
+            d3 = h[3] - 3 * h[2] + 3 * h[1] - h[0]
+            d3 = np.abs(d3[np.isfinite(d3)])
+            if d3.size:
+                self.d3 = (self.d3 + [d3])[-self.window:]
+                self.noise = float(np.median(np.concatenate(self.d3)) / 0.6745 / np.sqrt(20.0))
+        if self.x is None:
+            self.x = np.where(ok[:, None], z, np.nan)
+            self.v = np.zeros_like(z)
+            return z.copy()
+        alpha, beta = self.gains()
+        pred = self.x + self.v
+        fresh = ok & ~np.isfinite(self.x).all(axis=1)  # first sight of a joint: take it as is
+        res = np.where(ok[:, None], z - np.nan_to_num(pred), 0.0)
+        x = np.where(ok[:, None], pred + alpha * res, pred)
+        v = np.where(ok[:, None], self.v + beta * res, self.v)
+        x[fresh] = z[fresh]
+        v[fresh] = 0.0
+        self.x, self.v = x, v
+        return np.where(ok[:, None], x, z)

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .control import TargetFilter
 from .database import MotionDatabase, body_heading
 from .errors import KinectSynthError
 from .motion import Motion
@@ -82,6 +83,8 @@ class SynthesisParams:
     global_every: int = 0  # force a global search every n frames (0: only on bad fit)
     candidates_from: int = 8  # matches of the last frames whose neighbourhoods are searched
     start_headings: int = 12  # heading sweep at start-up when no left/right pair is tracked
+    filter_targets: bool = True  # noise-adaptive smoothing of the targets (a clean signal passes untouched)
+    filter_accel_cm: float = 0.2  # ... its expected change of velocity per frame
     kd_eps: float = 0.5  # approximate k-d search: neighbours within (1 + eps) of the true distance
 
 
@@ -159,6 +162,7 @@ class Synthesizer:
         self._prev_fit = None
         self._ref_fit = None
         self._frame_no = 0
+        self._filter = TargetFilter(self.params.filter_accel_cm) if self.params.filter_targets else None
 
     def _prepare_jacobian_pairs(self):
         pc, pj = [], []
@@ -269,6 +273,8 @@ class Synthesizer:
         world = np.where(ok[:, None], world, 0.0)
         if not ok.any():
             return self._hold(frame)
+        if self._filter is not None:
+            world = self._filter.update(world, ok)
         # -- reference frame
         if self._hist:
             h_ref = self._hist[-1][3]
