@@ -75,3 +75,29 @@ def test_calibration_recovers_proportions(tmp_path):
     assert set(cal.meta["scales"]) >= {"thigh", "shin", "spine", "upperarm"}
     with pytest.raises(KinectSynthError, match="HipCenter"):
         calibrate_performer(seq, db, joints=("Head", "HandLeft"))
+
+
+def _filtered(seq):
+    from kinect_synth_addon.core.control import TargetFilter
+
+    f = TargetFilter()
+    out = np.empty_like(seq.positions)
+    for i in range(len(seq)):
+        ok = seq.confidence[i] > 0
+        out[i] = f.update(np.nan_to_num(seq.positions[i]), ok)
+    return out, f
+
+
+def test_target_filter_adapts_to_noise(clip):
+    from kinect_synth_addon.core.metrics import jitter
+
+    clean = control_signal_from_motion(clip)
+    same, f = _filtered(clean)
+    assert f.noise < 0.003 and np.array_equal(same, clean.positions)  # a clean signal passes untouched
+    noisy = control_signal_from_motion(clip, noise_cm=2.0, seed=4)
+    smooth, f = _filtered(noisy)
+    assert f.noise == pytest.approx(0.02, rel=0.25)  # the noise level is found from the signal
+    assert jitter(smooth) < jitter(noisy.positions) / 3
+    err_raw = np.linalg.norm(noisy.positions - clean.positions, axis=2).mean()
+    err_f = np.linalg.norm(smooth - clean.positions, axis=2).mean()
+    assert err_f < err_raw

@@ -200,6 +200,11 @@ class TargetFilter:
             self.v = np.zeros_like(z)
             return z.copy()
         alpha, beta = self.gains()
+        if beta == 0.0:  # clean signal: pass it through, keep the state current
+            v = np.where(ok[:, None] & np.isfinite(self.x), z - np.nan_to_num(self.x), self.v)
+            self.x = np.where(ok[:, None], z, self.x + self.v)
+            self.v = v
+            return z.copy()
         pred = self.x + self.v
         fresh = ok & ~np.isfinite(self.x).all(axis=1)  # first sight of a joint: take it as is
         res = np.where(ok[:, None], z - np.nan_to_num(pred), 0.0)
