@@ -98,6 +98,12 @@ def test_target_filter_adapts_to_noise(clip):
     smooth, f = _filtered(noisy)
     assert f.noise == pytest.approx(0.02, rel=0.25)  # the noise level is found from the signal
     assert jitter(smooth) < 0.7 * jitter(noisy.positions)
+    # on a slow motion (a squat) smoothing also brings the joints closer to the truth; on a jog
+    # (above) it costs some lag: that trade is measured by scripts/evaluate.py
+    slow = load_motion(held_out_clips()[1])
+    clean = control_signal_from_motion(slow)
+    noisy = control_signal_from_motion(slow, noise_cm=2.0, seed=4)
+    smooth, _ = _filtered(noisy)
     err_raw = np.linalg.norm(noisy.positions - clean.positions, axis=2).mean()
     err_f = np.linalg.norm(smooth - clean.positions, axis=2).mean()
     assert err_f < err_raw

@@ -163,7 +163,7 @@ class TargetFilter:
     passes through untouched.
     """
 
-    def __init__(self, accel_cm: float = 0.2, window: int = 90, bypass_cm: float = 0.3):
+    def __init__(self, accel_cm: float = 0.5, window: int = 90, bypass_cm: float = 0.3):
         self.accel = accel_cm / 100.0
         self.window = window
         self.bypass = bypass_cm / 100.0

@@ -84,7 +84,7 @@ class SynthesisParams:
     candidates_from: int = 8  # matches of the last frames whose neighbourhoods are searched
     start_headings: int = 12  # heading sweep at start-up when no left/right pair is tracked
     filter_targets: bool = True  # noise-adaptive smoothing of the targets (a clean signal passes untouched)
-    filter_accel_cm: float = 0.2  # ... its expected change of velocity per frame
+    filter_accel_cm: float = 0.5  # ... its expected change of velocity per frame (measured trade-off)
     kd_eps: float = 0.5  # approximate k-d search: neighbours within (1 + eps) of the true distance
 
 
