@@ -33,7 +33,7 @@ from kinect_synth_addon.core.paths import data_dir
 from kinect_synth_addon.core.synthesis import Synthesizer
 
 
-def sized(db: MotionDatabase, n: int, noise_deg: float = 2.0, seed: int = 0) -> MotionDatabase:
+def sized(db: MotionDatabase, n: int, noise_deg: float = 0.5, seed: int = 0) -> MotionDatabase:
     """The database cut to n frames, or replicated (whole clips) with jittered poses."""
     if n <= len(db):
         c = int(np.searchsorted(db.clip_stops, n, side="left")) + 1
@@ -81,6 +81,7 @@ def main(argv=None):
     ap.add_argument("--sizes", default="10000,100000,1000000")
     ap.add_argument("--holdout-actor", default="bk")
     ap.add_argument("--test-frames", type=int, default=900)
+    ap.add_argument("--jitter-deg", type=float, default=0.5, help="perturbation of replicated poses (per DOF)")
     ap.add_argument("--json")
     a = ap.parse_args(script_args(argv))
     mocap = data_dir(required=True) / "mocap"
@@ -100,7 +101,7 @@ def main(argv=None):
     performer = load_motion(test_files[0]).skeleton
     results = []
     for size in [int(x) for x in a.sizes.split(",")]:
-        db = sized(base, size)
+        db = sized(base, size, a.jitter_deg)
         row = {"frames": len(db)}
         t0 = time.perf_counter()
         syn = Synthesizer(db, method="local", performer=performer, use_graph=False)

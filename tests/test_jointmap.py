@@ -242,3 +242,4 @@ def test_database_accepts_mixed_sources(tmp_path):
     b = load_motion(files[1])
     k = 1
     assert abs(int(db.clip_stops[k] - db.clip_starts[k]) - len(b)) <= 1  # 30.00003 fps resampled to 30
+    assert db.clip_origins == ["cmu", "bandai", "bandai", "cmu_daz"]

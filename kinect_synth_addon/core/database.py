@@ -25,7 +25,7 @@ from .naming import JOINT_INDEX, KINECT_V1_JOINTS
 from .rotations import matrix_to_rotvec, rotvec_to_matrix, wrap_rad, yaw_matrix
 from .skeleton import FORWARD, N_JOINTS, Skeleton, mean_skeleton, sensor_specs
 
-DB_VERSION = 3
+DB_VERSION = 4
 MOTION_SUFFIXES = (".bvh", ".amc")
 
 
@@ -106,6 +106,7 @@ class MotionDatabase:
     clip_skeleton: np.ndarray  # (C,) int64 index into skeletons
     skeletons: list
     meta: dict = field(default_factory=dict)
+    clip_origins: list = field(default_factory=list)  # per clip: the library / joint map it came through
 
     # ------------------------------------------------------------------
     def __len__(self) -> int:
@@ -171,6 +172,7 @@ class MotionDatabase:
             raise KinectSynthError("the database has no motion clips")
         rot, hgt, rmo, feats = [], [], [], []
         starts, stops, names, sources, clss, acts, skel_idx, skels = [], [], [], [], [], [], [], []
+        origins = []
         skel_key = {}
         n = 0
         specs = sensor_specs(KINECT_V1_JOINTS)
@@ -207,6 +209,7 @@ class MotionDatabase:
             sources.append(m.source)
             clss.append(classes[ci] if classes else file_class(m.source or m.name))
             acts.append(actors[ci] if actors else actor_of(m.source or m.name))
+            origins.append(m.meta.get("origin", "cmu"))
             if progress:
                 progress(0.6 + 0.4 * (ci + 1) / len(motions), f"features {ci + 1}/{len(motions)}")
         if n == 0:
@@ -225,6 +228,7 @@ class MotionDatabase:
             clip_actors=acts,
             clip_skeleton=np.array(skel_idx, dtype=np.int64),
             skeletons=skels,
+            clip_origins=origins,
         )
 
     @classmethod
@@ -272,7 +276,7 @@ class MotionDatabase:
         header = {
             "version": DB_VERSION, "key": key, "fps": self.fps,
             "clip_names": self.clip_names, "clip_sources": self.clip_sources,
-            "clip_classes": self.clip_classes, "clip_actors": self.clip_actors,
+            "clip_classes": self.clip_classes, "clip_actors": self.clip_actors, "clip_origins": self.clip_origins,
             "skeletons": [s.to_dict() for s in self.skeletons], "meta": self.meta,
         }
         tmp = path.with_name(path.name + ".tmp")
@@ -301,6 +305,7 @@ class MotionDatabase:
         db = cls(
             fps=header["fps"], clip_names=header["clip_names"], clip_sources=header["clip_sources"],
             clip_classes=header["clip_classes"], clip_actors=header["clip_actors"],
+            clip_origins=header.get("clip_origins", []),
             skeletons=[Skeleton.from_dict(d) for d in header["skeletons"]], meta=header.get("meta", {}),
             **arrays)
         db.meta["cache_key"] = header.get("key")
