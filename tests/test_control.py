@@ -107,3 +107,27 @@ def test_target_filter_adapts_to_noise(clip):
     err_raw = np.linalg.norm(noisy.positions - clean.positions, axis=2).mean()
     err_f = np.linalg.norm(smooth - clean.positions, axis=2).mean()
     assert err_f < err_raw
+
+
+def test_resample_signal_keeps_real_timing():
+    from kinect_synth_addon.core.control import resample_signal
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    from conftest import require_data
+
+    seq = load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt"))
+    out = resample_signal(seq, 30.0)
+    assert out.fps == 30 and np.allclose(np.diff(out.timestamps), 1 / 30)
+    assert out.timestamps[0] == seq.timestamps[0]
+    assert abs(out.timestamps[-1] - seq.timestamps[-1]) < 1 / 30
+    # at the original instants the joints are the recorded ones
+    k = np.round((seq.timestamps - seq.timestamps[0]) * 30).astype(int)
+    hit = np.isclose(out.timestamps[k], seq.timestamps)
+    good = hit[:, None] & (seq.confidence > 0)
+    assert np.allclose(out.positions[k][good], seq.positions[good])
+    # a gap longer than max_gap becomes missing, not invented
+    gap = resample_signal(seq, 30.0, max_gap=0.1)
+    assert (gap.confidence == 0).any() and (out.confidence == 0).sum() < (gap.confidence == 0).sum()
+    bad = SkeletonSequence(np.array([0.0, 0.1, 0.1]), np.zeros((3, 20, 3)), np.ones((3, 20)), source="x.csv")
+    with pytest.raises(KinectSynthError, match="x.csv.*frame 2"):
+        resample_signal(bad)

@@ -84,15 +84,27 @@ def load_signal(path, noise_cm: float = 0.0, dropout: float = 0.0, seed: int = 0
         from ..core.motion import load_motion
 
         return performer_signal(load_motion(path), noise_cm=noise_cm, dropout=dropout, seed=seed)
+    from ..core.control import resample_signal
     from ..sources.recordings import load_recording
 
-    return load_recording(path)
+    # a recording's own timing (skipped frames, 15 fps sensors) onto the engine's 30 fps timeline
+    return resample_signal(load_recording(path), 30.0)
 
 
-def make_synthesizer(db, joints="six", method: str = "local"):
+def make_synthesizer(db, joints="six", method: str = "local", performer=None):
     from ..core.synthesis import Synthesizer
 
-    return Synthesizer(db, joints=joint_set(joints), method=method)
+    return Synthesizer(db, joints=joint_set(joints), method=method, performer=performer)
+
+
+def calibrate(seq, db, joints="six"):
+    """The performer's proportions from a whole take (None when the joint set has no pelvis)."""
+    from ..core.control import calibrate_performer
+
+    js = joint_set(joints)
+    if "HipCenter" not in js:
+        return None
+    return calibrate_performer(seq, db, js, frames=40, schedule=("nn", "local"), ridge=0.2)
 
 
 def take_from_file(path, mode: str = "auto", db=None, joints="six", method: str = "local", noise_cm: float = 0.0,
@@ -120,7 +132,7 @@ def take_from_file(path, mode: str = "auto", db=None, joints="six", method: str 
         raise KinectSynthError(f"{path}: the recording holds no frames")
     if db is None:
         db = load_database(db_sources, db_cache)
-    synth = make_synthesizer(db, joints, method)
+    synth = make_synthesizer(db, joints, method, performer=calibrate(seq, db, joints))
     m = synth.run(seq, progress=progress, cancel=cancel)
     m.name = path.stem
     m.source = str(path)

@@ -101,7 +101,8 @@ def group_design(skeleton: Skeleton, root_pos, rotvecs, joints):
 
 
 def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: Skeleton | None = None,
-                        frames: int = 90, schedule=("nn", "nn", "local", "local"), ridge: float = 0.05) -> Skeleton:
+                        frames: int = 90, schedule=("nn", "nn", "local", "local"), ridge: float = 0.05,
+                        bounds=(0.75, 1.33)) -> Skeleton:
     """Estimate the performer's proportions from their signal.
 
     Alternates (as Chai & Hodgins calibrate their virtual markers): replay the
@@ -109,7 +110,10 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
     (``schedule`` names the method of each round: nearest pose first, then the
     local model); then, the rotations fixed, the sensor points are linear in
     the bone-group scales, so the scales follow by ridge-regularised least
-    squares.  Calibration frames are spread over the whole signal.
+    squares.  Calibration frames are spread over the whole signal.  Scales
+    stay within ``bounds`` of the reference: a real sensor's joints do not sit
+    where mocap markers do, and six points leave some groups poorly
+    determined.
     """
     from .synthesis import Synthesizer
 
@@ -144,7 +148,7 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
         b = np.concatenate(rows_b)
         G = A.shape[1]
         lam = ridge * np.trace(A.T @ A) / G
-        s = np.clip(np.linalg.solve(A.T @ A + lam * np.eye(G), A.T @ b + lam * np.ones(G)), 0.6, 1.6)
+        s = np.clip(np.linalg.solve(A.T @ A + lam * np.eye(G), A.T @ b + lam * np.ones(G)), *bounds)
         scales = dict(zip(groups, s))
         skel = ref.scaled(scales, name="performer")
     skel.meta = {"scales": {k: float(v) for k, v in scales.items()}, "frames": int(len(pick))}
@@ -214,3 +218,36 @@ class TargetFilter:
         v[fresh] = 0.0
         self.x, self.v = x, v
         return np.where(ok[:, None], x, z)
+
+
+def resample_signal(seq: SkeletonSequence, fps: float = 30.0, max_gap: float = 0.5) -> SkeletonSequence:
+    """The signal on a uniform timeline (the engine's frame rate), by its timestamps.
+
+    Joints are interpolated linearly between the samples around each new
+    instant when both are tracked and at most ``max_gap`` seconds apart;
+    otherwise the joint is missing there.  Recordings with skipped frames
+    (UTKinect keeps only tracked frames) keep their real timing this way.
+    """
+    ts = np.asarray(seq.timestamps, dtype=np.float64)
+    if len(ts) < 2:
+        return seq
+    if np.any(np.diff(ts) <= 0):
+        bad = int(np.flatnonzero(np.diff(ts) <= 0)[0]) + 1
+        raise KinectSynthError(f"{seq.source or 'signal'}: timestamps do not increase at frame {bad}")
+    out_t = ts[0] + np.arange(int(np.floor((ts[-1] - ts[0]) * fps + 1e-9)) + 1) / fps
+    i1 = np.clip(np.searchsorted(ts, out_t, side="left"), 1, len(ts) - 1)
+    i0 = i1 - 1
+    exact = np.isclose(ts[i1], out_t)
+    i0 = np.where(exact, i1, i0)
+    span = ts[i1] - ts[i0]
+    a = np.where(span > 0, (out_t - ts[i0]) / np.where(span > 0, span, 1.0), 0.0)
+    P0, P1 = seq.positions[i0], seq.positions[i1]
+    C0, C1 = seq.confidence[i0], seq.confidence[i1]
+    P = P0 * (1 - a)[:, None, None] + P1 * a[:, None, None]
+    conf = np.minimum(C0, C1)
+    ok = (conf > 0) & (span <= max_gap)[:, None] & np.isfinite(P).all(axis=2)
+    conf = np.where(ok, conf, 0.0)
+    P = np.where(ok[..., None], P, np.nan)
+    meta = dict(seq.meta)
+    meta["resampled_from"] = {"frames": len(ts), "fps": float(fps)}
+    return SkeletonSequence(out_t, P, conf, seq.joint_names, seq.source, float(fps), meta)

@@ -325,13 +325,14 @@ class Synthesizer:
         elif self.method == "lwr":
             rv, root = self._weighted_mean(idx, w)
         else:
-            rv, root = self._solve(idx, w, target, conf, h)
-        G, P, C = self._fk1(root, rv)
+            rv, root, C = self._solve(idx, w, target, conf, h)
+        if self.method != "local":
+            _, _, C = self._fk1(root, rv)
         fit = float(np.mean(np.linalg.norm(C[conf > 0] - target[conf > 0], axis=1)))
         # -- back to world
         Rh = yaw_matrix(h)
         root_w = origin + Rh @ root
-        Rroot_w = Rh @ G[0]
+        Rroot_w = Rh @ rotvec_to_matrix(rv[0])
         out_rv = rv.copy()
         out_rv[0] = matrix_to_rotvec(Rroot_w)
         h_new = float(body_heading(Rroot_w))
@@ -456,7 +457,9 @@ class Synthesizer:
                 if pred is not None:
                     H[np.diag_indices(n)] += S
                     g += S * (x - pred)
-                x = x - np.linalg.solve(H, g)
+                dx = np.linalg.solve(H, g)
+                x = x - dx
+            C_lin = C - (Jc @ dx).reshape(-1, 3)
         else:
             # the paper's hard constraint: x = mu + B w within the local model
             keep = max(1, int(np.searchsorted(np.cumsum(var) / max(var.sum(), 1e-12), p.pca_energy) + 1))
@@ -481,9 +484,12 @@ class Synthesizer:
                     BS = B * S[:, None]
                     H += B.T @ BS
                     g += BS.T @ (x - pred)
-                wv = wv - np.linalg.solve(H, g)
+                dw = np.linalg.solve(H, g)
+                wv = wv - dw
             x = mu + B @ wv
-        return x[3:].reshape(N_JOINTS, 3).copy(), x[:3].copy()
+            C_lin = C - (Jw @ dw).reshape(-1, 3)
+        # the control points after the last step, to first order (saves a forward kinematics pass)
+        return x[3:].reshape(N_JOINTS, 3).copy(), x[:3].copy(), C_lin
 
     def _robust(self, r):
         tau = self.params.robust_cm / 100.0
