@@ -33,3 +33,27 @@ def require_data(*parts) -> Path:
 @pytest.fixture(scope="session")
 def data_root() -> Path:
     return require_data()
+
+
+@pytest.fixture(scope="session")
+def bpy(tmp_path_factory):
+    """The bpy module (Blender as a Python module), with user resources in a temporary folder."""
+    os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))
+    try:
+        import bpy as _bpy
+    except ImportError:
+        if os.environ.get("CI"):
+            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
+        pytest.skip("the bpy module is not installed")
+    return _bpy
+
+
+@pytest.fixture
+def addon(bpy):
+    """An empty scene with the add-on registered (unregistered afterwards)."""
+    import kinect_synth_addon
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    kinect_synth_addon.register()
+    yield bpy
+    kinect_synth_addon.unregister()

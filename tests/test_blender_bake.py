@@ -1,6 +1,5 @@
 """Baking (kinect_synth_addon/blender/bake.py + convert.py) with the bpy module, on real clips."""
 
-import os
 
 import numpy as np
 import pytest
@@ -9,28 +8,6 @@ from conftest import require_data
 from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.naming import JOINTS
 from kinect_synth_addon.core.rotations import continuous_quats, quat_to_matrix, rotvec_to_matrix, rotvec_to_quat
-
-
-@pytest.fixture(scope="module")
-def bpy(tmp_path_factory):
-    os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))
-    try:
-        import bpy as _bpy
-    except ImportError:
-        if os.environ.get("CI"):
-            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
-        pytest.skip("the bpy module is not installed")
-    return _bpy
-
-
-@pytest.fixture
-def addon(bpy):
-    import kinect_synth_addon
-
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    kinect_synth_addon.register()
-    yield bpy
-    kinect_synth_addon.unregister()
 
 
 def _curves(bpy, obj):

@@ -6,25 +6,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from conftest import require_data
 from kinect_synth_addon.core.naming import JOINTS
 from kinect_synth_addon.core.rotations import quat_to_matrix, rotvec_to_matrix
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def bpy(tmp_path_factory):
-    os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))
-    try:
-        import bpy as _bpy
-    except ImportError:
-        if os.environ.get("CI"):
-            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
-        pytest.skip("the bpy module is not installed")
-    return _bpy
 
 
 def _keys(fc):

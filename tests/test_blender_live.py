@@ -5,7 +5,6 @@ timer loop: it calls the very function the session registers with
 ``bpy.app.timers`` (``LiveSession.timer_function``) at the interval it asks for.
 """
 
-import os
 import time
 
 import numpy as np
@@ -17,18 +16,6 @@ from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.naming import JOINTS
 from kinect_synth_addon.core.rotations import quat_to_matrix, rotvec_to_matrix
 from kinect_synth_addon.sources.base import Source
-
-
-@pytest.fixture(scope="module")
-def bpy(tmp_path_factory):
-    os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))
-    try:
-        import bpy as _bpy
-    except ImportError:
-        if os.environ.get("CI"):
-            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
-        pytest.skip("the bpy module is not installed")
-    return _bpy
 
 
 class FakeSensor(Source):

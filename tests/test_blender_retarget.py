@@ -16,18 +16,6 @@ BANDAI_KICK = ("mocap", "bandai", "dataset-1", "data", "dataset-1_kick_normal_00
 DAZ = ("mocap", "cmu-daz", "SheffieldML-GPmat-bvh", "11_01.bvh")
 
 
-@pytest.fixture(scope="module")
-def bpy(tmp_path_factory):
-    os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))
-    try:
-        import bpy as _bpy
-    except ImportError:
-        if os.environ.get("CI"):
-            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
-        pytest.skip("the bpy module is not installed")
-    return _bpy
-
-
 @pytest.fixture
 def scene(bpy):
     bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -14,18 +14,6 @@ from kinect_synth_addon.core.skeleton import default_skeleton
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def bpy(tmp_path_factory):
-    os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))
-    try:
-        import bpy as _bpy
-    except ImportError:
-        if os.environ.get("CI"):
-            pytest.fail("the bpy module is required (pip install bpy==5.0.1)")
-        pytest.skip("the bpy module is not installed")
-    return _bpy
-
-
 @pytest.fixture
 def empty(bpy):
     bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -20,10 +20,10 @@ import numpy as np
 
 from .catalog import actor_of, file_class, file_fps
 from .errors import KinectSynthError, MotionFileError
-from .motion import Motion, load_motion
-from .naming import JOINT_INDEX, KINECT_V1_JOINTS
+from .motion import load_motion
+from .naming import KINECT_V1_JOINTS
 from .rotations import matrix_to_rotvec, rotvec_to_matrix, wrap_rad, yaw_matrix
-from .skeleton import FORWARD, N_JOINTS, Skeleton, mean_skeleton, sensor_specs
+from .skeleton import FORWARD, Skeleton, mean_skeleton, sensor_specs
 
 DB_VERSION = 4
 MOTION_SUFFIXES = (".bvh", ".amc")

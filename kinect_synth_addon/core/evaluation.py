@@ -113,7 +113,6 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
                 T = len(sig)
                 root = np.zeros((T, 3))
                 rv = np.zeros((T, 29, 3))
-                ctrl = np.full(T, np.nan)
                 for i in range(T):
                     t0 = time.perf_counter()
                     pose = syn.step(sig.frame(i))
@@ -186,3 +185,75 @@ def format_table(report) -> str:
     for k, v in report.get("ratios", {}).items():
         lines.append(f"{k}: " + ", ".join(f"{a} {b:.2f}x" for a, b in v.items()))
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- real sensor recordings
+
+def database_ranges(db: MotionDatabase, margin_deg: float = 5.0):
+    """Per joint and axis, the range of canonical Euler angles in the database (degrees), widened by a margin."""
+    from .metrics import canonical_euler
+
+    X = db.rotvecs
+    if len(X) > 60000:
+        X = X[np.random.default_rng(0).choice(len(X), 60000, replace=False)]
+    E = canonical_euler(X.astype(np.float64))
+    return E.min(axis=0) - margin_deg, E.max(axis=0) + margin_deg
+
+
+def sensor_fit_metrics(seq: SkeletonSequence, motion, performer, ranges=None) -> dict:
+    """How a synthesized take fits a real sensor recording (no ground truth pose needed).
+
+    ``fit_cm``: mean distance between the tracked sensor joints and the same
+    joints of the synthesized body; ``jitter`` of the synthesized joints
+    against ``jitter_raw`` of the sensor's (frames where all are tracked);
+    ``foot_slide_cm_s``: mean ground-plane speed of the planted feet;
+    ``out_of_range``: share of frames with a joint angle outside the
+    database's range; ``bad_frames``: NaN or exploded (a joint over 3 m from
+    the root) frames.
+    """
+    from .footlock import detect_plants
+    from .metrics import canonical_euler, jitter
+
+    names = seq.joint_names
+    P = performer.sensor_points(motion.root_pos, motion.rotvecs, names)
+    ok = (seq.confidence >= 0.5) & np.isfinite(seq.positions).all(axis=2)  # tracked (or scored, MSR)
+    d = np.linalg.norm(P - np.nan_to_num(seq.positions), axis=2)
+    full = ok.all(axis=1)
+    runs = []
+    if full.sum() >= 4:
+        idx = np.flatnonzero(full)
+        # third differences only across consecutive fully tracked frames
+        seg = np.split(idx, np.flatnonzero(np.diff(idx) != 1) + 1)
+        runs = [s for s in seg if len(s) >= 4]
+    jit = float(np.mean([jitter(P[s]) for s in runs])) if runs else float("nan")
+    jit_raw = float(np.mean([jitter(seq.positions[s]) for s in runs])) if runs else float("nan")
+    J = performer.fk(motion.root_pos, motion.rotvecs)
+    bad = ~np.isfinite(J).all(axis=(1, 2)) | (np.linalg.norm(J - J[:, :1], axis=2).max(axis=1) > 3.0)
+    plants = detect_plants(motion.__class__(performer, motion.fps, motion.root_pos, motion.rotvecs))
+    slide = []
+    for side, toe in (("left", "ltoes"), ("right", "rtoes")):
+        m = plants[side]
+        if m.sum() > 1:
+            j = JOINTS_INDEX_TOES[toe]
+            v = np.linalg.norm(np.diff(J[:, j, :2], axis=0), axis=1) * motion.fps
+            both = m[1:] & m[:-1]
+            if both.any():
+                slide.append(v[both].mean())
+    out = float("nan")
+    if ranges is not None:
+        E = canonical_euler(motion.rotvecs)[:, 1:]  # the root's orientation is free
+        lo, hi = ranges[0][1:], ranges[1][1:]
+        out = float(((E < lo) | (E > hi)).any(axis=(1, 2)).mean())
+    return {"fit_cm": float(d[ok].mean() * 100.0) if ok.any() else float("nan"), "jitter": jit,
+            "jitter_raw": jit_raw, "foot_slide_cm_s": float(np.mean(slide) * 100.0) if slide else float("nan"),
+            "out_of_range": out, "bad_frames": int(bad.sum()), "frames": int(len(seq)),
+            "tracked_share": float(ok.mean())}
+
+
+def _toe_index():
+    from .naming import JOINT_INDEX
+
+    return {"ltoes": JOINT_INDEX["ltoes"], "rtoes": JOINT_INDEX["rtoes"]}
+
+
+JOINTS_INDEX_TOES = _toe_index()

@@ -28,7 +28,7 @@ from .control import TargetFilter
 from .database import MotionDatabase, body_heading
 from .errors import KinectSynthError
 from .motion import Motion
-from .naming import JOINT_INDEX, PAPER_SIX, PARENTS
+from .naming import PAPER_SIX, PARENTS
 from .rotations import (left_jacobian, matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_and_jacobian, skew,
                         wrap_rad, yaw_matrix)
 from .signal import SkeletonFrame, SkeletonSequence
@@ -72,7 +72,7 @@ class SynthesisParams:
     smooth_pos_cm: float = 1.5
     prior_scale: float = 1.0  # weight of the local model prior
     prior_floor_scale: float = 0.3  # soft prior floor: this x each joint's database-wide spread ...
-    prior_floor_deg: float = 0.5  # ... plus this isotropic floor
+    prior_floor_deg: float = 0.1  # ... plus this isotropic floor (small: DOFs a joint never uses stay put)
     pca_energy: float = 0.97  # local PCA: variance kept (hard solve)
     yaw_sigma_deg: float = 90.0  # the prior does not pin heading
     iterations: int = 2  # Gauss-Newton steps (a third changes nothing measurable)

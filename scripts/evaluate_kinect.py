@@ -1,0 +1,109 @@
+#!/usr/bin/env python3
+"""The engine on real Kinect skeleton recordings (no ground truth pose: fit to the sensor).
+
+For every UTKinect-Action3D and MSR Action3D sequence in the data folder (or
+the recordings given), synthesizes the take over the default database with
+the performer calibrated per subject, and reports how the synthesized body
+fits the sensor joints (cm), its jitter against the raw joints', foot sliding
+while planted, the share of frames with joint angles outside the database's
+range, and NaN / exploded frames.
+
+    python scripts/evaluate_kinect.py --json docs/results/eval_kinect.json
+    python scripts/evaluate_kinect.py REC... --joints six
+"""
+
+import argparse
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+from _common import script_args
+
+import numpy as np
+
+from kinect_synth_addon.core.control import calibrate_performer, parse_joint_set, resample_signal
+from kinect_synth_addon.core.database import MotionDatabase, default_sources
+from kinect_synth_addon.core.errors import KinectSynthError
+from kinect_synth_addon.core.evaluation import _concat, database_ranges, sensor_fit_metrics
+from kinect_synth_addon.core.paths import data_dir
+from kinect_synth_addon.core.synthesis import Synthesizer
+from kinect_synth_addon.sources.recordings import load_recording
+
+KEYS = ("fit_cm", "jitter", "jitter_raw", "foot_slide_cm_s", "out_of_range", "bad_frames")
+
+
+def default_recordings():
+    k = data_dir(required=True) / "kinect"
+    return sorted((k / "utkinect").glob("joints_s*_e*.txt")) + sorted(
+        (k / "msr-action3d" / "real_world_coordinates").glob("*_skeleton3D.txt"))
+
+
+def subject_of(path: Path) -> str:
+    m = re.search(r"s(\d+)", path.stem)
+    return f"{path.parent.name}:s{m.group(1) if m else '?'}"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("recordings", nargs="*", type=Path)
+    ap.add_argument("--db", nargs="+", help="database sources (default: the data folder's CMU + HDM05)")
+    ap.add_argument("--joints", default="all", help="control joints: all (default, the sensor's 20), six, or a list")
+    ap.add_argument("--limit", type=int, help="at most this many recordings per dataset")
+    ap.add_argument("--json")
+    a = ap.parse_args(script_args(argv))
+    try:
+        recs = a.recordings or default_recordings()
+        if a.limit:
+            by = {}
+            for r in recs:
+                by.setdefault(r.parent.name, []).append(r)
+            recs = [r for v in by.values() for r in v[: a.limit]]
+        joints = parse_joint_set(a.joints)
+        db = MotionDatabase.load_or_build(a.db or default_sources())
+        print(f"database: {db.summary()}", flush=True)
+        ranges = database_ranges(db)
+        seqs = {}
+        for r in recs:
+            seqs[r] = resample_signal(load_recording(r), 30.0)
+        rows = []
+        t0 = time.perf_counter()
+        subjects = sorted({subject_of(r) for r in recs})
+        for subj in subjects:
+            mine = [r for r in recs if subject_of(r) == subj and len(seqs[r]) > 0]
+            if not mine:
+                continue
+            perf = calibrate_performer(_concat([seqs[r] for r in mine]), db, joints)
+            syn = Synthesizer(db, joints=joints, performer=perf)
+            for r in mine:
+                motion = syn.run(seqs[r])
+                row = sensor_fit_metrics(seqs[r], motion, perf, ranges)
+                row.update(recording=str(r), dataset=r.parent.name if "msr" not in str(r) else "msr-action3d",
+                           subject=subj)
+                rows.append(row)
+            print(f"{subj}: {len(mine)} recordings, height {perf.height():.2f} m", flush=True)
+    except KinectSynthError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    report = {"joints": list(joints), "seconds": time.perf_counter() - t0, "datasets": {}, "recordings": rows}
+    print(f"{'dataset':16s} {'n':>4s} " + " ".join(f"{k:>16s}" for k in KEYS))
+    for ds in sorted({r["dataset"] for r in rows}):
+        sub = [r for r in rows if r["dataset"] == ds]
+        agg = {k: float(np.nanmean([r[k] for r in sub])) for k in KEYS}
+        agg["bad_frames"] = int(sum(r["bad_frames"] for r in sub))
+        agg["frames"] = int(sum(r["frames"] for r in sub))
+        agg["recordings"] = len(sub)
+        agg["worst_fit_cm"] = float(np.nanmax([r["fit_cm"] for r in sub]))
+        agg["jitter_below_raw"] = int(sum(r["jitter"] < r["jitter_raw"] for r in sub if np.isfinite(r["jitter"])))
+        report["datasets"][ds] = agg
+        print(f"{ds:16s} {len(sub):4d} " + " ".join(f"{agg[k]:16.3f}" for k in KEYS))
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(report, indent=1))
+        print(f"wrote {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
