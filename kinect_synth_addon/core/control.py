@@ -125,7 +125,10 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
     cols = select_joints(seq.joint_names, joints)
     P = seq.positions[:, cols]
     C = seq.confidence[:, cols]
-    good = np.flatnonzero((C > 0.9).all(axis=1) & np.isfinite(P).all(axis=(1, 2)))
+    finite = np.isfinite(P).all(axis=(1, 2))
+    good = np.flatnonzero((C > 0.9).all(axis=1) & finite)
+    if len(good) < 5:  # sensors that never say "tracked" (MSR Action3D's scores): take what they give
+        good = np.flatnonzero((C >= 0.5).all(axis=1) & finite)
     if len(good) < 5:
         return ref
     pick = good[np.linspace(0, len(good) - 1, min(frames, len(good))).astype(int)]
