@@ -35,7 +35,6 @@ from .signal import SkeletonFrame, SkeletonSequence
 from .skeleton import LEVEL_PARENTS, LEVELS, N_JOINTS, Skeleton, sensor_specs
 
 METHODS = ("nn", "lwr", "local")
-_PARENTS_1 = np.array(PARENTS[1:])
 _THREADS_LIMITED = []
 
 
@@ -174,23 +173,39 @@ class Synthesizer:
                 a = PARENTS[a]
         self._pc = np.array(pc)
         self._pj = np.array(pj)
+        self._pj_parent = np.array([max(PARENTS[j], 0) for j in pj])
+        # FK only over the control points' joints and their ancestors
+        need = set(pj) | {s[0] for s in self.specs}
+        for j in list(need):
+            while j >= 0:
+                need.add(j)
+                j = PARENTS[j]
+        self._need = np.array(sorted(need))
+        self._need_levels = [(idx[np.isin(idx, self._need)], par[np.isin(idx, self._need)])
+                             for idx, par in zip(LEVELS, LEVEL_PARENTS)]
+        self._need_levels = [(i, p_) for i, p_ in self._need_levels if len(i)]
+        self._R_buf = np.broadcast_to(np.eye(3), (N_JOINTS, 3, 3)).copy()
+        self._J_buf = np.broadcast_to(np.eye(3), (N_JOINTS, 3, 3)).copy()
         self._spec_j = np.array([s[0] for s in self.specs])
         self._spec_t = np.array([s[1] for s in self.specs])
 
     # ------------------------------------------------------------------ FK (one pose)
     def _fk1(self, root_pos, rv, jac=False):
-        """Single-pose FK: global rotations, joint positions, the control points
-        (and, with ``jac``, their Jacobian)."""
+        """Single-pose FK over the joints the control points hang from: global rotations,
+        joint positions, the control points (and, with ``jac``, their Jacobian)."""
+        need = self._need
         if jac:
-            R, Jl = rotvec_to_matrix_and_jacobian(rv)
+            Rn, Jn = rotvec_to_matrix_and_jacobian(rv[need])
         else:
-            R = rotvec_to_matrix(rv)
+            Rn = rotvec_to_matrix(rv[need])
+        R = self._R_buf
+        R[need] = Rn
         G = np.empty((N_JOINTS, 3, 3))
         P = np.empty((N_JOINTS, 3))
         G[0] = R[0]
         P[0] = root_pos
         off = self._offsets_col
-        for idx, par in zip(LEVELS, LEVEL_PARENTS):
+        for idx, par in self._need_levels:
             Gp = G[par]
             G[idx] = np.matmul(Gp, R[idx])
             P[idx] = P[par] + np.matmul(Gp, off[idx])[..., 0]
@@ -198,16 +213,18 @@ class Synthesizer:
         if np.any(self._spec_t):
             C = C + self._spec_t[:, None] * np.einsum("jab,jb->ja", G[self._spec_j], self._bones[self._spec_j])
         if jac:
+            Jl = self._J_buf
+            Jl[need] = Jn
             return G, P, C, self._jacobian(Jl, G, P, C)
         return G, P, C
 
     def _jacobian(self, Jl, G, P, C):
         """d control points / d [root_pos, rotvecs]: (3J, 90)."""
-        Gpar = np.empty_like(G)
-        Gpar[0] = np.eye(3)
-        Gpar[1:] = G[_PARENTS_1]
-        A = np.matmul(Gpar, Jl)  # world angular velocity per unit rotvec change
-        blocks = -skew(C[self._pc] - P[self._pj]) @ A[self._pj]
+        pj = self._pj
+        Gpar = G[self._pj_parent]
+        Gpar[self._pj == 0] = np.eye(3)  # the root's parent is the reference frame
+        A = np.matmul(Gpar, Jl[pj])  # world angular velocity per unit rotvec change
+        blocks = -skew(C[self._pc] - P[pj]) @ A
         Jm = np.zeros((self.J, 3, N_JOINTS, 3))
         Jm[self._pc, :, self._pj, :] = blocks
         Jfull = np.empty((3 * self.J, 3 + 3 * N_JOINTS))
