@@ -13,6 +13,13 @@ class _Base:
     bl_region_type = "UI"
     bl_category = "Kinect Synth"
 
+    def settings_layout(self, context):
+        """The scene's settings and a property-split layout, as Blender's own panels draw them."""
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        return context.scene.kinect_synth, layout
+
 
 class KSYNTH_PT_main(_Base, bpy.types.Panel):
     bl_label = "Kinect Synth"
@@ -26,10 +33,7 @@ class KSYNTH_PT_source(_Base, bpy.types.Panel):
     bl_parent_id = "KSYNTH_PT_main"
 
     def draw(self, context):
-        s = context.scene.kinect_synth
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        s, layout = self.settings_layout(context)
         layout.prop(s, "source_kind")
         if s.source_kind == "FILE":
             layout.prop(s, "source_path")
@@ -47,10 +51,7 @@ class KSYNTH_PT_database(_Base, bpy.types.Panel):
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
-        s = context.scene.kinect_synth
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        s, layout = self.settings_layout(context)
         layout.prop(s, "db_sources")
         from .prefs import cache_path
 
@@ -80,10 +81,7 @@ class KSYNTH_PT_target(_Base, bpy.types.Panel):
     bl_parent_id = "KSYNTH_PT_main"
 
     def draw(self, context):
-        s = context.scene.kinect_synth
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        s, layout = self.settings_layout(context)
         layout.prop(s, "target")
         layout.prop(s, "world_space")
 
@@ -114,10 +112,7 @@ class KSYNTH_PT_bake(_Base, bpy.types.Panel):
     bl_parent_id = "KSYNTH_PT_main"
 
     def draw(self, context):
-        s = context.scene.kinect_synth
-        layout = self.layout
-        layout.use_property_split = True
-        layout.use_property_decorate = False
+        s, layout = self.settings_layout(context)
         layout.prop(s, "action_name")
         col = layout.column(align=True)
         col.prop(s, "frame_start")
