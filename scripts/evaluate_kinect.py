@@ -74,7 +74,7 @@ def main(argv=None):
             mine = [r for r in recs if subject_of(r) == subj and len(seqs[r]) > 0]
             if not mine:
                 continue
-            perf = calibrate_performer(_concat([seqs[r] for r in mine]), db, joints)
+            perf = calibrate_performer(_concat([seqs[r] for r in mine]), db, joints, marker_rounds=1)
             syn = Synthesizer(db, joints=joints, performer=perf)
             for r in mine:
                 motion = syn.run(seqs[r])

@@ -131,3 +131,29 @@ def test_resample_signal_keeps_real_timing():
     bad = SkeletonSequence(np.array([0.0, 0.1, 0.1]), np.zeros((3, 20, 3)), np.ones((3, 20)), source="x.csv")
     with pytest.raises(KinectSynthError, match="x.csv.*frame 2"):
         resample_signal(bad)
+
+
+def test_virtual_markers_bring_the_body_to_a_real_sensor(tmp_path):
+    from kinect_synth_addon.core.control import resample_signal
+    from kinect_synth_addon.core.synthesis import Synthesizer
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    from conftest import require_data
+
+    db = small_db(tmp_path)
+    seq = resample_signal(load_recording(require_data("kinect", "utkinect", "joints_s05_e01.txt")), 30.0)
+    seq = SkeletonSequence(seq.timestamps[:450], seq.positions[:450], seq.confidence[:450], seq.joint_names)
+    fits = []
+    for rounds in (0, 1):
+        perf = calibrate_performer(seq, db, KINECT_V1_JOINTS, frames=40, marker_rounds=rounds)
+        m = Synthesizer(db, joints=KINECT_V1_JOINTS, performer=perf).run(seq)
+        P = perf.sensor_points(m.root_pos, m.rotvecs, KINECT_V1_JOINTS)
+        ok = seq.confidence > 0.9
+        fits.append(np.linalg.norm(P - np.nan_to_num(seq.positions), axis=2)[ok].mean())
+    assert perf.markers and all(np.linalg.norm(v) <= 0.08 + 1e-9 for v in perf.markers.values())
+    assert fits[1] < 0.85 * fits[0]
+    # markers survive the skeleton's round trip (database caches, presets)
+    from kinect_synth_addon.core.skeleton import Skeleton
+
+    again = Skeleton.from_dict(perf.to_dict())
+    assert np.allclose(again.marker_offsets(KINECT_V1_JOINTS), perf.marker_offsets(KINECT_V1_JOINTS))

@@ -97,14 +97,16 @@ def make_synthesizer(db, joints="six", method: str = "local", performer=None):
     return Synthesizer(db, joints=joint_set(joints), method=method, performer=performer)
 
 
-def calibrate(seq, db, joints="six"):
-    """The performer's proportions from a whole take (None when the joint set has no pelvis)."""
+def calibrate(seq, db, joints="six", markers: bool = False):
+    """The performer's proportions from a whole take (None when the joint set has no pelvis);
+    with ``markers``, also where a real sensor's joints sit on the body (virtual markers)."""
     from ..core.control import calibrate_performer
 
     js = joint_set(joints)
     if "HipCenter" not in js:
         return None
-    return calibrate_performer(seq, db, js, frames=40, schedule=("nn", "local"), ridge=0.2)
+    return calibrate_performer(seq, db, js, frames=40, schedule=("nn", "local"), ridge=0.2,
+                               marker_rounds=1 if markers else 0)
 
 
 def take_from_file(path, mode: str = "auto", db=None, joints="six", method: str = "local", noise_cm: float = 0.0,
@@ -132,7 +134,7 @@ def take_from_file(path, mode: str = "auto", db=None, joints="six", method: str 
         raise KinectSynthError(f"{path}: the recording holds no frames")
     if db is None:
         db = load_database(db_sources, db_cache)
-    synth = make_synthesizer(db, joints, method, performer=calibrate(seq, db, joints))
+    synth = make_synthesizer(db, joints, method, performer=calibrate(seq, db, joints, markers=not is_mocap(path)))
     m = synth.run(seq, progress=progress, cancel=cancel)
     m.name = path.stem
     m.source = str(path)

@@ -102,7 +102,7 @@ def group_design(skeleton: Skeleton, root_pos, rotvecs, joints):
 
 def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: Skeleton | None = None,
                         frames: int = 90, schedule=("nn", "nn", "local", "local"), ridge: float = 0.05,
-                        bounds=(0.75, 1.33)) -> Skeleton:
+                        bounds=(0.75, 1.33), marker_rounds: int = 0, max_marker_cm: float = 8.0) -> Skeleton:
     """Estimate the performer's proportions from their signal.
 
     Alternates (as Chai & Hodgins calibrate their virtual markers): replay the
@@ -113,7 +113,9 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
     squares.  Calibration frames are spread over the whole signal.  Scales
     stay within ``bounds`` of the reference: a real sensor's joints do not sit
     where mocap markers do, and six points leave some groups poorly
-    determined.
+    determined.  ``marker_rounds`` then calibrates virtual markers: where each
+    sensor joint sits relative to the body's point for it (a Kinect's hip
+    centre, say, is not the mocap root), at most ``max_marker_cm`` away.
     """
     from .synthesis import Synthesizer
 
@@ -154,8 +156,41 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
         s = np.clip(np.linalg.solve(A.T @ A + lam * np.eye(G), A.T @ b + lam * np.ones(G)), *bounds)
         scales = dict(zip(groups, s))
         skel = ref.scaled(scales, name="performer")
-    skel.meta = {"scales": {k: float(v) for k, v in scales.items()}, "frames": int(len(pick))}
+    for _ in range(marker_rounds):
+        skel.markers = _marker_round(seq, db, joints, skel, pick, P, C, max_marker_cm / 100.0)
+    skel.meta = {"scales": {k: float(v) for k, v in scales.items()}, "frames": int(len(pick)),
+                 "markers_cm": {k: float(np.linalg.norm(v) * 100) for k, v in skel.markers.items()}}
     return skel
+
+
+def _marker_round(seq, db, joints, skel, pick, P, C, max_len):
+    """Virtual markers: the median offset, in each joint's frame, of the sensor joint from the
+    synthesized body's point for it, added to the current markers (bounded in length)."""
+    from .skeleton import sensor_specs
+    from .synthesis import Synthesizer
+
+    specs = sensor_specs(joints)
+    cur = skel.marker_offsets(joints)
+    syn = Synthesizer(db, joints=joints, method="local", performer=skel, use_graph=False)
+    res = [[] for _ in joints]
+    for i in pick:
+        syn.reset()
+        pose = syn.step(seq.frame(int(i)))
+        Pj, Gj = skel.fk(pose.root_pos, pose.rotvecs, return_rotations=True)
+        pts = skel.points(Pj, Gj, specs, cur)
+        for c, (j, _) in enumerate(specs):
+            if C[i, c] > 0.9 or (C[i, c] >= 0.5 and not (C[:, c] > 0.9).any()):
+                res[c].append(Gj[j].T @ (P[i, c] - pts[c]))
+    out = {}
+    for c, name in enumerate(joints):
+        if len(res[c]) < 5:
+            continue
+        m = cur[c] + np.median(np.array(res[c]), axis=0)
+        n = np.linalg.norm(m)
+        if n > max_len:
+            m = m * (max_len / n)
+        out[name] = m
+    return out
 
 
 class TargetFilter:

@@ -149,7 +149,7 @@ class MotionDatabase:
             root = np.zeros((b - a, 3))
             root[:, 2] = heights[a:b]
             P, G = skeleton.fk(root, self.rotvecs[a:b].astype(np.float64), return_rotations=True)
-            out[a:b] = skeleton.points(P, G, specs)
+            out[a:b] = skeleton.points(P, G, specs, skeleton.marker_offsets(joints))
         return out
 
     def scaled_root_height(self, skeleton: Skeleton | None) -> np.ndarray:

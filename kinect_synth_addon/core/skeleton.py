@@ -68,6 +68,9 @@ class Skeleton:
     bone_vectors: np.ndarray  # (29, 3) metres: rest vector from joint j to the end of its bone
     name: str = "skeleton"
     meta: dict = field(default_factory=dict)
+    # Virtual-marker offsets (Chai & Hodgins): where a sensor joint sits relative to the engine's
+    # point for it, in that joint's rest frame; calibrated per performer, empty by default.
+    markers: dict = field(default_factory=dict)
 
     def __post_init__(self):
         self.offsets = np.asarray(self.offsets, dtype=np.float64).reshape(N_JOINTS, 3)
@@ -96,7 +99,8 @@ class Skeleton:
     def scaled(self, scales: dict | float, name: str | None = None) -> "Skeleton":
         """A copy with bone groups (see :data:`SCALE_GROUPS`) or everything scaled."""
         if not isinstance(scales, dict):
-            return Skeleton(self.offsets * float(scales), self.bone_vectors * float(scales), name or self.name)
+            return Skeleton(self.offsets * float(scales), self.bone_vectors * float(scales), name or self.name,
+                            markers=dict(self.markers))
         off = self.offsets.copy()
         bones = self.bone_vectors.copy()
         for j, n in enumerate(JOINTS):
@@ -110,7 +114,7 @@ class Skeleton:
         for j, par in enumerate(PARENTS):
             if par >= 0 and np.allclose(self.bone_vectors[par], self.offsets[j]) and np.linalg.norm(self.offsets[j]) > 0:
                 bones[par] = off[j]
-        return Skeleton(off, bones, name or self.name)
+        return Skeleton(off, bones, name or self.name, markers=dict(self.markers))
 
     # -- kinematics ----------------------------------------------------------
     def fk(self, root_pos: np.ndarray, rotvecs: np.ndarray, return_rotations: bool = False):
@@ -127,27 +131,36 @@ class Skeleton:
             G, P = G[0], P[0]
         return (P, G) if return_rotations else P
 
-    def points(self, positions: np.ndarray, rotations: np.ndarray, specs) -> np.ndarray:
-        """Points on bones: ``specs`` is a list of (joint index, t); returns (..., len(specs), 3)."""
+    def points(self, positions: np.ndarray, rotations: np.ndarray, specs, markers=None) -> np.ndarray:
+        """Points on bones: ``specs`` is a list of (joint index, t), ``markers`` optional (len(specs), 3)
+        offsets in the joints' frames; returns (..., len(specs), 3)."""
         idx = np.array([s[0] for s in specs], dtype=np.int64)
         t = np.array([s[1] for s in specs], dtype=np.float64)
         p = positions[..., idx, :]
         if np.any(t != 0):
             ends = np.einsum("...jab,jb->...ja", rotations[..., idx, :, :], self.bone_vectors[idx])
             p = p + t[:, None] * ends
+        if markers is not None and np.any(markers):
+            p = p + np.einsum("...jab,jb->...ja", rotations[..., idx, :, :], markers)
         return p
+
+    def marker_offsets(self, joint_names) -> np.ndarray:
+        """(J, 3) virtual-marker offsets of named sensor joints (zero where not calibrated)."""
+        return np.array([self.markers.get(n, (0.0, 0.0, 0.0)) for n in joint_names], dtype=np.float64).reshape(-1, 3)
 
     def sensor_points(self, root_pos, rotvecs, joint_names) -> np.ndarray:
         """Positions of named sensor joints (Kinect v1 names) for poses: (T, J, 3)."""
         P, G = self.fk(root_pos, rotvecs, return_rotations=True)
-        return self.points(P, G, sensor_specs(joint_names))
+        return self.points(P, G, sensor_specs(joint_names), self.marker_offsets(joint_names))
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "offsets": self.offsets.tolist(), "bone_vectors": self.bone_vectors.tolist()}
+        return {"name": self.name, "offsets": self.offsets.tolist(), "bone_vectors": self.bone_vectors.tolist(),
+                "markers": {k: list(map(float, v)) for k, v in self.markers.items()}}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Skeleton":
-        return cls(np.array(d["offsets"]), np.array(d["bone_vectors"]), d.get("name", "skeleton"))
+        return cls(np.array(d["offsets"]), np.array(d["bone_vectors"]), d.get("name", "skeleton"),
+                   markers={k: np.array(v) for k, v in d.get("markers", {}).items()})
 
 
 def sensor_specs(joint_names):

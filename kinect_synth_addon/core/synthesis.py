@@ -126,6 +126,8 @@ class Synthesizer:
         self._feat_mean = self._feats.mean(axis=0).reshape(self.J, 3).astype(np.float64)
         self._offsets = skeleton.offsets
         self._offsets_col = np.ascontiguousarray(skeleton.offsets[:, :, None])
+        self._markers = skeleton.marker_offsets(self.joints)
+        self._has_markers = bool(np.any(self._markers))
         self._bones = skeleton.bone_vectors
 
     def _prior_floor(self) -> np.ndarray:
@@ -166,7 +168,7 @@ class Synthesizer:
     def _prepare_jacobian_pairs(self):
         pc, pj = [], []
         for c, (j, t) in enumerate(self.specs):
-            a = j if t != 0 else PARENTS[j]
+            a = j  # its own rotation moves the point when it lies along the bone or off it (a marker)
             while a >= 0:
                 pc.append(c)
                 pj.append(a)
@@ -212,6 +214,8 @@ class Synthesizer:
         C = P[self._spec_j]
         if np.any(self._spec_t):
             C = C + self._spec_t[:, None] * np.einsum("jab,jb->ja", G[self._spec_j], self._bones[self._spec_j])
+        if self._has_markers:
+            C = C + np.einsum("jab,jb->ja", G[self._spec_j], self._markers)
         if jac:
             Jl = self._J_buf
             Jl[need] = Jn
