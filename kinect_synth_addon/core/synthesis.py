@@ -38,6 +38,17 @@ METHODS = ("nn", "lwr", "local")
 _THREADS_LIMITED = []
 
 
+def db_limits(db):
+    """The database's joint limits, computed once per database."""
+    from .limits import JointLimits
+
+    lim = getattr(db, "_joint_limits", None)
+    if lim is None:
+        lim = JointLimits(db.rotvecs)
+        db._joint_limits = lim
+    return lim
+
+
 def _limit_threads_once():
     """The per-frame solves are tiny: one BLAS thread is much faster (core/blas.py)."""
     if not _THREADS_LIMITED:
@@ -84,6 +95,7 @@ class SynthesisParams:
     start_headings: int = 12  # heading sweep at start-up when no left/right pair is tracked
     filter_targets: bool = True  # noise-adaptive smoothing of the targets (a clean signal passes untouched)
     filter_accel_cm: float = 0.5  # ... its expected change of velocity per frame (measured trade-off)
+    joint_limits: bool = True  # clamp the solve's joints to the database's range of each DOF (+5 deg)
     kd_eps: float = 0.5  # approximate k-d search: neighbours within (1 + eps) of the true distance
 
 
@@ -110,6 +122,7 @@ class Synthesizer:
         self.specs = sensor_specs(self.joints)
         self.J = len(self.joints)
         self._db_poses = db.rotvecs.reshape(len(db), -1)
+        self._limits = db_limits(db) if (self.params.joint_limits and method == "local") else None
         self._floor_inv = self._prior_floor()
         self._prepare_jacobian_pairs()
         self.set_performer(performer if performer is not None else db.reference_skeleton())
@@ -347,6 +360,10 @@ class Synthesizer:
             rv, root = self._weighted_mean(idx, w)
         else:
             rv, root, C = self._solve(idx, w, target, conf, h)
+            if self._limits is not None:
+                rv, changed = self._limits.clamp(rv)
+                if changed.any():
+                    _, _, C = self._fk1(root, rv)
         if self.method != "local":
             _, _, C = self._fk1(root, rv)
         fit = float(np.mean(np.linalg.norm(C[conf > 0] - target[conf > 0], axis=1)))
