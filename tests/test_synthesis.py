@@ -130,3 +130,21 @@ def test_bad_options(db):
         Synthesizer(db, solve="maybe")
     with pytest.raises(KinectSynthError, match="option"):
         Synthesizer(db, kk=3)
+
+
+def test_live_calibration_switches_to_the_performer(db, clip):
+    from kinect_synth_addon.core.synthesis import CalibratingSynthesizer
+
+    seq = control_signal_from_motion(clip, fps=None)
+    live = CalibratingSynthesizer(Synthesizer(db, graph=None), frames=40, markers=False)
+    ref_height = live.synth.performer.height()
+    poses = [live.step(f) for f in seq.frames()]
+    assert live.calibrated and live.performer is live.synth.performer
+    # the calibrated skeleton is nearer the held-out actor's stature than the database mean
+    assert abs(live.performer.height() - clip.skeleton.height()) < abs(ref_height - clip.skeleton.height())
+    assert all(np.isfinite(p.rotvecs).all() for p in poses)
+    # after the switch, the body reaches the control joints as well as batch synthesis with that skeleton
+    after = np.nanmean([p.fit_cm for p in poses[45:]])
+    batch = Synthesizer(db, performer=live.performer).run(seq.__class__(
+        seq.timestamps[40:], seq.positions[40:], seq.confidence[40:], seq.joint_names))
+    assert after < np.nanmean(batch.meta["fit_cm"]) + 1.0

@@ -267,10 +267,10 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         s = _settings(context)
         obj = _target(context, s)
         db = _database(context, s)
-        synth = pipeline.make_synthesizer(db, s.joint_set, s.method)
+        step = pipeline.make_live_step(db, s.joint_set, s.method)
         source = make_live_source(context, s)
         name = s.action_name.replace("{name}", "live") if s.action_name.strip() else "KinectSynthLive"
-        return live.LiveSession(source, synth.step, obj.name, record=s.record, action_name=name,
+        return live.LiveSession(source, step, obj.name, record=s.record, action_name=name,
                                 frame_start=s.frame_start, world_space=s.world_space, scene_name=context.scene.name)
 
     def execute(self, context):  # no window: drive the consumer from bpy.app.timers

@@ -97,6 +97,13 @@ def make_synthesizer(db, joints="six", method: str = "local", performer=None):
     return Synthesizer(db, joints=joint_set(joints), method=method, performer=performer)
 
 
+def make_live_step(db, joints="six", method: str = "local", calibrate_frames: int = 90):
+    """The live worker's step: synthesis that calibrates the performer from the first frames."""
+    from ..core.synthesis import CalibratingSynthesizer
+
+    return CalibratingSynthesizer(make_synthesizer(db, joints, method), frames=calibrate_frames).step
+
+
 def calibrate(seq, db, joints="six", markers: bool = False):
     """The performer's proportions from a whole take (None when the joint set has no pelvis);
     with ``markers``, also where a real sensor's joints sit on the body (virtual markers)."""

@@ -613,3 +613,37 @@ def _rigid2d(F, target, conf):
     # features are in the frame rotated by yaw: targets in the new frame are R(-yaw)(b - t)
     # so the new origin (in the old frame) is t, and the new heading is old + yaw.
     return yaw, t
+
+
+class CalibratingSynthesizer:
+    """For live use: the first ``frames`` frames are synthesized with the database's
+    reference proportions and kept; then the performer is calibrated from them
+    (proportions and, with ``markers``, virtual markers), the synthesizer switches to
+    the calibrated skeleton and carries on.  Runs in the caller's thread (the live
+    worker), so the calibration pause never reaches Blender's UI."""
+
+    def __init__(self, synth: Synthesizer, frames: int = 90, markers: bool = True):
+        self.synth = synth
+        self.frames = int(frames)
+        self.markers = markers
+        self.buffer = []
+        self.calibrated = "HipCenter" not in synth.joints  # nothing to calibrate without a pelvis
+        self.performer = None
+
+    def step(self, frame: SkeletonFrame) -> Pose:
+        if not self.calibrated:
+            self.buffer.append(SkeletonFrame(frame.timestamp, np.array(frame.positions, dtype=np.float64),
+                                             np.array(frame.confidence, dtype=np.float64), frame.frame_index,
+                                             frame.user_id, tuple(frame.joint_names)))
+            if len(self.buffer) >= self.frames:
+                from .control import calibrate_performer
+
+                seq = SkeletonSequence.from_frames(self.buffer, source="live calibration")
+                self.performer = calibrate_performer(seq, self.synth.db, self.synth.joints, frames=40,
+                                                     schedule=("nn", "local"), ridge=0.2,
+                                                     marker_rounds=1 if self.markers else 0)
+                self.synth.set_performer(self.performer)
+                self.synth.reset()
+                self.calibrated = True
+                self.buffer = []
+        return self.synth.step(frame)
