@@ -36,6 +36,15 @@ def data_root() -> Path:
 
 
 @pytest.fixture(scope="session")
+def default_db(tmp_path_factory):
+    """The default motion database (the data folder's CMU + HDM05 clips), built once per session."""
+    from kinect_synth_addon.core.database import MotionDatabase, default_sources
+
+    require_data("mocap", "hdm05")
+    return MotionDatabase.load_or_build(default_sources(), cache=tmp_path_factory.mktemp("default_db"))
+
+
+@pytest.fixture(scope="session")
 def bpy(tmp_path_factory):
     """The bpy module (Blender as a Python module), with user resources in a temporary folder."""
     os.environ.setdefault("BLENDER_USER_RESOURCES", str(tmp_path_factory.mktemp("blender_user")))

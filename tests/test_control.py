@@ -133,14 +133,14 @@ def test_resample_signal_keeps_real_timing():
         resample_signal(bad)
 
 
-def test_virtual_markers_bring_the_body_to_a_real_sensor(tmp_path):
+def test_virtual_markers_bring_the_body_to_a_real_sensor(default_db):
     from kinect_synth_addon.core.control import resample_signal
     from kinect_synth_addon.core.synthesis import Synthesizer
     from kinect_synth_addon.sources.recordings import load_recording
 
     from conftest import require_data
 
-    db = small_db(tmp_path)
+    db = default_db
     seq = resample_signal(load_recording(require_data("kinect", "utkinect", "joints_s05_e01.txt")), 30.0)
     seq = SkeletonSequence(seq.timestamps[:450], seq.positions[:450], seq.confidence[:450], seq.joint_names)
     fits = []

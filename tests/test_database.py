@@ -135,8 +135,7 @@ def test_missing_sources_are_clear(tmp_path):
         MotionDatabase.build([tmp_path])
 
 
-def test_default_database_loads(tmp_path):
-    require_data("mocap", "hdm05")
-    db = MotionDatabase.load_or_build(dbmod.default_sources(), cache=tmp_path)
+def test_default_database_loads(default_db):
+    db = default_db
     assert db.n_clips > 200 and len(db) > 10000
     assert not db.meta["warnings"]

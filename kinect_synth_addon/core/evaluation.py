@@ -190,14 +190,10 @@ def format_table(report) -> str:
 # ---------------------------------------------------------------------------- real sensor recordings
 
 def database_ranges(db: MotionDatabase, margin_deg: float = 5.0):
-    """Per joint and axis, the range of canonical Euler angles in the database (degrees), widened by a margin."""
-    from .metrics import canonical_euler
+    """The database's joint limits (see :mod:`limits`): what "outside the database's range" means."""
+    from .limits import JointLimits
 
-    X = db.rotvecs
-    if len(X) > 60000:
-        X = X[np.random.default_rng(0).choice(len(X), 60000, replace=False)]
-    E = canonical_euler(X.astype(np.float64))
-    return E.min(axis=0) - margin_deg, E.max(axis=0) + margin_deg
+    return JointLimits(db.rotvecs, margin_deg=margin_deg)
 
 
 def sensor_fit_metrics(seq: SkeletonSequence, motion, performer, ranges=None) -> dict:
@@ -212,7 +208,7 @@ def sensor_fit_metrics(seq: SkeletonSequence, motion, performer, ranges=None) ->
     the root) frames.
     """
     from .footlock import detect_plants
-    from .metrics import canonical_euler, jitter
+    from .metrics import jitter
 
     names = seq.joint_names
     P = performer.sensor_points(motion.root_pos, motion.rotvecs, names)
@@ -240,10 +236,8 @@ def sensor_fit_metrics(seq: SkeletonSequence, motion, performer, ranges=None) ->
             if both.any():
                 slide.append(v[both].mean())
     out = float("nan")
-    if ranges is not None:
-        E = canonical_euler(motion.rotvecs)[:, 1:]  # the root's orientation is free
-        lo, hi = ranges[0][1:], ranges[1][1:]
-        out = float(((E < lo) | (E > hi)).any(axis=(1, 2)).mean())
+    if ranges is not None:  # beyond the limits by more than a degree (the clamp's own rounding aside)
+        out = float(ranges.violations(motion.rotvecs, tolerance_deg=1.0).any(axis=1).mean())
     return {"fit_cm": float(d[ok].mean() * 100.0) if ok.any() else float("nan"), "jitter": jit,
             "jitter_raw": jit_raw, "foot_slide_cm_s": float(np.mean(slide) * 100.0) if slide else float("nan"),
             "out_of_range": out, "bad_frames": int(bad.sum()), "frames": int(len(seq)),

@@ -35,6 +35,13 @@ class JointLimits:
         """Degrees beyond the limits, per angle (..., 29, 3)."""
         return np.maximum(E - self.hi, self.lo - E).clip(min=0.0)
 
+    def violations(self, rotvecs: np.ndarray, tolerance_deg: float = 1e-6) -> np.ndarray:
+        """(T, 29) joints outside the limits (neither equivalent Euler triple within them)."""
+        e1 = canonical_euler(np.asarray(rotvecs, dtype=np.float64).reshape(-1, 29, 3))
+        x1 = self.excess(e1).max(axis=-1)
+        x2 = self.excess(equivalent_euler(e1)).max(axis=-1)
+        return np.minimum(x1, x2) > tolerance_deg
+
     def clamp(self, rv: np.ndarray):
         """(29, 3) rotvecs -> (clamped rotvecs, mask of joints changed)."""
         e1 = canonical_euler(rv[None])[0]

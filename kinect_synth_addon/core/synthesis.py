@@ -360,10 +360,11 @@ class Synthesizer:
             rv, root = self._weighted_mean(idx, w)
         else:
             rv, root, C = self._solve(idx, w, target, conf, h)
-            if self._limits is not None:
-                rv, changed = self._limits.clamp(rv)
-                if changed.any():
-                    _, _, C = self._fk1(root, rv)
+        state_rv = rv  # the solver's own trajectory (its smoothness term continues from it)
+        if self._limits is not None:
+            rv, changed = self._limits.clamp(rv)  # what reaches the rig stays within the limits
+            if changed.any():
+                _, _, C = self._fk1(root, rv)
         if self.method != "local":
             _, _, C = self._fk1(root, rv)
         fit = float(np.mean(np.linalg.norm(C[conf > 0] - target[conf > 0], axis=1)))
@@ -374,7 +375,7 @@ class Synthesizer:
         out_rv = rv.copy()
         out_rv[0] = matrix_to_rotvec(Rroot_w)
         h_new = float(body_heading(Rroot_w))
-        self._hist = (self._hist + [(root_w, Rroot_w, rv, h_new)])[-2:]
+        self._hist = (self._hist + [(root_w, Rroot_w, state_rv, h_new)])[-2:]
         self._last_body_points = C  # in frame h; a fair fill for masked joints next frame
         self._prev_matches = (self._prev_matches + [seeds])[-2:]
         self._prev_fit = np.sqrt(d2[0] / max(conf.astype(bool).sum(), 1))
@@ -395,7 +396,7 @@ class Synthesizer:
         """No joint tracked: keep the last pose (or the database's first) so a take never breaks."""
         if self._hist:
             root_w, Rroot, rv, h = self._hist[-1]
-            out = rv.copy()
+            out = rv.copy() if self._limits is None else self._limits.clamp(rv)[0]
             out[0] = matrix_to_rotvec(Rroot)
             self._frame_no += 1
             return Pose(root_w.copy(), out, float(frame.timestamp), np.zeros(0, dtype=np.int64), float("nan"), 0)
