@@ -360,7 +360,6 @@ class Synthesizer:
             rv, root = self._weighted_mean(idx, w)
         else:
             rv, root, C = self._solve(idx, w, target, conf, h)
-        state_rv = rv  # the solver's own trajectory (its smoothness term continues from it)
         if self._limits is not None:
             rv, changed = self._limits.clamp(rv)  # what reaches the rig stays within the limits
             if changed.any():
@@ -375,7 +374,7 @@ class Synthesizer:
         out_rv = rv.copy()
         out_rv[0] = matrix_to_rotvec(Rroot_w)
         h_new = float(body_heading(Rroot_w))
-        self._hist = (self._hist + [(root_w, Rroot_w, state_rv, h_new)])[-2:]
+        self._hist = (self._hist + [(root_w, Rroot_w, rv, h_new)])[-2:]
         self._last_body_points = C  # in frame h; a fair fill for masked joints next frame
         self._prev_matches = (self._prev_matches + [seeds])[-2:]
         self._prev_fit = np.sqrt(d2[0] / max(conf.astype(bool).sum(), 1))
@@ -396,7 +395,7 @@ class Synthesizer:
         """No joint tracked: keep the last pose (or the database's first) so a take never breaks."""
         if self._hist:
             root_w, Rroot, rv, h = self._hist[-1]
-            out = rv.copy() if self._limits is None else self._limits.clamp(rv)[0]
+            out = rv.copy()
             out[0] = matrix_to_rotvec(Rroot)
             self._frame_no += 1
             return Pose(root_w.copy(), out, float(frame.timestamp), np.zeros(0, dtype=np.int64), float("nan"), 0)
@@ -466,7 +465,8 @@ class Synthesizer:
         S[3:] = 1.0 / np.radians(p.smooth_rot_deg) ** 2
         pred = None
         if len(hist) == 2:
-            pred = 2.0 * hist[1] - hist[0]
+            h0 = _same_branch(hist[0], hist[1])
+            pred = 2.0 * hist[1] - h0
         elif len(hist) == 1:
             pred = hist[0]
             S = S * 0.25
@@ -575,6 +575,20 @@ class Synthesizer:
 _LR_PAIRS = (("HandLeft", "HandRight"), ("FootLeft", "FootRight"), ("ShoulderLeft", "ShoulderRight"),
              ("HipLeft", "HipRight"), ("ElbowLeft", "ElbowRight"), ("KneeLeft", "KneeRight"),
              ("AnkleLeft", "AnkleRight"), ("WristLeft", "WristRight"))
+
+
+def _same_branch(x, ref):
+    """Pose vector x with each joint's rotation vector on the branch nearest ref's (r and
+    r - 2 pi r/|r| are one rotation), so differences of poses do not jump near 180 degrees."""
+    out = x.copy()
+    r = x[3:].reshape(-1, 3)
+    q = ref[3:].reshape(-1, 3)
+    ang = np.linalg.norm(r, axis=1, keepdims=True)
+    alt = r - 2.0 * np.pi * r / np.maximum(ang, 1e-12)
+    pick = (np.linalg.norm(alt - q, axis=1) < np.linalg.norm(r - q, axis=1)) & (ang[:, 0] > 1e-9)
+    o = out[3:].reshape(-1, 3)
+    o[pick] = alt[pick]
+    return out
 
 
 def _lateral_heading(world, conf, joints):
