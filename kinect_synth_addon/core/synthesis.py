@@ -38,15 +38,14 @@ METHODS = ("nn", "lwr", "local")
 _THREADS_LIMITED = []
 
 
-def db_limits(db):
-    """The database's joint limits, computed once per database."""
+def db_limits(db, margin_deg: float = 5.0):
+    """The database's joint limits, computed once per database and margin."""
     from .limits import JointLimits
 
-    lim = getattr(db, "_joint_limits", None)
-    if lim is None:
-        lim = JointLimits(db.rotvecs)
-        db._joint_limits = lim
-    return lim
+    cache = db.__dict__.setdefault("_joint_limits", {})
+    if margin_deg not in cache:
+        cache[margin_deg] = JointLimits(db.rotvecs, margin_deg=margin_deg)
+    return cache[margin_deg]
 
 
 def _limit_threads_once():
@@ -74,7 +73,7 @@ class Pose:
 @dataclass
 class SynthesisParams:
     k: int = 24  # neighbours for LWR and the local model
-    kernel_scale: float = 0.3  # local model kernel bandwidth: this x the median squared feature distance of the k
+    kernel_scale: float = 0.2  # local model kernel bandwidth: this x the median squared feature distance of the k
     lwr_kernel_scale: float = 1.0  # the LWR baseline's (its best setting, measured)
     sigma_control_cm: float = 1.5  # control term: expected target noise
     robust_cm: float = 12.0  # residuals beyond this are down-weighted (outliers)
@@ -95,7 +94,8 @@ class SynthesisParams:
     start_headings: int = 12  # heading sweep at start-up when no left/right pair is tracked
     filter_targets: bool = True  # noise-adaptive smoothing of the targets (a clean signal passes untouched)
     filter_accel_cm: float = 0.5  # ... its expected change of velocity per frame (measured trade-off)
-    joint_limits: bool = True  # clamp the solve's joints to the database's range of each DOF (+5 deg)
+    joint_limits: bool = True  # clamp the solve's joints to the database's range of each DOF ...
+    limit_margin_deg: float = 10.0  # ... widened by this (measured on the protocol)
     kd_eps: float = 0.5  # approximate k-d search: neighbours within (1 + eps) of the true distance
 
 
@@ -122,7 +122,8 @@ class Synthesizer:
         self.specs = sensor_specs(self.joints)
         self.J = len(self.joints)
         self._db_poses = db.rotvecs.reshape(len(db), -1)
-        self._limits = db_limits(db) if (self.params.joint_limits and method == "local") else None
+        self._limits = (db_limits(db, self.params.limit_margin_deg)
+                        if (self.params.joint_limits and method == "local") else None)
         self._floor_inv = self._prior_floor()
         self._prepare_jacobian_pairs()
         self.set_performer(performer if performer is not None else db.reference_skeleton())
