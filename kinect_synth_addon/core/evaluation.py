@@ -189,7 +189,7 @@ def format_table(report) -> str:
 
 # ---------------------------------------------------------------------------- real sensor recordings
 
-def database_ranges(db: MotionDatabase, margin_deg: float = 5.0):
+def database_ranges(db: MotionDatabase, margin_deg: float = 10.0):
     """The database's joint limits (see :mod:`limits`): what "outside the database's range" means."""
     from .limits import JointLimits
 
