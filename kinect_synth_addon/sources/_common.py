@@ -189,6 +189,18 @@ def handle_fault(path, fault: TableFault, build: Callable[[np.ndarray, np.ndarra
     raise RecordingError(path, fault.problem, fault.line, partial=seq)
 
 
+def finish(path, n_frames: int, build: Callable[[], SkeletonSequence], truncated: str = "") -> SkeletonSequence:
+    """The recording read: an error when no frame is complete (the empty take attached), and a
+    truncated tail noted in the meta (``truncated``, a warning) rather than lost."""
+    if not n_frames:
+        raise RecordingError(path, "no complete frame in the file", partial=build())
+    seq = build()
+    if truncated:
+        seq.meta["truncated"] = True
+        seq.meta["warnings"].append(truncated)
+    return seq
+
+
 def estimate_fps(timestamps: np.ndarray, default: float) -> float:
     if len(timestamps) < 2:
         return default

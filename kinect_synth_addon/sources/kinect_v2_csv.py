@@ -27,8 +27,8 @@ import numpy as np
 
 from ..core.naming import KINECT_V1_JOINTS, KINECT_V2_JOINTS, KINECT_V2_TO_V1, KINECT_V2_UNMAPPED
 from ..core.signal import INFERRED, NOT_TRACKED, TRACKED, SkeletonSequence
-from ._common import (MAX_ABS_DEFAULT, RecordingError, TableFault, add_invalid_warning, check_on_error,
-                      estimate_fps, handle_fault, invalidate, read_text, split_table)
+from ._common import (MAX_ABS_DEFAULT, TableFault, add_invalid_warning, check_on_error,
+                      estimate_fps, finish, handle_fault, invalidate, read_text, split_table)
 from .camera_space import camera_to_blender
 
 FORMAT = "kinect-v2-csv"
@@ -123,10 +123,5 @@ def load_kinect_v2_csv(path, max_abs: float = MAX_ABS_DEFAULT, on_error: str = "
                                  f"{states[k, col]:g}, expected 0, 1 or 2", values[:k], linenos[:k])
     except TableFault as fault:
         return handle_fault(path, fault, build, on_error)
-    if not len(values):
-        raise RecordingError(path, "no complete frame in the file", partial=build(values, linenos))
-    seq = build(values, linenos)
-    if truncated:
-        seq.meta["truncated"] = True
-        seq.meta["warnings"].append(truncated)
+    seq = finish(path, len(values), lambda: build(values, linenos), truncated)
     return seq

@@ -61,7 +61,7 @@ import numpy as np
 from ..core.errors import KinectSynthError
 from ..core.naming import KINECT_V1_JOINTS
 from ..core.signal import SkeletonFrame, SkeletonSequence
-from ._common import (MAX_ABS_DEFAULT, RecordingError, add_invalid_warning, check_on_error, invalidate,
+from ._common import (MAX_ABS_DEFAULT, RecordingError, add_invalid_warning, check_on_error, finish, invalidate,
                       read_text)
 
 FORMAT = "kinect-synth-skeleton"
@@ -362,9 +362,7 @@ def load_ksynth_json(path, max_abs: float = MAX_ABS_DEFAULT, on_error: str = "ra
                 return _fail(asm, f"frame {k + 1}: {e}", None, on_error, max_abs)
             asm.add(t, p, c, k + 1)
             last_t = t
-        if not len(asm):
-            raise RecordingError(path, "no complete frame in the file", partial=asm.build(max_abs))
-        return asm.build(max_abs)
+        return finish(path, len(asm), lambda: asm.build(max_abs))
     return _load_json_lines(path, text, max_abs, on_error)
 
 
@@ -420,13 +418,7 @@ def _load_json_lines(path, text: str, max_abs: float, on_error: str) -> Skeleton
     if not closed and truncated is None:
         truncated = (f"the frames list is not closed (recording interrupted?); "
                      f"kept the {len(asm)} complete frames")
-    if not len(asm):
-        raise RecordingError(path, "no complete frame in the file", partial=asm.build(max_abs))
-    seq = asm.build(max_abs)
-    if truncated:
-        seq.meta["truncated"] = True
-        seq.meta["warnings"].append(truncated)
-    return seq
+    return finish(path, len(asm), lambda: asm.build(max_abs), truncated)
 
 
 def load_ksynth(path, max_abs: float = MAX_ABS_DEFAULT, on_error: str = "raise") -> SkeletonSequence:

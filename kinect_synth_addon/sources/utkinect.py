@@ -43,7 +43,7 @@ from ..core.errors import KinectSynthError
 from ..core.naming import KINECT_V1_JOINTS
 from ..core.signal import SkeletonSequence
 from ._common import (MAX_ABS_DEFAULT, RecordingError, TableFault, add_invalid_warning, check_on_error,
-                      handle_fault, invalidate, read_text, split_table)
+                      finish, handle_fault, invalidate, read_text, split_table)
 from .camera_space import camera_to_blender
 
 FORMAT = "utkinect"
@@ -146,12 +146,7 @@ def load_utkinect(path, duplicates: str = "first", max_abs: float = MAX_ABS_DEFA
                              f"({frames[k - 1]:g})", values[:k], linenos[:k])
     except TableFault as fault:
         return handle_fault(path, fault, build, on_error)
-    if not len(values):
-        raise RecordingError(path, "no complete frame in the file", partial=build(values, linenos))
-    seq = build(values, linenos)
-    if truncated:
-        seq.meta["truncated"] = True
-        seq.meta["warnings"].append(truncated)
+    seq = finish(path, len(values), lambda: build(values, linenos), truncated)
     if labels:
         label_path = None
         if labels == "auto":
