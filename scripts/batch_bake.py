@@ -56,6 +56,8 @@ def parse(argv):
     ap.add_argument("--fps", type=float, default=30.0, help="scene frame rate; takes are resampled to it")
     ap.add_argument("--noise-cm", type=float, default=0.0, help="stand-in performer: sensor noise (cm)")
     ap.add_argument("--frame-start", type=int, default=1)
+    ap.add_argument("--foot-lock", action="store_true",
+                    help="also bake each take with planted feet pinned (<name>_footlock; the raw take is kept)")
     ap.add_argument("--target-rig", type=Path, default=None,
                     help="retarget onto your own character: a .blend holding its armature (linked, with a library "
                          "override; keys go on its bones through a bone map)")
@@ -185,12 +187,20 @@ def run(argv=None) -> int:
             motion = pipeline.take_from_file(f, mode=args.mode, db=db, joints=args.joints, method=args.method,
                                              noise_cm=args.noise_cm)
             name = action_name_for(args.action_name, f, len(files))
-            if binding is None:  # retarget onto the user's character
-                from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+            takes = [(name, motion)]
+            if args.foot_lock:  # a cleaned take beside the raw one
+                from kinect_synth_addon.core.footlock import foot_lock
 
-                res = bake_retargeted(obj, motion, name, args.bone_map, args.frame_start, fps=fps)
-            else:
-                res = bake.bake_motion(obj, motion, name, args.frame_start, fps=fps, binding=binding)
+                takes.append((name + "_footlock", foot_lock(motion)[0]))
+            results = []
+            for take_name, take in takes:
+                if binding is None:  # retarget onto the user's character
+                    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+
+                    results.append(bake_retargeted(obj, take, take_name, args.bone_map, args.frame_start, fps=fps))
+                else:
+                    results.append(bake.bake_motion(obj, take, take_name, args.frame_start, fps=fps,
+                                                    binding=binding))
         except KinectSynthError as e:
             failed.append((f, str(e)))
             log(f"{tag}: FAILED: {e}")
@@ -201,8 +211,10 @@ def run(argv=None) -> int:
             continue
         dt = time.perf_counter() - t0
         dur = motion.duration
-        baked.append(res)
-        log(f"{tag}: Action {res.action.name!r}, frames {res.frame_start}-{res.frame_end}, "
+        baked.extend(results)
+        res = results[-1]
+        names = " and ".join(repr(r.action.name) for r in results)
+        log(f"{tag}: Action {names}, frames {res.frame_start}-{res.frame_end}, "
             f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time)")
 
     if baked:

@@ -159,3 +159,26 @@ def test_batch_bake_onto_a_linked_rigify_character(scene, bpy, tmp_path):
     paths = {fc.data_path for fc in action_fcurves(act, o)}
     assert 'pose.bones["DEF-thigh.L"].rotation_quaternion' in paths
     assert 'pose.bones["DEF-spine"].location' in paths
+
+
+def test_bake_operator_retargets_and_locks_feet(addon, tmp_path):
+    """The Bake panel's path: a mocap clip baked onto a Mixamo-named character through the
+    detected bone map, with a foot-locked take beside the raw one."""
+    bpy = addon
+    obj = build_armature(bpy, mixamo_rig(), "MixamoRig")
+    s = bpy.context.scene.kinect_synth
+    s.target = obj
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
+    s.clip_mode = "clip"
+    s.bone_map = "AUTO"
+    s.foot_lock = True
+    s.action_name = "walk"
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    raw, locked = bpy.data.actions["walk"], bpy.data.actions["walk_footlock"]
+    assert raw["kinect_synth_bone_map"] == "mixamo" and locked.use_fake_user and raw.use_fake_user
+    assert obj.animation_data.action == locked  # the cleaned take is the one on the character
+    assert all(len(pb.constraints) == 0 for pb in obj.pose.bones)
+    # a rig with the engine's joint names bakes directly; asking ENGINE of a Mixamo rig is refused
+    s.bone_map = "ENGINE"
+    with pytest.raises(RuntimeError, match="engine's joint names"):  # reported as an error, not a traceback
+        bpy.ops.ksynth.bake()

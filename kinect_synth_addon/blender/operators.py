@@ -193,7 +193,7 @@ class KSYNTH_OT_bake(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        from .bake import bake_motion
+        from .retarget_bake import bake_take
 
         s = _settings(context)
         wm = context.window_manager
@@ -218,14 +218,17 @@ class KSYNTH_OT_bake(bpy.types.Operator):
                 fps = _scene_fps(context.scene) if s.match_scene_fps else motion.fps
                 motion = motion.resampled(fps).slice(0, n)
             name = s.action_name.replace("{name}", path.stem) if s.action_name.strip() else path.stem
-            res = bake_motion(obj, motion, name, s.frame_start,
-                              fps=_scene_fps(context.scene) if s.match_scene_fps else None, world_space=s.world_space)
+            results = bake_take(obj, motion, name, s.frame_start,
+                                fps=_scene_fps(context.scene) if s.match_scene_fps else None,
+                                world_space=s.world_space, bone_map=s.bone_map, foot_lock=s.foot_lock)
         except KinectSynthError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         finally:
             wm.progress_end()
-        self.report({"INFO"}, f"baked {res.action.name!r}: frames {res.frame_start}-{res.frame_end}, {res.n_curves} curves")
+        res = results[-1]
+        names = " and ".join(repr(r.action.name) for r in results)
+        self.report({"INFO"}, f"baked {names}: frames {res.frame_start}-{res.frame_end}, {res.n_curves} curves")
         return {"FINISHED"}
 
 

@@ -83,6 +83,7 @@ class KSYNTH_PT_target(_Base, bpy.types.Panel):
     def draw(self, context):
         s, layout = self.settings_layout(context)
         layout.prop(s, "target")
+        layout.prop(s, "bone_map")
         layout.prop(s, "world_space")
 
 
@@ -118,6 +119,7 @@ class KSYNTH_PT_bake(_Base, bpy.types.Panel):
         col.prop(s, "frame_start")
         col.prop(s, "frame_end")
         layout.prop(s, "match_scene_fps")
+        layout.prop(s, "foot_lock")
         layout.operator("ksynth.bake", icon="ACTION")
 
 

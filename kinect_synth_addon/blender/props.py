@@ -57,6 +57,14 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
     # -- Target
     target: PointerProperty(name="Armature", type=bpy.types.Object, poll=_is_armature,
                             description="Armature with the engine's joint names (e.g. the sample rig)")
+    bone_map: EnumProperty(
+        name="Bone Map",
+        items=[("AUTO", "Auto", "The engine's joint names, else a preset detected from the bone names"),
+               ("ENGINE", "Kinect Synth Rig", "Bones named as the engine's joints (the sample rig)"),
+               ("rigify", "Rigify", "Rigify DEF-/ORG- bones, .L/.R"),
+               ("mixamo", "Mixamo", "mixamorig: names"),
+               ("unreal", "Unreal Mannequin", "UE mannequin names")],
+        default="AUTO", description="How the take's 29 joints land on the armature's bones")
     world_space: BoolProperty(name="World Space", default=False,
                               description="Place the take in world space instead of following the armature object")
     # -- Live
@@ -70,6 +78,8 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
     frame_start: IntProperty(name="Start", default=1, description="Scene frame of the take's first key")
     frame_end: IntProperty(name="End", default=0, min=0,
                            description="Last scene frame to bake (0: the whole take)")
+    foot_lock: BoolProperty(name="Foot Lock", default=False,
+                            description="Also bake a take with planted feet pinned (the raw take is kept beside it)")
     match_scene_fps: BoolProperty(name="Scene Frame Rate", default=True,
                                   description="Resample the take to the scene's frame rate (off: one key per take frame)")
 

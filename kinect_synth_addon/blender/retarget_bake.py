@@ -98,3 +98,37 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
     if assign:
         channels.assign(obj)
     return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves))
+
+
+def has_engine_bones(obj) -> bool:
+    """True for an armature with the engine's joint names (the sample rig, or one made like it)."""
+    from ..core.naming import JOINTS
+
+    return set(JOINTS) <= set(obj.data.bones.keys())
+
+
+def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | None = None,
+              world_space: bool = False, bone_map: str = "AUTO", foot_lock: bool = False):
+    """Bake a take onto any armature: directly on an engine-named rig, else retargeted through
+    ``bone_map`` (a preset name, a JSON file, or AUTO to detect it from the bone names).  With
+    ``foot_lock``, a foot-locked take is baked too (``<name>_footlock``, assigned) and the raw
+    one kept beside it.  Returns the BakeResults, raw first."""
+    from .bake import bake_motion
+
+    takes = [(action_name, motion)]
+    if foot_lock:
+        from ..core.footlock import foot_lock as lock
+
+        locked, _report = lock(motion)
+        takes.append((action_name + "_footlock", locked))
+    direct = has_engine_bones(obj) and bone_map in ("AUTO", "ENGINE", "", None)
+    if bone_map == "ENGINE" and not has_engine_bones(obj):
+        raise KinectSynthError(f"{obj.name!r} does not have the engine's joint names: pick a bone map")
+    out = []
+    for name, m in takes:
+        if direct:
+            out.append(bake_motion(obj, m, name, frame_start, fps=fps, world_space=world_space))
+        else:
+            out.append(bake_retargeted(obj, m, name, bone_map=None if bone_map == "AUTO" else bone_map,
+                                       frame_start=frame_start, fps=fps))
+    return out
