@@ -41,8 +41,13 @@ def split_holdout(sources, actor: str):
 def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_cm: float = 0.0,
              dropout: float = 0.0, outliers: float = 0.0, seed: int = 0, fps: float = 30.0, asf=None,
              solve: str = "soft", calibrate: bool = True, use_graph: bool = True, cache=None,
-             max_frames: int | None = None, log=print, db: MotionDatabase | None = None, **options) -> dict:
-    """Run every method on the same held-out frames; returns the report dict."""
+             max_frames: int | None = None, log=print, db: MotionDatabase | None = None, offline: bool = False,
+             **options) -> dict:
+    """Run every method on the same held-out frames; returns the report dict.
+
+    ``offline``: every method runs as a bake does (the whole take at once,
+    zero-phase smoothing before and after the per-frame solve); latency is
+    then the take's time per frame, smoothing included."""
     test_files = collect_motion_files(test_sources)
     if not test_files:
         raise KinectSynthError("no test clips")
@@ -98,7 +103,7 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
     report = {"methods": {}, "frames": n_frames, "clips": len(clips), "classes": {},
               "settings": {"joints": list(joints), "noise_cm": noise_cm, "dropout": dropout, "outliers": outliers,
                            "seed": seed, "fps": fps, "solve": solve, "calibrate": calibrate,
-                           "use_graph": use_graph, "database_frames": len(db), "database_clips": db.n_clips,
+                           "use_graph": use_graph, "offline": offline, "database_frames": len(db), "database_clips": db.n_clips,
                            "test_files": [str(c[0]) for c in clips], **options}}
     for method in methods:
         rows = []
@@ -109,15 +114,21 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
             for f, gt, sig, cls in clips:
                 if actor_of(f) != a:
                     continue
-                syn.reset()
                 T = len(sig)
-                root = np.zeros((T, 3))
-                rv = np.zeros((T, 29, 3))
-                for i in range(T):
+                if offline:
                     t0 = time.perf_counter()
-                    pose = syn.step(sig.frame(i))
-                    lat.append(time.perf_counter() - t0)
-                    root[i], rv[i] = pose.root_pos, pose.rotvecs
+                    out = syn.run(sig, smooth=True)
+                    lat.extend([(time.perf_counter() - t0) / T] * T)
+                    root, rv = out.root_pos, out.rotvecs
+                else:
+                    syn.reset()
+                    root = np.zeros((T, 3))
+                    rv = np.zeros((T, 29, 3))
+                    for i in range(T):
+                        t0 = time.perf_counter()
+                        pose = syn.step(sig.frame(i))
+                        lat.append(time.perf_counter() - t0)
+                        root[i], rv[i] = pose.root_pos, pose.rotvecs
                 row = pose_metrics(gt.skeleton, gt.root_pos, gt.rotvecs, root, rv)
                 row["control_cm"] = _control_cm(perf_skel[a], root, rv, gt, joints)
                 row.update(frames=T, cls=cls, clip=str(f))

@@ -32,6 +32,7 @@ from .naming import PAPER_SIX, PARENTS
 from .rotations import (left_jacobian, matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_and_jacobian, skew,
                         wrap_rad, yaw_matrix)
 from .signal import SkeletonFrame, SkeletonSequence
+from .smoothing import smooth_poses, smooth_signal
 from .skeleton import LEVEL_PARENTS, LEVELS, N_JOINTS, Skeleton, sensor_specs
 
 METHODS = ("nn", "lwr", "local")
@@ -97,6 +98,11 @@ class SynthesisParams:
     joint_limits: bool = True  # clamp the solve's joints to the database's range of each DOF ...
     limit_margin_deg: float = 10.0  # ... widened by this (measured on the protocol)
     kd_eps: float = 0.5  # approximate k-d search: neighbours within (1 + eps) of the true distance
+    # offline (baking) only: zero-phase smoothing of the whole take, see core/smoothing.py
+    smooth_signal_accel_cm: float = 0.5  # the targets' expected change of velocity per frame
+    smooth_pose_deg: float = 2.0  # the poses: per-frame wobble removed (measured: 1-3 all help) ...
+    smooth_pose_cm: float = 0.7  # ... and of the root
+    smooth_pose_accel_deg: float = 0.6  # the poses' expected change of angular velocity per frame
 
 
 class Synthesizer:
@@ -553,9 +559,20 @@ class Synthesizer:
         return out
 
     # ------------------------------------------------------------------ batch
-    def run(self, seq: SkeletonSequence, progress=None, cancel=None) -> Motion:
-        """Synthesize a whole recording (same poses as calling :meth:`step` frame by frame)."""
+    def run(self, seq: SkeletonSequence, progress=None, cancel=None, smooth: bool = False) -> Motion:
+        """Synthesize a whole recording.
+
+        ``smooth=False``: the same poses as calling :meth:`step` frame by frame
+        (live).  ``smooth=True`` (baking): the take is known in full, so the
+        targets are smoothed zero-phase before the solve (short dropouts
+        bridged) and the poses after it (:mod:`.smoothing`): no lag, less
+        jitter and lower error than the causal filter."""
+        p = self.params
+        if smooth:
+            seq = smooth_signal(seq, accel_cm=p.smooth_signal_accel_cm)
         self.reset()
+        if smooth:
+            self._filter = None  # the targets are already smoothed, without lag
         T = len(seq)
         root = np.zeros((T, 3))
         rvs = np.zeros((T, N_JOINTS, 3))
@@ -568,8 +585,14 @@ class Synthesizer:
             root[i], rvs[i], fits[i] = pose.root_pos, pose.rotvecs, pose.fit_cm
             if progress and (i % 100 == 0 or i == T - 1):
                 progress((i + 1) / T, f"synthesized {i + 1}/{T}")
+        if smooth:
+            root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg, noise_deg=p.smooth_pose_deg,
+                                     noise_cm=p.smooth_pose_cm)
+            if self._limits is not None:
+                for i in range(T):  # an average of poses within the limits is all but always within them
+                    rvs[i] = self._limits.clamp(rvs[i])[0]
         m = Motion(self.performer, seq.fps, root, rvs, f"{self.method}:{seq.source}", seq.source,
-                   {"fit_cm": fits, "seconds": time.perf_counter() - t0})
+                   {"fit_cm": fits, "seconds": time.perf_counter() - t0, "smoothed": smooth})
         return m
 
 
