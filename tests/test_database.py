@@ -105,6 +105,15 @@ def test_stale_version_rejected(db, tmp_path, monkeypatch):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(KinectSynthError, match="junk.npz"):
         MotionDatabase.load(tmp_path / "junk.npz")
+    # a cache damaged inside (e.g. another process died writing it): a clear error, then a rebuild
+    monkeypatch.setattr(dbmod, "DB_VERSION", dbmod.DB_VERSION - 1)
+    raw = bytearray(path.read_bytes())
+    i = raw.index(b"header.npy") + 200
+    raw[i:i + 8] = b"XXXXXXXX"
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(KinectSynthError, match="bad.npz"):
+        MotionDatabase.load(bad)
 
 
 def test_bad_file_is_skipped_with_its_name(files, tmp_path):

@@ -12,7 +12,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -279,7 +281,8 @@ class MotionDatabase:
             "clip_classes": self.clip_classes, "clip_actors": self.clip_actors, "clip_origins": self.clip_origins,
             "skeletons": [s.to_dict() for s in self.skeletons], "meta": self.meta,
         }
-        tmp = path.with_name(path.name + ".tmp")
+        # a private temporary name: two processes building the same cache never share it
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
         with open(tmp, "wb") as f:
             np.savez(f, header=np.array(json.dumps(header)), rotvecs=self.rotvecs, root_height=self.root_height,
                      root_motion=self.root_motion, features=self.features, clip_starts=self.clip_starts,
@@ -300,7 +303,7 @@ class MotionDatabase:
                     raise KinectSynthError(f"{path}: database cache is out of date with its sources")
                 arrays = {k: z[k] for k in ("rotvecs", "root_height", "root_motion", "features",
                                             "clip_starts", "clip_stops", "clip_skeleton")}
-        except (OSError, ValueError, KeyError) as e:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
             raise KinectSynthError(f"{path}: not a readable database cache ({e})") from None
         db = cls(
             fps=header["fps"], clip_names=header["clip_names"], clip_sources=header["clip_sources"],
