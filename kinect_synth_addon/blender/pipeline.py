@@ -117,11 +117,14 @@ def calibrate(seq, db, joints="six", markers: bool = False):
 
 
 def take_from_file(path, mode: str = "auto", db=None, joints="six", method: str = "local", noise_cm: float = 0.0,
-                   dropout: float = 0.0, seed: int = 0, progress=None, cancel=None, db_sources=None, db_cache=None):
+                   dropout: float = 0.0, seed: int = 0, progress=None, cancel=None, db_sources=None, db_cache=None,
+                   smooth: bool = True):
     """The take for one input file as a Motion.
 
     ``mode``: "clip" bakes a mocap clip's own poses; "synth" synthesizes from
     the input's control points; "auto" is "synth" for everything.
+    ``smooth``: zero-phase smoothing of the whole take (see core/smoothing.py);
+    off gives exactly what the live path would have shown.
     """
     path = Path(path)
     if mode not in MODES:
@@ -142,7 +145,7 @@ def take_from_file(path, mode: str = "auto", db=None, joints="six", method: str 
     if db is None:
         db = load_database(db_sources, db_cache)
     synth = make_synthesizer(db, joints, method, performer=calibrate(seq, db, joints, markers=not is_mocap(path)))
-    m = synth.run(seq, progress=progress, cancel=cancel)
+    m = synth.run(seq, progress=progress, cancel=cancel, smooth=smooth)
     m.name = path.stem
     m.source = str(path)
     return m
