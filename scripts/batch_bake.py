@@ -64,6 +64,10 @@ def parse(argv):
     ap.add_argument("--target-object", default=None, help="armature object name in --target-rig (default: the first)")
     ap.add_argument("--bone-map", default="auto",
                     help="bone map preset (rigify, mixamo, unreal), a bone map .json, or auto (detect from bone names)")
+    ap.add_argument("--root-motion", choices=("auto", "none", "ground"), default="auto",
+                    help="with --target-rig: 'ground' puts the ground-plane translation and heading on the rig's "
+                         "root bone (game root motion), 'none' leaves it on the pelvis; auto: the bone map's "
+                         "default (ground for the Unreal mannequin with its root bone)")
     return ap.parse_args(argv)
 
 
@@ -197,7 +201,8 @@ def run(argv=None) -> int:
                 if binding is None:  # retarget onto the user's character
                     from kinect_synth_addon.blender.retarget_bake import bake_retargeted
 
-                    results.append(bake_retargeted(obj, take, take_name, args.bone_map, args.frame_start, fps=fps))
+                    results.append(bake_retargeted(obj, take, take_name, args.bone_map, args.frame_start, fps=fps,
+                                                   root_motion=args.root_motion))
                 else:
                     results.append(bake.bake_motion(obj, take, take_name, args.frame_start, fps=fps,
                                                     binding=binding))

@@ -182,3 +182,71 @@ def test_bake_operator_retargets_and_locks_feet(addon, tmp_path):
     s.bone_map = "ENGINE"
     with pytest.raises(RuntimeError, match="engine's joint names"):  # reported as an error, not a traceback
         bpy.ops.ksynth.bake()
+
+
+def test_unreal_root_motion_in_blender(scene, bpy, tmp_path):
+    """Ground root motion on a UE-mannequin rig: same evaluated world poses as without it; the root bone
+    only slides in the ground plane and turns about Z; the pelvis is keyed relative to it."""
+    from mathutils import Matrix
+
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+    from test_retarget import unreal_rig
+
+    skel = unreal_rig(root_roll=0.7)
+    obj = build_armature(bpy, skel, "Mannequin")
+    obj.matrix_world = Matrix.Translation((1.0, -2.0, 0.0)) @ Matrix.Rotation(0.5, 4, "Z")  # placed in the scene
+    m = load_motion(require_data(*BANDAI_KICK))
+    on = bake_retargeted(obj, m, "kick_rm")  # auto: the Unreal preset's ground root motion
+    assert on.action["kinect_synth_root_motion"] == "ground:root"
+    off = bake_retargeted(obj, m, "kick", root_motion="none")
+    assert off.action["kinect_synth_root_motion"] == "none"
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    assert 'pose.bones["root"].location' in {fc.data_path for fc in action_fcurves(on.action, obj)}
+    # without root motion the root is keyed at rest (it stays put whatever was on it before)
+    rest_keys = {fc.data_path: fc for fc in action_fcurves(off.action, obj) if fc.data_path.startswith('pose.bones["root"]')}
+    assert set(rest_keys) == {'pose.bones["root"].location', 'pose.bones["root"].rotation_quaternion'}
+    effectors = ["hand_l", "hand_r", "foot_l", "foot_r", "head", "pelvis", "ball_l"]
+    frames = np.arange(0, len(m), 3)
+
+    def sample(action):
+        obj.animation_data.action = action
+        out = np.empty((len(frames), len(effectors), 3))
+        root = []
+        for k, f in enumerate(frames):
+            scene.frame_set(int(f) + 1)
+            for i, n in enumerate(effectors):
+                out[k, i] = tuple(obj.matrix_world @ obj.pose.bones[n].head)
+            pb, b = obj.pose.bones["root"], obj.data.bones["root"]
+            root.append((np.array(pb.matrix), np.array(b.matrix_local)))
+        return out, root
+
+    w_on, root_on = sample(on.action)
+    w_off, root_off = sample(off.action)
+    np.testing.assert_allclose(w_on, w_off, atol=1e-4)  # world positions unchanged (0.1 mm)
+    travel = 0.0
+    for (M, R), (M0, R0) in zip(root_on, root_off):
+        np.testing.assert_allclose(M0, R0, atol=1e-6)  # without root motion the root stays put
+        D = M @ np.linalg.inv(R)  # the root's motion in armature space
+        assert abs(D[2, 3]) < 1e-6  # translation in the ground plane
+        np.testing.assert_allclose(D[:3, 2], [0, 0, 1], atol=1e-6)  # rotation about Z only
+        travel = max(travel, np.linalg.norm(D[:2, 3] - (root_on[0][0] @ np.linalg.inv(root_on[0][1]))[:2, 3]))
+    assert travel > 0.05
+    # the pelvis sits straight above the root: its location key has no ground-plane part in the root's frame
+    scene.frame_set(40)
+    obj.animation_data.action = on.action
+    scene.frame_set(41)
+    pel = obj.pose.bones["pelvis"]
+    rootm = np.array(obj.pose.bones["root"].matrix)
+    rel = np.linalg.inv(rootm) @ np.array(pel.matrix)
+    rest_rel = np.linalg.inv(np.array(obj.data.bones["root"].matrix_local)) @ np.array(
+        obj.data.bones["pelvis"].matrix_local)
+    moved = rootm[:3, :3] @ (rel[:3, 3] - rest_rel[:3, 3])  # the pelvis' own offset, in armature axes
+    np.testing.assert_allclose(moved[:2], 0.0, atol=1e-6)
+    assert abs(moved[2]) < 0.5
+    # keys are continuous: no quaternion sign flips on the root or the pelvis
+    for bone in ("root", "pelvis"):
+        fcs = sorted((fc for fc in action_fcurves(on.action, obj)
+                      if fc.data_path == f'pose.bones["{bone}"].rotation_quaternion'), key=lambda fc: fc.array_index)
+        q = np.array([[fc.evaluate(f + 1) for fc in fcs] for f in range(len(m))])
+        assert np.einsum("ti,ti->t", q[1:], q[:-1]).min() > 0.9

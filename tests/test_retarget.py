@@ -11,7 +11,7 @@ from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.naming import JOINT_INDEX
 from kinect_synth_addon.core.retarget import (BoneMap, TargetSkeleton, detect_bone_map, load_bone_map, retarget,
                                               target_fk)
-from kinect_synth_addon.core.rotations import quat_to_matrix, rotvec_to_matrix
+from kinect_synth_addon.core.rotations import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
 
 BANDAI1 = ("mocap", "bandai", "dataset-1", "data")
 BANDAI2 = ("mocap", "bandai", "dataset-2", "data")
@@ -289,25 +289,88 @@ def test_bone_map_detection_and_resolution():
         detect_bone_map(["Bone", "Bone.001", "Bone.002"])
 
 
-def test_unreal_root_bone_stays_and_pelvis_moves():
-    ue_names = {"hips": "pelvis", "spine1": "spine_01", "spine2": "spine_02", "chest": "spine_03", "neck": "neck_01",
-                "head": "head"}
-    for s, t in (("L", "l"), ("R", "r")):
-        ue_names.update({f"thigh.{s}": f"thigh_{t}", f"shin.{s}": f"calf_{t}", f"foot.{s}": f"foot_{t}",
-                         f"toe.{s}": f"ball_{t}", f"shoulder.{s}": f"clavicle_{t}", f"upper_arm.{s}": f"upperarm_{t}",
-                         f"forearm.{s}": f"lowerarm_{t}", f"hand.{s}": f"hand_{t}"})
-    rig = humanoid(ue_names, arm_drop_deg=45.0)
-    # a ground-level root bone above the pelvis
-    rig = TargetSkeleton(["root"] + rig.names, [-1] + [p + 1 if p >= 0 else 0 for p in rig.parents],
-                         np.vstack([[0, 0, 0], rig.heads]), np.vstack([[0, 0.2, 0], rig.tails]),
-                         np.concatenate([np.eye(3)[None], rig.rest]), name="ue")
+UE_NAMES = {"hips": "pelvis", "spine1": "spine_01", "spine2": "spine_02", "chest": "spine_03", "neck": "neck_01",
+            "head": "head"}
+for _s, _t in (("L", "l"), ("R", "r")):
+    UE_NAMES.update({f"thigh.{_s}": f"thigh_{_t}", f"shin.{_s}": f"calf_{_t}", f"foot.{_s}": f"foot_{_t}",
+                     f"toe.{_s}": f"ball_{_t}", f"shoulder.{_s}": f"clavicle_{_t}", f"upper_arm.{_s}": f"upperarm_{_t}",
+                     f"forearm.{_s}": f"lowerarm_{_t}", f"hand.{_s}": f"hand_{_t}"})
+
+
+def unreal_rig(root_roll=0.0):
+    """A UE-mannequin-named rig (A-pose) with its ground-level root bone above the pelvis."""
+    rig = humanoid(UE_NAMES, arm_drop_deg=45.0)
+    r = bone_frame([0, 0, 0], [0, 0.2, 0], root_roll)
+    return TargetSkeleton(["root"] + rig.names, [-1] + [p + 1 if p >= 0 else 0 for p in rig.parents],
+                          np.vstack([[0, 0, 0], rig.heads]), np.vstack([[0, 0.2, 0], rig.tails]),
+                          np.concatenate([r[None], rig.rest]), name="ue")
+
+
+def test_unreal_root_motion_off_root_stays_and_pelvis_moves():
+    rig = unreal_rig()
     bm, mapping = detect_bone_map(rig.names)
+    assert bm.name == "unreal" and bm.root_motion == "ground" and bm.resolve_root_bone(rig.names) == "root"
     m = take("bandai")
-    res = retarget(m, rig, bm)
-    assert res.root_bone == "pelvis" and "root" not in res.bone_names
+    res = retarget(m, rig, bm, root_motion="none")
+    assert res.root_bone == "pelvis" and "root" not in res.bone_names and res.motion_bone is None
     P = target_fk(rig, res)
     np.testing.assert_allclose(P[:, 0], 0.0)
     np.testing.assert_allclose(P[:, rig.index["pelvis"]], m.root_pos * res.scale, atol=1e-6)
+
+
+@pytest.mark.parametrize("clip", ["bandai", "daz"])
+def test_unreal_ground_root_motion(clip):
+    """The root bone carries the ground-plane path and heading, the pelvis the rest: same world poses."""
+    rig = unreal_rig(root_roll=0.7)  # a rolled root bone: its keys are in its own rest frame
+    bm, _ = detect_bone_map(rig.names)
+    m = take(clip)
+    on = retarget(m, rig, bm)  # the preset's default: ground root motion
+    off = retarget(m, rig, bm, root_motion="none")
+    assert on.root_motion == "ground" and on.motion_bone == "root" and "root" in on.bone_names
+    P_on, P_off = target_fk(rig, on), target_fk(rig, off)
+    # every bone but the root itself has its head and world rotation where it was without root motion
+    np.testing.assert_allclose(P_on[:, 1:], P_off[:, 1:], atol=1e-6)
+    np.testing.assert_allclose(on.world_rotations[:, 1:], off.world_rotations[:, 1:], atol=1e-9)
+    # the root: translation in the ground plane only, rotation about Z only (pose basis in its rest frame)
+    r = rig.index["root"]
+    Rr = rig.rest[r]
+    moved = on.motion_location @ Rr.T  # armature-space displacement
+    np.testing.assert_allclose(moved[:, 2], 0.0, atol=1e-9)
+    horiz = np.linalg.norm(P_off[:, rig.index["pelvis"], :2] - P_off[:1, rig.index["pelvis"], :2], axis=1).max()
+    travel = np.linalg.norm(moved[:, :2] - moved[:1, :2], axis=1).max()
+    assert travel > 0.5 * horiz > 0.05  # it really carries the path
+    Wr = Rr @ quat_to_matrix(on.quats[:, on.bone_names.index("root")]) @ Rr.T  # world rotation of the root
+    np.testing.assert_allclose(Wr[:, 2], [[0, 0, 1]] * len(m), atol=1e-9)
+    yaw = np.unwrap(np.arctan2(Wr[:, 1, 0], Wr[:, 0, 0]))
+    # the heading follows the pelvis' facing and never turns faster than the pelvis does (no flips)
+    gp = off.world_rotations[:, rig.index["pelvis"]]
+    step = np.linalg.norm(matrix_to_rotvec(np.swapaxes(gp[1:], -1, -2) @ gp[:-1]), axis=1)
+    assert (np.abs(np.diff(yaw)) <= step + np.radians(1.0)).all()
+    f = off.world_rotations[:, rig.index["pelvis"]] @ np.array([0.0, -1.0, 0.0])
+    body = np.unwrap(np.arctan2(f[:, 1], f[:, 0]) + np.pi / 2)
+    np.testing.assert_allclose(yaw - yaw[0], body - body[0], atol=1e-6)
+    # the pelvis is keyed relative to the root: straight above it, at its height
+    d = P_on[:, rig.index["pelvis"]] - P_on[:, r]
+    rest_off = rig.heads[rig.index["pelvis"]] - rig.heads[r]
+    np.testing.assert_allclose(d[:, :2], np.einsum("tij,j->ti", Wr, rest_off)[:, :2], atol=1e-6)
+    pl = on.location @ rig.rest[rig.index["pelvis"]].T  # the pelvis' location key, in the root's frame
+    np.testing.assert_allclose(pl[:, :2], 0.0, atol=1e-9)
+    # continuous keys, no flips
+    dq = np.einsum("tbi,tbi->tb", on.quats[1:], on.quats[:-1])
+    assert dq.min() > 0
+
+
+def test_root_motion_needs_a_root_bone():
+    rig = mixamo_rig()
+    with pytest.raises(KinectSynthError, match="ground-level root bone"):
+        retarget(take("cmu").slice(0, 3), rig, load_bone_map("mixamo"), root_motion="ground")
+    res = retarget(take("cmu").slice(0, 3), rig, load_bone_map("mixamo"))  # no root bone: none by default
+    assert res.root_motion == "none"
+    ue = unreal_rig()
+    with pytest.raises(KinectSynthError, match="not above"):
+        retarget(take("cmu").slice(0, 3), ue, load_bone_map("unreal"), root_motion="ground", root_bone="hand_l")
+    with pytest.raises(JointMapError, match="root_motion"):
+        BoneMap.from_dict({"bones": {"Hips": "root"}, "root_motion": "sideways"})
 
 
 def test_bad_bone_maps(tmp_path):

@@ -220,7 +220,8 @@ class KSYNTH_OT_bake(bpy.types.Operator):
             name = s.action_name.replace("{name}", path.stem) if s.action_name.strip() else path.stem
             results = bake_take(obj, motion, name, s.frame_start,
                                 fps=_scene_fps(context.scene) if s.match_scene_fps else None,
-                                world_space=s.world_space, bone_map=s.bone_map, foot_lock=s.foot_lock)
+                                world_space=s.world_space, bone_map=s.bone_map, foot_lock=s.foot_lock,
+                                root_motion=s.root_motion)
         except KinectSynthError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}

@@ -84,6 +84,7 @@ class KSYNTH_PT_target(_Base, bpy.types.Panel):
         s, layout = self.settings_layout(context)
         layout.prop(s, "target")
         layout.prop(s, "bone_map")
+        layout.prop(s, "root_motion")
         layout.prop(s, "world_space")
 
 

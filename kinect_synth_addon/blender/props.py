@@ -65,6 +65,13 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
                ("mixamo", "Mixamo", "mixamorig: names"),
                ("unreal", "Unreal Mannequin", "UE mannequin names")],
         default="AUTO", description="How the take's 29 joints land on the armature's bones")
+    root_motion: EnumProperty(
+        name="Root Motion",
+        items=[("AUTO", "Auto", "The bone map's default: on for the Unreal mannequin when it has its 'root' bone"),
+               ("NONE", "Off", "The pelvis carries all of the motion; a ground-level root bone stays put"),
+               ("GROUND", "Ground", "The ground-level root bone carries the ground-plane translation and the "
+                                    "heading (yaw); the pelvis its height and tilt relative to it")],
+        default="AUTO", description="Game-style root motion on a rig with a ground-level root bone")
     world_space: BoolProperty(name="World Space", default=False,
                               description="Place the take in world space instead of following the armature object")
     # -- Live

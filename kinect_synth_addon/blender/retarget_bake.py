@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.errors import KinectSynthError
-from ..core.retarget import TargetSkeleton, detect_bone_map, load_bone_map, retarget
+from ..core.retarget import ROOT_MOTION_MODES, TargetSkeleton, detect_bone_map, load_bone_map, retarget
 from .bake import ActionChannels, BakeResult, write_keys
 from .convert import _escape
 
@@ -64,9 +64,24 @@ def resolve_map(obj, bone_map=None):
     return bm, resolved
 
 
+def root_motion_mode(root_motion) -> str | None:
+    """"auto"/None (the bone map's default), "none" or "ground" from a panel enum or CLI value."""
+    v = str(root_motion or "auto").lower()
+    if v == "auto":
+        return None
+    if v not in ROOT_MOTION_MODES:
+        raise KinectSynthError(f"root motion must be auto, {', '.join(ROOT_MOTION_MODES)}; not {root_motion!r}")
+    return v
+
+
 def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, frame_start: int = 1,
-                    fps: float | None = None, assign: bool = True, fake_user: bool = True) -> BakeResult:
-    """Retarget an engine :class:`Motion` onto armature ``obj`` and bake it as a new Action."""
+                    fps: float | None = None, assign: bool = True, fake_user: bool = True,
+                    root_motion="auto") -> BakeResult:
+    """Retarget an engine :class:`Motion` onto armature ``obj`` and bake it as a new Action.
+
+    ``root_motion``: "auto" (the bone map's default: ground root motion for the Unreal mannequin
+    when it has its ``root`` bone), "none" or "ground" (the bone map's ``root_bone`` carries the
+    ground-plane translation and heading, the pelvis the rest)."""
     check_animatable(obj)
     if fps and motion.fps and abs(fps - motion.fps) > 1e-6:
         motion = motion.resampled(fps)
@@ -74,7 +89,15 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
         raise KinectSynthError("nothing to bake: the take has no frames")
     bm, mapping = resolve_map(obj, bone_map)
     target = read_target(obj)
-    res = retarget(motion, target, mapping)
+    mode = root_motion_mode(root_motion)
+    root_bone = bm.resolve_root_bone(target.names)
+    if mode is None:
+        mode = bm.root_motion if root_bone is not None else "none"
+    if mode == "ground" and root_bone is None:
+        raise KinectSynthError(f"ground root motion on {obj.name!r}: bone map {bm.name!r} names no root bone the "
+                               f"armature has" + (f" (looked for {bm.root_bone!r})" if bm.root_bone else
+                                                  "; give one as 'root_bone' in a bone map file"))
+    res = retarget(motion, target, mapping, root_motion=mode, root_bone=root_bone)
     for name in res.bone_names:
         obj.pose.bones[name].rotation_mode = "QUATERNION"
     curves = []
@@ -82,9 +105,18 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
         path = f'pose.bones["{_escape(name)}"].rotation_quaternion'
         for i in range(4):
             curves.append((path, i, name, res.quats[:, k, i]))
-    path = f'pose.bones["{_escape(res.root_bone)}"].location'
-    for i in range(3):
-        curves.append((path, i, res.root_bone, res.location[:, i]))
+    for bone, loc in res.locations.items():
+        path = f'pose.bones["{_escape(bone)}"].location'
+        for i in range(3):
+            curves.append((path, i, bone, loc[:, i]))
+    if res.motion_bone is None and root_bone is not None and root_bone not in res.bone_names:
+        # no root motion: key the ground-level root at rest, so it stays put whatever was on it before
+        obj.pose.bones[root_bone].rotation_mode = "QUATERNION"
+        rest = np.zeros(len(motion))
+        for what, values in (("rotation_quaternion", (1.0, 0.0, 0.0, 0.0)), ("location", (0.0, 0.0, 0.0))):
+            path = f'pose.bones["{_escape(root_bone)}"].{what}'
+            for i, v in enumerate(values):
+                curves.append((path, i, root_bone, rest + v))
     frames = frame_start + np.arange(len(motion), dtype=np.float64)
     import bpy
 
@@ -95,6 +127,7 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
     action["kinect_synth_source"] = motion.source or motion.name
     action["kinect_synth_bone_map"] = bm.name
     action["kinect_synth_scale"] = float(res.scale)
+    action["kinect_synth_root_motion"] = res.root_motion + (f":{res.motion_bone}" if res.motion_bone else "")
     if assign:
         channels.assign(obj)
     return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves))
@@ -108,7 +141,7 @@ def has_engine_bones(obj) -> bool:
 
 
 def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | None = None,
-              world_space: bool = False, bone_map: str = "AUTO", foot_lock: bool = False):
+              world_space: bool = False, bone_map: str = "AUTO", foot_lock: bool = False, root_motion="AUTO"):
     """Bake a take onto any armature: directly on an engine-named rig, else retargeted through
     ``bone_map`` (a preset name, a JSON file, or AUTO to detect it from the bone names).  With
     ``foot_lock``, a foot-locked take is baked too (``<name>_footlock``, assigned) and the raw
@@ -130,5 +163,5 @@ def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | 
             out.append(bake_motion(obj, m, name, frame_start, fps=fps, world_space=world_space))
         else:
             out.append(bake_retargeted(obj, m, name, bone_map=None if bone_map == "AUTO" else bone_map,
-                                       frame_start=frame_start, fps=fps))
+                                       frame_start=frame_start, fps=fps, root_motion=root_motion))
     return out

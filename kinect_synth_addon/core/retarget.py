@@ -21,6 +21,13 @@ Per mapped bone ``b`` driven by engine joint ``j``:
   rotation), as quaternions made continuous over time.
 * root motion: the engine root's path scaled by the ratio of leg lengths
   (target / engine), written as the location of the bone mapped to the root.
+  With ``root_motion="ground"`` (game-style root motion; the Unreal preset's
+  default when the rig has its ``root`` bone) a ground-level root bone above
+  the pelvis carries the body's ground-plane translation and heading: it
+  moves only in the armature's XY plane and turns only about Z (the heading of
+  the engine root, as the database measures it), and the pelvis keeps the
+  rest (height, tilt) as a location and rotation relative to it, so every
+  bone's armature-space pose is the same as without root motion.
 """
 
 from __future__ import annotations
@@ -34,7 +41,9 @@ import numpy as np
 from .errors import KinectSynthError
 from .jointmap import MAIN_CHILD, PRESET_DIR, JointMapError, _read_json, preset_names, swing
 from .naming import (ENGINE_MIRROR, JOINT_INDEX, JOINTS, canonical_bone_name, mirror_bone_name)
-from .rotations import matrix_to_quat
+from .rotations import heading_of, matrix_to_quat, yaw_matrix
+
+ROOT_MOTION_MODES = ("none", "ground")
 
 CORE_JOINTS = ("root", "lowerback", "thorax", "head", "lhumerus", "lradius", "lwrist", "rhumerus", "rradius",
                "rwrist", "lfemur", "ltibia", "lfoot", "rfemur", "rtibia", "rfoot")
@@ -128,8 +137,9 @@ class BoneMap:
     name: str
     bones: dict  # preset bone name -> engine joint
     prefixes: tuple = ("",)  # tried in order on the armature (Rigify: DEF-, ORG-, none)
-    root_bone: str | None = None  # a ground-level root-motion bone (Unreal "root"), left in place
+    root_bone: str | None = None  # a ground-level root-motion bone above the pelvis (Unreal "root")
     description: str = ""
+    root_motion: str = "none"  # default root motion when the armature has root_bone: "none" or "ground"
 
     @classmethod
     def from_dict(cls, d: dict, path: str = "") -> "BoneMap":
@@ -148,8 +158,26 @@ class BoneMap:
             raise JointMapError(f"{where}: unknown engine joints {', '.join(bad)}")
         if "root" not in bones.values():
             raise JointMapError(f"{where}: some bone must follow the engine root")
+        root_motion = str(d.get("root_motion", "none")).lower()
+        if root_motion not in ROOT_MOTION_MODES:
+            raise JointMapError(f"{where}: root_motion must be one of {', '.join(ROOT_MOTION_MODES)}, "
+                                f"not {d.get('root_motion')!r}")
+        if root_motion != "none" and not d.get("root_bone"):
+            raise JointMapError(f"{where}: root_motion {root_motion!r} needs a 'root_bone' (the ground-level bone)")
         return cls(d.get("name") or Path(path).stem, bones, tuple(d.get("prefixes", [""])), d.get("root_bone"),
-                   d.get("description", ""))
+                   d.get("description", ""), root_motion)
+
+    def resolve_root_bone(self, bone_names) -> str | None:
+        """The armature's bone for :attr:`root_bone` (exact, with a prefix, or by canonical name), or None."""
+        if not self.root_bone:
+            return None
+        names = list(bone_names)
+        exact = set(names)
+        for p in self.prefixes:
+            if p + self.root_bone in exact:
+                return p + self.root_bone
+        key = canonical_bone_name(self.root_bone)
+        return next((n for n in names if canonical_bone_name(n) == key), None)
 
     def resolve(self, bone_names) -> tuple[dict, list]:
         """(armature bone -> engine joint, preset bones not found) on an armature's bone names."""
@@ -218,10 +246,21 @@ def detect_bone_map(bone_names, presets=None) -> tuple[BoneMap, dict]:
 class RetargetResult:
     bone_names: list  # bones that get keys (mapped bones and those below them)
     quats: np.ndarray  # (T, K, 4) pose basis rotations (w, x, y, z), continuous over time
-    root_bone: str  # the bone that gets the location keys
+    root_bone: str  # the bone mapped to the engine root (pelvis): gets location keys
     location: np.ndarray  # (T, 3) its pose basis location
     scale: float  # target / engine leg length
     world_rotations: np.ndarray = field(repr=False, default=None)  # (T, B, 3, 3) g_b for every bone
+    root_motion: str = "none"
+    motion_bone: str | None = None  # with root motion: the ground-level bone (also in bone_names)
+    motion_location: np.ndarray | None = None  # (T, 3) its pose basis location
+
+    @property
+    def locations(self) -> dict:
+        """Every bone that gets location keys -> (T, 3) pose basis location."""
+        out = {self.root_bone: self.location}
+        if self.motion_bone is not None:
+            out[self.motion_bone] = self.motion_location
+        return out
 
 
 def _alignment(target: TargetSkeleton, mapping: dict, skeleton) -> np.ndarray:
@@ -265,12 +304,33 @@ def _alignment(target: TargetSkeleton, mapping: dict, skeleton) -> np.ndarray:
     return C
 
 
-def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "auto") -> RetargetResult:
-    """Bone rotations (and root location) that put ``target`` in the poses of an engine ``motion``."""
+def _is_ancestor(target: TargetSkeleton, a: int, b: int) -> bool:
+    p = target.parents[b]
+    while p >= 0:
+        if p == a:
+            return True
+        p = target.parents[p]
+    return False
+
+
+def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "auto", root_motion: str | None = None,
+             root_bone: str | None = None) -> RetargetResult:
+    """Bone rotations (and root location) that put ``target`` in the poses of an engine ``motion``.
+
+    ``root_motion``: "none" (the bone mapped to the engine root carries all of the motion), "ground"
+    (``root_bone``, a bone above it, carries the ground-plane translation and heading) or None: the
+    bone map's default ("ground" for the Unreal preset when the armature has its root bone)."""
     if isinstance(bone_map, BoneMap):
         mapping, missing = bone_map.resolve(target.names)
+        if root_bone is None:
+            root_bone = bone_map.resolve_root_bone(target.names)
+        if root_motion is None:
+            root_motion = bone_map.root_motion if root_bone is not None else "none"
     else:
         mapping = dict(bone_map)
+    root_motion = (root_motion or "none").lower()
+    if root_motion not in ROOT_MOTION_MODES:
+        raise KinectSynthError(f"root motion must be one of {', '.join(ROOT_MOTION_MODES)}, not {root_motion!r}")
     unknown = [b for b in mapping if b not in target.index]
     if unknown:
         raise KinectSynthError(f"bone map names bones the armature lacks: {', '.join(unknown[:6])}")
@@ -280,6 +340,19 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
     idx = target.index
     root_b = min((idx[b] for b in roots))
     by_bone = {idx[b]: JOINT_INDEX[j] for b, j in mapping.items()}
+    motion_b = None
+    if root_motion == "ground":
+        if not root_bone or root_bone not in idx:
+            raise KinectSynthError(f"ground root motion needs a ground-level root bone above "
+                                   f"{target.names[root_b]!r}" + (f"; {target.name!r} has no bone {root_bone!r}"
+                                                                   if root_bone else " (none given)"))
+        motion_b = idx[root_bone]
+        if not _is_ancestor(target, motion_b, root_b):
+            raise KinectSynthError(f"root motion bone {root_bone!r} is not above {target.names[root_b]!r} "
+                                   f"in {target.name!r}: moving it would not move the body")
+        if motion_b in by_bone:
+            raise KinectSynthError(f"root motion bone {root_bone!r} is also mapped to engine joint "
+                                   f"{JOINTS[by_bone[motion_b]]!r}")
 
     if scale == "auto":
         lt = target.leg_length(mapping)
@@ -289,11 +362,17 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
     _, G = motion.skeleton.fk(motion.root_pos, motion.rotvecs, return_rotations=True)
     C = _alignment(target, mapping, motion.skeleton)
     T, B = len(motion), len(target.names)
+    yaw = None
+    if motion_b is not None:  # the heading of the body, continuous over time (no wrap at +-180 degrees)
+        yaw = np.unwrap(heading_of(G[:, JOINT_INDEX["root"]]))
     g = np.empty((T, B, 3, 3))
     active = np.zeros(B, dtype=bool)  # bones at or below a mapped bone
     for b, p in enumerate(target.parents):
         if b in by_bone:
             g[:, b] = G[:, by_bone[b]] @ C[b]
+            active[b] = True
+        elif b == motion_b:
+            g[:, b] = yaw_matrix(yaw)
             active[b] = True
         elif p >= 0:
             g[:, b] = g[:, p]
@@ -307,9 +386,20 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
     basis = np.swapaxes(target.rest, -1, -2)[None] @ L @ target.rest[None]
     keep = np.flatnonzero(active)
     q = continuous_quats(matrix_to_quat(basis[:, keep]))
-    p = motion.root_pos * scale
-    loc = (p - target.heads[root_b]) @ target.rest[root_b]  # B^T (p - head) per frame
-    return RetargetResult([target.names[b] for b in keep], q, target.names[root_b], loc, scale, g)
+    p = motion.root_pos * scale  # where the pelvis head goes (armature space)
+    motion_loc = None
+    if motion_b is None:
+        loc = (p - target.heads[root_b]) @ target.rest[root_b]  # B^T (p - head) per frame
+    else:
+        # bones from the root bone down to the pelvis turn with the root: pelvis head = P_r + g_r (h_b - h_r)
+        off = np.einsum("tij,j->ti", g[:, motion_b], target.heads[root_b] - target.heads[motion_b])
+        P_r = p - off
+        P_r[:, 2] = target.heads[motion_b, 2]  # the root stays on its ground level
+        motion_loc = (P_r - target.heads[motion_b]) @ target.rest[motion_b]  # its parents stay at rest
+        d = p - P_r - off  # what is left for the pelvis: its height above the root, in armature space
+        loc = np.einsum("tji,tj->ti", gp[:, root_b], d) @ target.rest[root_b]  # B^T g_parent^T d
+    return RetargetResult([target.names[b] for b in keep], q, target.names[root_b], loc, scale, g, root_motion,
+                          target.names[motion_b] if motion_b is not None else None, motion_loc)
 
 
 def engine_leg_length(skeleton) -> float:
@@ -334,22 +424,20 @@ def continuous_quats(q: np.ndarray) -> np.ndarray:
 
 
 def target_fk(target: TargetSkeleton, result: RetargetResult) -> np.ndarray:
-    """Posed bone head positions (T, B, 3) in armature space, from a retarget's world rotations."""
+    """Posed bone head positions (T, B, 3) in armature space, from a retarget's world rotations and
+    location keys, as Blender poses them: head = P_parent + g_parent (h - h_parent + R_rest loc)."""
     g = result.world_rotations
     T, B = g.shape[:2]
-    r = target.index[result.root_bone]
+    locs = {target.index[n]: v for n, v in result.locations.items()}
     P = np.empty((T, B, 3))
     for b, p in enumerate(target.parents):
+        rel = np.broadcast_to(target.heads[b] - (target.heads[p] if p >= 0 else 0.0), (T, 3))
+        if b in locs:
+            rel = rel + locs[b] @ target.rest[b].T
         if p < 0:
-            P[:, b] = target.heads[b]
+            P[:, b] = rel
         else:
-            P[:, b] = P[:, p] + np.einsum("tij,j->ti", g[:, p], target.heads[b] - target.heads[p])
-        if b == r:
-            base = P[:, p] if p >= 0 else 0.0
-            par_g = g[:, p] if p >= 0 else np.eye(3)
-            rel = target.heads[b] - (target.heads[p] if p >= 0 else 0.0)
-            # location basis is in the bone's rest frame, under its (unposed) parent
-            P[:, b] = base + np.einsum("...ij,...j->...i", par_g, rel + result.location @ target.rest[b].T)
+            P[:, b] = P[:, p] + np.einsum("tij,tj->ti", g[:, p], rel)
     return P
 
 
