@@ -68,6 +68,9 @@ def parse(argv):
                     help="with --target-rig: 'ground' puts the ground-plane translation and heading on the rig's "
                          "root bone (game root motion), 'none' leaves it on the pelvis; auto: the bone map's "
                          "default (ground for the Unreal mannequin with its root bone)")
+    ap.add_argument("--bake-onto", choices=("auto", "bones", "controls"), default="auto",
+                    help="with --target-rig: 'controls' keys a generated Rigify rig's FK controls (IK/FK switches "
+                         "keyed to FK), 'bones' the mapped bones; auto: controls on a generated Rigify rig")
     return ap.parse_args(argv)
 
 
@@ -202,7 +205,7 @@ def run(argv=None) -> int:
                     from kinect_synth_addon.blender.retarget_bake import bake_retargeted
 
                     results.append(bake_retargeted(obj, take, take_name, args.bone_map, args.frame_start, fps=fps,
-                                                   root_motion=args.root_motion))
+                                                   root_motion=args.root_motion, onto=args.bake_onto))
                 else:
                     results.append(bake.bake_motion(obj, take, take_name, args.frame_start, fps=fps,
                                                     binding=binding))

@@ -221,7 +221,7 @@ class KSYNTH_OT_bake(bpy.types.Operator):
             results = bake_take(obj, motion, name, s.frame_start,
                                 fps=_scene_fps(context.scene) if s.match_scene_fps else None,
                                 world_space=s.world_space, bone_map=s.bone_map, foot_lock=s.foot_lock,
-                                root_motion=s.root_motion)
+                                root_motion=s.root_motion, onto=s.bake_onto)
         except KinectSynthError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}

@@ -85,6 +85,7 @@ class KSYNTH_PT_target(_Base, bpy.types.Panel):
         layout.prop(s, "target")
         layout.prop(s, "bone_map")
         layout.prop(s, "root_motion")
+        layout.prop(s, "bake_onto")
         layout.prop(s, "world_space")
 
 

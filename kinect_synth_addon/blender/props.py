@@ -72,6 +72,14 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
                ("GROUND", "Ground", "The ground-level root bone carries the ground-plane translation and the "
                                     "heading (yaw); the pelvis its height and tilt relative to it")],
         default="AUTO", description="Game-style root motion on a rig with a ground-level root bone")
+    bake_onto: EnumProperty(
+        name="Bake Onto",
+        items=[("AUTO", "Auto", "A generated Rigify rig's FK controls, else the mapped bones"),
+               ("BONES", "Bones", "Keys on the mapped bones themselves (deform-only rigs, Mixamo, Unreal, metarigs)"),
+               ("CONTROLS", "Rigify Controls", "A generated Rigify rig's FK controls (torso, chest, neck, head, "
+                                              "arm and leg FK), with the IK/FK switches keyed to FK")],
+        default="AUTO", description="Where the keys go: a generated Rigify rig's DEF/ORG bones are driven by its "
+                                    "controls, so keys on them would be overridden")
     world_space: BoolProperty(name="World Space", default=False,
                               description="Place the take in world space instead of following the armature object")
     # -- Live

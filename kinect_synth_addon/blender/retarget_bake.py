@@ -74,14 +74,30 @@ def root_motion_mode(root_motion) -> str | None:
     return v
 
 
+ONTO = ("auto", "bones", "controls")
+
+
 def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, frame_start: int = 1,
                     fps: float | None = None, assign: bool = True, fake_user: bool = True,
-                    root_motion="auto") -> BakeResult:
+                    root_motion="auto", onto="auto") -> BakeResult:
     """Retarget an engine :class:`Motion` onto armature ``obj`` and bake it as a new Action.
 
     ``root_motion``: "auto" (the bone map's default: ground root motion for the Unreal mannequin
     when it has its ``root`` bone), "none" or "ground" (the bone map's ``root_bone`` carries the
-    ground-plane translation and heading, the pelvis the rest)."""
+    ground-plane translation and heading, the pelvis the rest).
+    ``onto``: "bones" keys the mapped bones; "controls" keys a generated Rigify rig's FK controls
+    (:func:`bake_rigify_controls`); "auto" picks controls on a generated Rigify rig, else bones."""
+    onto = str(onto or "auto").lower()
+    if onto not in ONTO:
+        raise KinectSynthError(f"bake onto must be one of {', '.join(ONTO)}, not {onto!r}")
+    rigify_map = bone_map in (None, "", "auto", "AUTO", "rigify")
+    if onto == "controls" or (onto == "auto" and rigify_map and is_rigify_rig(obj)):
+        if not rigify_map:
+            raise KinectSynthError(f"baking onto controls works with the rigify bone map, not {bone_map!r}")
+        if root_motion_mode(root_motion) == "ground":
+            raise KinectSynthError("ground root motion is not available on Rigify controls: the torso control "
+                                   "carries the body's path (bake onto bones, or root motion Auto/Off)")
+        return bake_rigify_controls(obj, motion, action_name, frame_start, fps, assign, fake_user)
     check_animatable(obj)
     if fps and motion.fps and abs(fps - motion.fps) > 1e-6:
         motion = motion.resampled(fps)
@@ -141,7 +157,8 @@ def has_engine_bones(obj) -> bool:
 
 
 def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | None = None,
-              world_space: bool = False, bone_map: str = "AUTO", foot_lock: bool = False, root_motion="AUTO"):
+              world_space: bool = False, bone_map: str = "AUTO", foot_lock: bool = False, root_motion="AUTO",
+              onto="AUTO"):
     """Bake a take onto any armature: directly on an engine-named rig, else retargeted through
     ``bone_map`` (a preset name, a JSON file, or AUTO to detect it from the bone names).  With
     ``foot_lock``, a foot-locked take is baked too (``<name>_footlock``, assigned) and the raw
@@ -163,5 +180,219 @@ def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | 
             out.append(bake_motion(obj, m, name, frame_start, fps=fps, world_space=world_space))
         else:
             out.append(bake_retargeted(obj, m, name, bone_map=None if bone_map == "AUTO" else bone_map,
-                                       frame_start=frame_start, fps=fps, root_motion=root_motion))
+                                       frame_start=frame_start, fps=fps, root_motion=root_motion, onto=onto))
     return out
+
+
+# --- generated Rigify rigs: bake onto the FK controls ---------------------------------------------------------------
+
+# On a generated Rigify rig the DEF- and ORG- bones are driven by constraints from the controls, so keys on
+# them are overridden.  The take is retargeted onto the ORG- bones (the metarig's bones, what the rig deforms
+# by) and solved onto the controls that drive them, with the limbs' IK/FK switches keyed to FK.  Each control
+# is given the pose that puts its ORG bone where the retarget wants it; levels are solved top-down with the
+# rig evaluated in between, so whatever Rigify does between a control and its ORG bone (MCH parents, follow
+# switches, tweaks) is taken as the rig computes it.
+RIGIFY_CONTROLS = (  # one level per tuple: (control, the ORG bone it places, keys its location | "aim")
+    (("torso", "ORG-spine", True),),  # the whole body from the pelvis (the legs hang from it)
+    (("spine_fk.002", "ORG-spine.003", "aim"),),  # swings the chest's base about the torso pivot
+    (("spine_fk.003", "ORG-spine.003", False),),  # the chest
+    (("neck", "ORG-spine.004", False), ("shoulder.L", "ORG-shoulder.L", False), ("shoulder.R", "ORG-shoulder.R", False),
+     ("thigh_fk.L", "ORG-thigh.L", False), ("thigh_fk.R", "ORG-thigh.R", False)),
+    (("head", "ORG-spine.006", False), ("upper_arm_fk.L", "ORG-upper_arm.L", False),
+     ("upper_arm_fk.R", "ORG-upper_arm.R", False), ("shin_fk.L", "ORG-shin.L", False), ("shin_fk.R", "ORG-shin.R", False)),
+    (("forearm_fk.L", "ORG-forearm.L", False), ("forearm_fk.R", "ORG-forearm.R", False),
+     ("foot_fk.L", "ORG-foot.L", False), ("foot_fk.R", "ORG-foot.R", False)),
+    (("hand_fk.L", "ORG-hand.L", False), ("hand_fk.R", "ORG-hand.R", False),
+     ("toe_fk.L", "ORG-toe.L", False), ("toe_fk.R", "ORG-toe.R", False)),
+)
+# keyed at rest: the torso, the upper FK spine and the chest's FK control carry the spine (Rigify's lower FK
+# spine bones would move the pelvis about the torso pivot, so they stay put; the middle of the spine bends as
+# Rigify interpolates it)
+RIGIFY_AT_REST = ("hips", "chest", "spine_fk", "spine_fk.001")
+RIGIFY_SWITCHES = ("upper_arm_parent.L", "upper_arm_parent.R", "thigh_parent.L", "thigh_parent.R")  # IK_FK = 1: FK
+
+
+def is_rigify_rig(obj) -> bool:
+    """A generated Rigify human rig (controls, ORG- bones and the limbs' IK/FK switches)."""
+    if obj is None or obj.type != "ARMATURE":
+        return False
+    names = set(obj.data.bones.keys())
+    need = {c for level in RIGIFY_CONTROLS for c, o, _ in level} | {o for level in RIGIFY_CONTROLS for c, o, _ in level}
+    return need <= names and all(n in obj.pose.bones and "IK_FK" in obj.pose.bones[n] for n in RIGIFY_SWITCHES)
+
+
+def org_skeleton(obj, names) -> TargetSkeleton:
+    """The ORG- bones ``names`` as a skeleton of their own: each bone's parent is its nearest ORG ancestor, else
+    the ORG bone whose tail meets its head (Rigify parents ORG- bones under MCH and tweak bones)."""
+    bones = obj.data.bones
+    names = [n for n in names if n in bones]
+    keep = set(names)
+    parent = {}
+    for n in names:
+        b, p = bones[n].parent, None
+        while b is not None:
+            if b.name in keep:
+                p = b.name
+                break
+            b = b.parent
+        if p is None:
+            head = np.array(bones[n].head_local)
+            best = min(((np.linalg.norm(np.array(bones[m].tail_local) - head), m) for m in names if m != n),
+                       default=(1.0, None))
+            if best[0] < 1e-3 * max(1.0, obj.data.bones[n].length * 10):
+                p = best[1]
+        parent[n] = p
+
+    def depth(n, seen=()):
+        p = parent[n]
+        if p is None or p in seen:
+            return 0
+        return 1 + depth(p, seen + (n,))
+
+    order = sorted(names, key=depth)
+    index = {n: i for i, n in enumerate(order)}
+    parents = [index[parent[n]] if parent[n] in index and index[parent[n]] < index[n] else -1 for n in order]
+    heads = np.array([tuple(bones[n].head_local) for n in order])
+    tails = np.array([tuple(bones[n].tail_local) for n in order])
+    rest = np.array([[list(r) for r in bones[n].matrix_local.to_3x3()] for n in order])
+    return TargetSkeleton(order, parents, heads, tails, rest, name=obj.name)
+
+
+def _rot(M):
+    u, _, vt = np.linalg.svd(M[:3, :3])
+    return u @ vt
+
+
+def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_start: int = 1,
+                         fps: float | None = None, assign: bool = True, fake_user: bool = True,
+                         report: dict | None = None) -> BakeResult:
+    """Retarget an engine take onto a generated Rigify rig's FK controls (IK/FK switches keyed to FK).
+
+    ``report`` (a dict) gets the solve's worst ORG bone position (m) and rotation (degrees) error."""
+    import bpy
+    from mathutils import Matrix
+
+    from ..core.jointmap import swing
+    from ..core.retarget import target_fk
+    from ..core.rotations import matrix_to_quat
+
+    check_animatable(obj)
+    if fps and motion.fps and abs(fps - motion.fps) > 1e-6:
+        motion = motion.resampled(fps)
+    if len(motion) == 0:
+        raise KinectSynthError("nothing to bake: the take has no frames")
+    if not is_rigify_rig(obj):
+        raise KinectSynthError(f"{obj.name!r} is not a generated Rigify rig (no FK controls and IK/FK switches)")
+    bm = load_bone_map("rigify")
+    org = BoneMap_with_prefix(bm, "ORG-")
+    mapping, _ = org.resolve(obj.data.bones.keys())
+    skel = org_skeleton(obj, list(mapping))
+    mapping = {b: j for b, j in mapping.items() if b in skel.index}
+    res = retarget(motion, skel, mapping, root_motion="none")
+    P = target_fk(skel, res)
+    idx = skel.index
+    T = len(motion)
+
+    def desired(o, t):
+        D = np.eye(4)
+        D[:3, :3] = res.world_rotations[t, idx[o]] @ skel.rest[idx[o]]
+        D[:3, 3] = P[t, idx[o]]
+        return D
+
+    pb = obj.pose.bones
+    controls = [c for level in RIGIFY_CONTROLS for c, _, _ in level]
+    saved_action = obj.animation_data.action if obj.animation_data else None
+    if obj.animation_data:
+        obj.animation_data.action = None
+    saved = {n: pb[n].matrix_basis.copy() for n in controls + list(RIGIFY_AT_REST)}
+    saved_switch = {n: pb[n]["IK_FK"] for n in RIGIFY_SWITCHES}
+    for n in controls + list(RIGIFY_AT_REST):
+        pb[n].rotation_mode = "QUATERNION"
+        pb[n].matrix_basis = Matrix.Identity(4)
+    for n in RIGIFY_SWITCHES:
+        pb[n]["IK_FK"] = 1.0
+    vl = bpy.context.view_layer
+    quats = {c: np.empty((T, 4)) for c in controls}
+    locs = {c: np.empty((T, 3)) for level in RIGIFY_CONTROLS for c, _, loc in level if loc is True}
+    worst_p = worst_r = 0.0
+    err_p = {}
+    try:
+        for t in range(T):
+            for level in RIGIFY_CONTROLS:
+                obj.update_tag()
+                vl.update()
+                for c, o, with_loc in level:
+                    Mc = np.array(pb[c].matrix)
+                    Mo = np.array(pb[o].matrix)
+                    if with_loc == "aim":  # swing the control about its head so o's head lands on its place
+                        S = np.eye(4)
+                        S[:3, :3] = swing(Mo[:3, 3] - Mc[:3, 3], desired(o, t)[:3, 3] - Mc[:3, 3])
+                        S[:3, 3] = Mc[:3, 3] - S[:3, :3] @ Mc[:3, 3]
+                        target = S @ Mc
+                    else:
+                        target = desired(o, t) @ np.linalg.inv(Mo) @ Mc  # the control where it puts o right
+                    B = np.array(pb[c].matrix_basis) @ np.linalg.inv(Mc) @ target
+                    new = np.eye(4)
+                    new[:3, :3] = _rot(B)
+                    if with_loc is True:
+                        new[:3, 3] = B[:3, 3]
+                    pb[c].matrix_basis = Matrix(new.tolist())
+            obj.update_tag()
+            vl.update()
+            for level in RIGIFY_CONTROLS:
+                for c, o, with_loc in level:
+                    quats[c][t] = tuple(pb[c].rotation_quaternion)
+                    if with_loc is True:
+                        locs[c][t] = tuple(pb[c].location)
+                    D, M = desired(o, t), np.array(pb[o].matrix)
+                    err_p[o] = max(err_p.get(o, 0.0), float(np.linalg.norm(D[:3, 3] - M[:3, 3])))
+                    worst_p = max(worst_p, err_p[o])
+                    c_ = np.clip((np.trace(_rot(D).T @ _rot(M)) - 1) / 2, -1, 1)
+                    worst_r = max(worst_r, float(np.degrees(np.arccos(c_))))
+    finally:
+        for n, m in saved.items():
+            pb[n].matrix_basis = m
+        for n, v in saved_switch.items():
+            pb[n]["IK_FK"] = v
+        if saved_action is not None:
+            obj.animation_data.action = saved_action
+    if report is not None:
+        report.update(position_error=worst_p, rotation_error_deg=worst_r, controls=controls, scale=res.scale,
+                      position_errors=err_p)
+    from ..core.retarget import continuous_quats
+
+    curves = []
+    for c in controls:
+        q = continuous_quats(quats[c])
+        path = f'pose.bones["{_escape(c)}"].rotation_quaternion'
+        for i in range(4):
+            curves.append((path, i, c, q[:, i]))
+    for c, v in locs.items():
+        path = f'pose.bones["{_escape(c)}"].location'
+        for i in range(3):
+            curves.append((path, i, c, v[:, i]))
+    for n in RIGIFY_AT_REST:
+        for what, values in (("rotation_quaternion", (1.0, 0.0, 0.0, 0.0)), ("location", (0.0, 0.0, 0.0))):
+            for i, v in enumerate(values):
+                curves.append((f'pose.bones["{_escape(n)}"].{what}', i, n, np.full(T, v)))
+    for n in RIGIFY_SWITCHES:
+        curves.append((f'pose.bones["{_escape(n)}"]["IK_FK"]', 0, n, np.ones(T)))
+    frames = frame_start + np.arange(T, dtype=np.float64)
+    action = bpy.data.actions.new(action_name or (motion.name or "KinectSynthTake") + "_rigify")
+    action.use_fake_user = fake_user
+    channels = ActionChannels(action, obj)
+    write_keys(channels, curves, frames)
+    action["kinect_synth_source"] = motion.source or motion.name
+    action["kinect_synth_bone_map"] = "rigify"
+    action["kinect_synth_scale"] = float(res.scale)
+    action["kinect_synth_rigify_controls"] = True
+    if assign:
+        channels.assign(obj)
+    return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves))
+
+
+def BoneMap_with_prefix(bm, prefix):
+    """A copy of a bone map that resolves only ``prefix`` + name (Rigify's ORG- layer)."""
+    from dataclasses import replace
+
+    return replace(bm, prefixes=(prefix,))
