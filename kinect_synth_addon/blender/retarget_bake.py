@@ -6,6 +6,10 @@ key in bulk through :mod:`.bake` (``ActionChannels`` + ``write_keys``): one
 quaternion per mapped bone per frame plus the root bone's location, as plain
 keyframes (no constraints are added).
 
+On a generated Rigify rig (DEF-/ORG- bones driven by constraints) the keys go on the FK controls instead
+(:func:`bake_rigify_controls`).  Ground root motion (the Unreal mannequin's default) puts the body's
+ground-plane path and heading on the rig's root bone.
+
 A linked character must have a library override (Object > Library Override >
 Make): keys go on the override's own Action; a plain linked object cannot be
 animated and is refused with a clear error.
