@@ -7,9 +7,9 @@ Example (the README's protocol: leave HDM05 actor bk out)::
     python scripts/evaluate.py --holdout-actor bk --noise-cm 2 --dropout 0.1 --json out/eval_bk_noisy.json
     python scripts/evaluate.py --holdout-actor bk --noise-cm 2 --dropout 0.1 --bake --json out/eval_bk_noisy_bake.json
 
-Without --bake every frame is synthesized as live does (causal, one frame
-in, one pose out); with --bake as a bake does (whole take, zero-phase
-smoothing before and after the solve).
+Without --bake every frame is synthesized as live does (one frame in, one
+pose out, smoothed with --lag frames of delay); with --bake as a bake does
+(whole take, zero-phase smoothing before and after the solve).
 """
 
 import argparse
@@ -40,6 +40,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--bake", action="store_true",
                     help="run as a bake does (whole take, zero-phase smoothing); default: as live does")
+    ap.add_argument("--lag", type=int, default=3,
+                    help="live smoothing delay in frames, as the Live panel's default (0: none); ignored with --bake")
     ap.add_argument("--no-graph", action="store_true", help="search the whole database every frame")
     ap.add_argument("--oracle-skeleton", action="store_true", help="give the engine the test actor's true skeleton")
     ap.add_argument("--max-frames", type=int, help="stop after this many test frames")
@@ -59,7 +61,7 @@ def main(argv=None):
         report = evaluate(db, test, joints=parse_joint_set(a.joints), methods=a.methods.split(","),
                           noise_cm=a.noise_cm, dropout=a.dropout, outliers=a.outliers, seed=a.seed, asf=a.asf,
                           solve=a.solve, calibrate=not a.oracle_skeleton, use_graph=not a.no_graph, cache=a.cache,
-                          max_frames=a.max_frames, offline=a.bake, log=lambda s: print(s, flush=True))
+                          max_frames=a.max_frames, offline=a.bake, lag=0 if a.bake else a.lag, log=lambda s: print(s, flush=True))
     except KinectSynthError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

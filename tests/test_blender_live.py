@@ -177,6 +177,24 @@ def test_error_mid_take_keeps_recorded_frames(bpy, engine):
     assert len(action_fcurves(action, obj)[0].keyframe_points) == 50
 
 
+def test_smoothed_live_step_keeps_every_frame_of_a_cut_take(bpy, engine):
+    """The Live panel's step (performer calibration + 2 frames of smoothing lag): a take cut
+    by a sensor fault still keeps every frame read, each at its own time."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    step = pipeline.make_live_step(db, "six", "local", calibrate_frames=30, lag=2)
+    src = FakeSensor(seq, fps=30.0, fail_at=80, speed=4.0)
+    session = live.begin(live.LiveSession(src, step, obj.name, record=True, action_name="lagged"), use_timer=True)
+    _drive(session)
+    assert "unplugged at frame 80" in session.error and "80 frames recorded" in session.message
+    ts = np.array([r.timestamp for r in session.recorded])
+    np.testing.assert_allclose(ts, np.arange(80) / 30.0)  # the fake sensor stamps frames at 30 fps
+    assert len(action_fcurves(bpy.data.actions["lagged"], obj)[0].keyframe_points) == 80
+
+
 def test_stop_operator_and_esc_path_leave_the_scene_consistent(bpy, engine):
     """Start through the operator (no window: the timer path), stop through the Stop operator mid-take."""
     import kinect_synth_addon

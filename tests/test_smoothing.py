@@ -7,8 +7,9 @@ from kinect_synth_addon.core.control import control_signal_from_motion
 from kinect_synth_addon.core.graph import NeighbourGraph
 from kinect_synth_addon.core.metrics import jitter
 from kinect_synth_addon.core.motion import load_motion
-from kinect_synth_addon.core.smoothing import noise_level, rts_smooth, smooth_poses, smooth_signal
-from kinect_synth_addon.core.synthesis import Synthesizer
+from kinect_synth_addon.core.smoothing import (FixedLagPoseSmoother, noise_level, rts_smooth, smooth_poses,
+                                               smooth_signal)
+from kinect_synth_addon.core.synthesis import LiveSmoother, Synthesizer
 
 from engine_data import held_out_clips, small_db
 
@@ -120,3 +121,56 @@ def test_baking_a_noisy_take_is_smoother_and_no_less_accurate(tmp_path_factory, 
     assert j_bake < 0.5 * j_live
     assert j_bake < 2.0 * j_gt
     assert mpjpe(bake) <= mpjpe(live)
+
+
+def test_fixed_lag_is_the_exact_smoothed_estimate(clip):
+    rng = np.random.default_rng(2)
+    T = len(clip)
+    root = clip.root_pos + rng.normal(0, 0.01, (T, 3))
+    rv = clip.rotvecs + rng.normal(0, np.radians(2.0), (T, 29, 3))
+    lag = 3
+    sm = FixedLagPoseSmoother(29, lag)
+    out = []
+    for t in range(T):
+        r = sm.push(root[t], rv[t], t)
+        if t < lag:
+            assert r is None
+        else:
+            assert r[2] == t - lag
+            out.append(r)
+            if t in (10, 40):  # the smoothed estimate of frame t - lag given frames 0..t
+                rr, vv = smooth_poses(root[:t + 1], rv[:t + 1], noise_deg=2.0, noise_cm=0.7)
+                assert np.allclose(r[0], rr[t - lag], atol=1e-9)
+                assert np.allclose(_quat_dist(r[1], vv[t - lag]), 0, atol=1e-6)
+    tail = sm.flush()
+    assert [x[2] for x in tail] == list(range(T - lag, T))
+    rr, vv = smooth_poses(root, rv, noise_deg=2.0, noise_cm=0.7)
+    assert np.allclose(tail[-1][0], rr[-1], atol=1e-9)  # the last frame: the full smoother's
+    # a short take is flushed whole
+    sm = FixedLagPoseSmoother(29, 5)
+    assert sm.push(root[0], rv[0], 0) is None and [x[2] for x in sm.flush()] == [0]
+
+
+def _quat_dist(a, b):
+    from kinect_synth_addon.core.rotations import rotvec_to_matrix
+
+    Ra, Rb = rotvec_to_matrix(a), rotvec_to_matrix(b)
+    return np.abs(Ra - Rb).max()
+
+
+def test_live_smoother_on_a_noisy_take(tmp_path_factory, clip):
+    db = small_db(tmp_path_factory.mktemp("db"))
+    graph = NeighbourGraph.build(db.rotvecs.reshape(len(db), -1), db.clip_stops)
+    seq = control_signal_from_motion(clip, fps=None, noise_cm=2.0, dropout=0.1, seed=5)
+    syn = Synthesizer(db, performer=clip.skeleton, graph=graph)
+    raw = [syn.step(seq.frame(i)) for i in range(len(seq))]
+    syn.reset()
+    live = LiveSmoother(syn.step, lag=2)
+    out = [p for p in (live.step(seq.frame(i)) for i in range(len(seq))) if p is not None] + live.flush()
+    assert [p.timestamp for p in out] == [p.timestamp for p in raw]  # every frame, in order, its own time
+    sk = clip.skeleton
+    P_raw = sk.fk(np.array([p.root_pos for p in raw]), np.array([p.rotvecs for p in raw]))
+    P_live = sk.fk(np.array([p.root_pos for p in out]), np.array([p.rotvecs for p in out]))
+    gt = sk.fk(clip.root_pos, clip.rotvecs)
+    assert jitter(P_live) < 0.5 * jitter(P_raw)
+    assert _err_cm(P_live - P_live[:, :1], gt - gt[:, :1]) <= _err_cm(P_raw - P_raw[:, :1], gt - gt[:, :1])

@@ -123,25 +123,43 @@ class LiveSession:
                 received = time.perf_counter()
                 pose = self.step(frame)
                 self.synth_ms.append((time.perf_counter() - received) * 1000.0)
-                conf = np.asarray(frame.confidence)
-                item = LivePose(float(frame.timestamp), received, np.array(pose.root_pos, dtype=np.float64),
-                                np.array(pose.rotvecs, dtype=np.float64), int((conf > 0).sum()))
-                with self._lock:
-                    if self._mailbox is not None:
-                        self.dropped += 1
-                    self._mailbox = item
-                    self.produced += 1
-                    if self.record:
-                        self.recorded.append(item)
+                if pose is not None:  # None: a smoothing step holding the frame back
+                    self._post(pose, frame, received)
         except KinectSynthError as e:
             self.error = str(e)
         except Exception as e:  # the worker must never die silently
             self.error = f"{type(e).__name__}: {e}"
         finally:
+            try:  # the take ended (source done, stop, fault): keep the frames a smoother still holds
+                for pose in self._held():
+                    self._post(pose, None, time.perf_counter())
+            except Exception as e:
+                self.error = self.error or f"finishing the take: {e}"
             try:
                 self.source.close()
             except Exception as e:
                 self.error = self.error or f"closing the source: {e}"
+
+    def _post(self, pose, frame, received):
+        ts = getattr(pose, "timestamp", None)
+        ts = float(frame.timestamp) if ts is None else float(ts)
+        if frame is not None:
+            tracked = int((np.asarray(frame.confidence) > 0).sum())
+        else:
+            tracked = getattr(pose, "tracked", 0)
+        item = LivePose(ts, received, np.array(pose.root_pos, dtype=np.float64),
+                        np.array(pose.rotvecs, dtype=np.float64), int(tracked))
+        with self._lock:
+            if self._mailbox is not None:
+                self.dropped += 1
+            self._mailbox = item
+            self.produced += 1
+            if self.record:
+                self.recorded.append(item)
+
+    def _held(self):
+        flush = getattr(getattr(self.step, "__self__", None), "flush", None)
+        return flush() if callable(flush) else []
 
     # ------------------------------------------------------------------ main-thread consumer
     def tick(self):

@@ -97,11 +97,15 @@ def make_synthesizer(db, joints="six", method: str = "local", performer=None):
     return Synthesizer(db, joints=joint_set(joints), method=method, performer=performer)
 
 
-def make_live_step(db, joints="six", method: str = "local", calibrate_frames: int = 90):
-    """The live worker's step: synthesis that calibrates the performer from the first frames."""
-    from ..core.synthesis import CalibratingSynthesizer
+def make_live_step(db, joints="six", method: str = "local", calibrate_frames: int = 90, lag: int = 3):
+    """The live worker's step: synthesis that calibrates the performer from the first frames,
+    its poses smoothed with ``lag`` frames of delay (0: none).  The step returns None
+    while frames are held; ``step.__self__.flush()`` gives them at the end of a take."""
+    from ..core.synthesis import CalibratingSynthesizer, LiveSmoother
 
-    return CalibratingSynthesizer(make_synthesizer(db, joints, method), frames=calibrate_frames).step
+    synth = make_synthesizer(db, joints, method)
+    step = CalibratingSynthesizer(synth, frames=calibrate_frames).step
+    return LiveSmoother(step, lag, synth.params).step if lag > 0 else step
 
 
 def calibrate(seq, db, joints="six", markers: bool = False):

@@ -19,7 +19,7 @@ from .metrics import pose_metrics
 from .motion import load_motion
 from .naming import PAPER_SIX
 from .signal import SkeletonSequence
-from .synthesis import METHODS, Synthesizer
+from .synthesis import METHODS, LiveSmoother, Synthesizer
 
 METRIC_KEYS = ("euler_deg", "euler_deg_major", "geodesic_deg", "mpjpe_cm", "jitter", "jitter_gt", "control_cm")
 
@@ -42,12 +42,15 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
              dropout: float = 0.0, outliers: float = 0.0, seed: int = 0, fps: float = 30.0, asf=None,
              solve: str = "soft", calibrate: bool = True, use_graph: bool = True, cache=None,
              max_frames: int | None = None, log=print, db: MotionDatabase | None = None, offline: bool = False,
-             **options) -> dict:
+             lag: int = 0, **options) -> dict:
     """Run every method on the same held-out frames; returns the report dict.
 
     ``offline``: every method runs as a bake does (the whole take at once,
     zero-phase smoothing before and after the per-frame solve); latency is
-    then the take's time per frame, smoothing included."""
+    then the take's time per frame, smoothing included.  Otherwise frames go
+    in one at a time as live does; ``lag`` > 0 smooths them as the live path
+    does with that many frames of delay (:class:`LiveSmoother`; the latency
+    figures include it, the delay itself is ``lag`` / fps)."""
     test_files = collect_motion_files(test_sources)
     if not test_files:
         raise KinectSynthError("no test clips")
@@ -103,7 +106,7 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
     report = {"methods": {}, "frames": n_frames, "clips": len(clips), "classes": {},
               "settings": {"joints": list(joints), "noise_cm": noise_cm, "dropout": dropout, "outliers": outliers,
                            "seed": seed, "fps": fps, "solve": solve, "calibrate": calibrate,
-                           "use_graph": use_graph, "offline": offline, "database_frames": len(db), "database_clips": db.n_clips,
+                           "use_graph": use_graph, "offline": offline, "lag": lag, "database_frames": len(db), "database_clips": db.n_clips,
                            "test_files": [str(c[0]) for c in clips], **options}}
     for method in methods:
         rows = []
@@ -124,10 +127,17 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
                     syn.reset()
                     root = np.zeros((T, 3))
                     rv = np.zeros((T, 29, 3))
+                    live = LiveSmoother(syn.step, lag, syn.params) if lag else None
+                    step = live.step if live else syn.step
+                    out = []
                     for i in range(T):
                         t0 = time.perf_counter()
-                        pose = syn.step(sig.frame(i))
+                        pose = step(sig.frame(i))
                         lat.append(time.perf_counter() - t0)
+                        if pose is not None:
+                            out.append(pose)
+                    out += live.flush() if live else []
+                    for i, pose in enumerate(out):
                         root[i], rv[i] = pose.root_pos, pose.rotvecs
                 row = pose_metrics(gt.skeleton, gt.root_pos, gt.rotvecs, root, rv)
                 row["control_cm"] = _control_cm(perf_skel[a], root, rv, gt, joints)

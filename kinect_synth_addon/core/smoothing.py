@@ -46,6 +46,77 @@ def noise_level(z: np.ndarray, ok: np.ndarray | None = None, axis_pool: bool = T
     return np.nan_to_num(out)
 
 
+class _CV:
+    """Kalman filter of a constant-velocity model on C independent channels.
+
+    State (x, v) per channel, covariance [[a, b], [b, c]]; one step is
+    ``predict()`` then ``update(z, ok)``.  ``snapshot()`` gives what the RTS
+    backward pass needs."""
+
+    BIG = 1e8
+
+    def __init__(self, C: int, noise, accel: float):
+        self.R = np.maximum(np.broadcast_to(np.asarray(noise, dtype=np.float64) ** 2, (C,)).copy(), 1e-12)
+        q = accel * accel
+        self.q = (0.25 * q, 0.5 * q, q)
+        self.x = np.zeros(C)
+        self.v = np.zeros(C)
+        self.a = np.full(C, self.BIG)
+        self.b = np.zeros(C)
+        self.c = np.full(C, self.BIG)
+        self.seen = np.zeros(C, dtype=bool)
+
+    def predict(self):
+        q00, q01, q11 = self.q
+        a, b, c = self.a, self.b, self.c
+        self.x = self.x + self.v
+        self.a, self.b, self.c = a + 2 * b + c + q00, b + c + q01, c + q11
+        return self.snapshot()
+
+    def update(self, z, ok):
+        first = ok & ~self.seen
+        if first.any():  # first sight of a channel: start it there
+            self.x = np.where(first, z, self.x)
+            self.v = np.where(first, 0.0, self.v)
+            self.a = np.where(first, self.R, self.a)
+            self.b = np.where(first, 0.0, self.b)
+            self.c = np.where(first, self.BIG, self.c)
+            self.seen |= first
+        upd = ok & ~first
+        if upd.any():
+            a, b, c = self.a, self.b, self.c
+            s = a + self.R
+            k0, k1 = a / s, b / s
+            r = np.where(upd, z - self.x, 0.0)
+            self.x = np.where(upd, self.x + k0 * r, self.x)
+            self.v = np.where(upd, self.v + k1 * r, self.v)
+            self.a = np.where(upd, (1 - k0) * a, a)
+            self.b = np.where(upd, (1 - k0) * b, b)
+            self.c = np.where(upd, c - k1 * b, c)
+        return self.snapshot()
+
+    def snapshot(self):
+        return self.x, self.v, self.a, self.b, self.c
+
+
+def _rts_back(filt, pred, smoothed_next):
+    """One RTS step: filtered state at t, predicted state at t+1, smoothed state at t+1 -> smoothed at t."""
+    x, v, a, b, c = filt
+    xp, vp, pa, pb, pc = pred
+    sx, sv, sa, sb, sc = smoothed_next
+    det = np.maximum(pa * pc - pb * pb, 1e-30)
+    ia, ib, ic = pc / det, -pb / det, pa / det  # inverse of the predicted covariance
+    m00, m01, m10, m11 = a + b, b, b + c, c  # P_t F^T
+    G00, G01 = m00 * ia + m01 * ib, m00 * ib + m01 * ic
+    G10, G11 = m10 * ia + m11 * ib, m10 * ib + m11 * ic
+    dx, dv = sx - xp, sv - vp
+    da, db, dc = sa - pa, sb - pb, sc - pc
+    na = a + G00 * (G00 * da + G01 * db) + G01 * (G00 * db + G01 * dc)
+    nb = b + G00 * (G10 * da + G11 * db) + G01 * (G10 * db + G11 * dc)
+    nc = c + G10 * (G10 * da + G11 * db) + G11 * (G10 * db + G11 * dc)
+    return x + G00 * dx + G01 * dv, v + G10 * dx + G11 * dv, na, nb, nc
+
+
 def rts_smooth(z: np.ndarray, ok: np.ndarray, noise, accel: float) -> tuple[np.ndarray, np.ndarray]:
     """RTS smoother of a constant-velocity model on each channel of ``z`` (T, C).
 
@@ -55,74 +126,73 @@ def rts_smooth(z: np.ndarray, ok: np.ndarray, noise, accel: float) -> tuple[np.n
     z = np.asarray(z, dtype=np.float64)
     T, C = z.shape
     ok = np.asarray(ok, dtype=bool) & np.isfinite(z)
-    R = np.broadcast_to(np.asarray(noise, dtype=np.float64) ** 2, (C,)).copy()
-    R = np.maximum(R, 1e-12)
-    q = accel * accel
-    q00, q01, q11 = 0.25 * q, 0.5 * q, q
-    big = 1e8
-    # forward filter: state (x, v), covariance (a, b, c) = [[a, b], [b, c]]
-    xs = np.zeros((T, C)); vs = np.zeros((T, C))
-    As = np.zeros((T, C)); Bs = np.zeros((T, C)); Cs = np.zeros((T, C))
-    xp_s = np.zeros((T, C)); vp_s = np.zeros((T, C))
-    Ap = np.zeros((T, C)); Bp = np.zeros((T, C)); Cp = np.zeros((T, C))
-    x = np.where(ok[0], z[0], 0.0)
-    v = np.zeros(C)
-    a = np.where(ok[0], R, big)
-    b = np.zeros(C)
-    c = np.full(C, big)
-    seen = ok[0].copy()
+    kf = _CV(C, noise, accel)
+    filt, pred = [], [None]
     for t in range(T):
         if t > 0:
-            # predict
-            x, v = x + v, v
-            a, b, c = a + 2 * b + c + q00, b + c + q01, c + q11
-            xp_s[t], vp_s[t], Ap[t], Bp[t], Cp[t] = x, v, a, b, c
-            m = ok[t]
-            first = m & ~seen
-            if first.any():  # first sight of a channel: start it there
-                x = np.where(first, z[t], x)
-                v = np.where(first, 0.0, v)
-                a = np.where(first, R, a)
-                b = np.where(first, 0.0, b)
-                c = np.where(first, big, c)
-                seen |= first
-            upd = m & ~first
-            if upd.any():
-                s = a + R
-                k0, k1 = a / s, b / s
-                r = np.where(upd, z[t] - x, 0.0)
-                x = np.where(upd, x + k0 * r, x)
-                v = np.where(upd, v + k1 * r, v)
-                na, nb, nc = (1 - k0) * a, (1 - k0) * b, c - k1 * b
-                a, b, c = np.where(upd, na, a), np.where(upd, nb, b), np.where(upd, nc, c)
-        else:
-            xp_s[0], vp_s[0], Ap[0], Bp[0], Cp[0] = x, v, a, b, c
-        xs[t], vs[t], As[t], Bs[t], Cs[t] = x, v, a, b, c
-    # backward pass (RTS)
-    out = xs.copy()
-    var = As.copy()
-    sx, sv, sa, sb, sc = xs[-1], vs[-1], As[-1], Bs[-1], Cs[-1]
+            pred.append(kf.predict())
+        filt.append(kf.update(np.nan_to_num(z[t]), ok[t]))
+    out = np.empty((T, C))
+    var = np.empty((T, C))
+    sm = filt[-1]
+    out[-1], var[-1] = sm[0], sm[2]
     for t in range(T - 2, -1, -1):
-        a, b, c = As[t], Bs[t], Cs[t]
-        # P_t F^T = [[a + b, b], [b + c, c]]
-        pa, pb, pc = Ap[t + 1], Bp[t + 1], Cp[t + 1]
-        det = np.maximum(pa * pc - pb * pb, 1e-30)
-        ia, ib, ic = pc / det, -pb / det, pa / det  # inverse of the predicted covariance
-        m00, m01 = a + b, b
-        m10, m11 = b + c, c
-        G00, G01 = m00 * ia + m01 * ib, m00 * ib + m01 * ic
-        G10, G11 = m10 * ia + m11 * ib, m10 * ib + m11 * ic
-        dx, dv = sx - xp_s[t + 1], sv - vp_s[t + 1]
-        nx = xs[t] + G00 * dx + G01 * dv
-        nv = vs[t] + G10 * dx + G11 * dv
-        da, db, dc = sa - pa, sb - pb, sc - pc
-        # P_s = P + G (Ps' - Pp) G^T
-        na = a + G00 * (G00 * da + G01 * db) + G01 * (G00 * db + G01 * dc)
-        nb = b + G00 * (G10 * da + G11 * db) + G01 * (G10 * db + G11 * dc)
-        nc = c + G10 * (G10 * da + G11 * db) + G11 * (G10 * db + G11 * dc)
-        sx, sv, sa, sb, sc = nx, nv, na, nb, nc
-        out[t], var[t] = nx, na
+        sm = _rts_back(filt[t], pred[t + 1], sm)
+        out[t], var[t] = sm[0], sm[2]
     return out, np.sqrt(np.maximum(var, 0.0))
+
+
+class FixedLagPoseSmoother:
+    """Live smoothing of synthesized poses with a fixed lag of ``lag`` frames.
+
+    The forward filter runs once per frame; the exact smoothed estimate of
+    the frame ``lag`` frames back (given everything seen so far) is the RTS
+    pass over just those frames, so each frame costs O(lag).  Same model and
+    settings as :func:`smooth_poses`; ``lag=0`` is the causal filter."""
+
+    def __init__(self, n_joints: int = 29, lag: int = 2, accel_deg: float = 0.6, accel_cm: float = 0.5,
+                 noise_deg: float = 2.0, noise_cm: float = 0.7):
+        self.lag = int(lag)
+        self.J = n_joints
+        self.rot = _CV(n_joints * 4, np.radians(noise_deg) / 2.0, np.radians(accel_deg) / 2.0)
+        self.pos = _CV(3, noise_cm / 100.0, accel_cm / 100.0)
+        self.hist = []  # (frame payload, rot filt, rot pred, pos filt, pos pred) of the last lag + 1 frames
+        self.q_last = None
+        self.n = 0
+
+    def push(self, root, rotvecs, payload=None):
+        """Add a frame; returns (root, rotvecs, payload) of the frame ``lag`` back, or None at the start."""
+        q = rotvec_to_quat(np.asarray(rotvecs, dtype=np.float64).reshape(-1, 3))
+        if self.q_last is not None:
+            q = q * np.where(np.einsum("ij,ij->i", q, self.q_last) < 0, -1.0, 1.0)[:, None]
+        self.q_last = q
+        okr = np.ones(self.J * 4, dtype=bool)
+        okp = np.ones(3, dtype=bool)
+        rp = self.rot.predict() if self.n else None
+        pp = self.pos.predict() if self.n else None
+        rf = self.rot.update(q.reshape(-1), okr)
+        pf = self.pos.update(np.asarray(root, dtype=np.float64), okp)
+        self.n += 1
+        self.hist = (self.hist + [(payload, rf, rp, pf, pp)])[-(self.lag + 1):]
+        if len(self.hist) < self.lag + 1:
+            return None
+        return self._estimate(0)
+
+    def flush(self):
+        """The frames still held back (at the end of a take), oldest first."""
+        out = [self._estimate(i) for i in range(len(self.hist))] if len(self.hist) <= self.lag else \
+            [self._estimate(i) for i in range(1, len(self.hist))]
+        self.hist = []
+        return out
+
+    def _estimate(self, i):
+        rs, ps = self.hist[-1][1], self.hist[-1][3]
+        for j in range(len(self.hist) - 2, i - 1, -1):
+            rs = _rts_back(self.hist[j][1], self.hist[j + 1][2], rs)
+            ps = _rts_back(self.hist[j][3], self.hist[j + 1][4], ps)
+        q = rs[0].reshape(self.J, 4)
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
+        return ps[0].copy(), quat_to_rotvec(q), self.hist[i][0]
 
 
 def smooth_signal(seq: SkeletonSequence, accel_cm: float = 0.5, bypass_cm: float = 0.3, max_gap: int = 15,

@@ -19,7 +19,7 @@ Per frame (method.md):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -32,7 +32,7 @@ from .naming import PAPER_SIX, PARENTS
 from .rotations import (left_jacobian, matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_and_jacobian, skew,
                         wrap_rad, yaw_matrix)
 from .signal import SkeletonFrame, SkeletonSequence
-from .smoothing import smooth_poses, smooth_signal
+from .smoothing import FixedLagPoseSmoother, smooth_poses, smooth_signal
 from .skeleton import LEVEL_PARENTS, LEVELS, N_JOINTS, Skeleton, sensor_specs
 
 METHODS = ("nn", "lwr", "local")
@@ -686,3 +686,35 @@ class CalibratingSynthesizer:
                 self.calibrated = True
                 self.buffer = []
         return self.synth.step(frame)
+
+
+class LiveSmoother:
+    """Live poses smoothed with a fixed lag: each pose comes out ``lag`` frames late
+    (``lag`` / fps seconds of latency), as the exact smoothed estimate given every frame
+    so far (:class:`.smoothing.FixedLagPoseSmoother`, the bake's pose model).
+
+    ``step`` returns None while the first ``lag`` frames are held; ``flush`` returns
+    the held frames at the end of a take.  ``lag=0`` smooths causally."""
+
+    def __init__(self, step, lag: int = 2, params: SynthesisParams | None = None):
+        p = params or SynthesisParams()
+        self._step = step
+        self.lag = int(lag)
+        self._settings = dict(accel_deg=p.smooth_pose_accel_deg, noise_deg=p.smooth_pose_deg,
+                              noise_cm=p.smooth_pose_cm)
+        self.reset()
+
+    def step(self, frame: SkeletonFrame) -> Pose | None:
+        pose = self._step(frame)
+        out = self._sm.push(pose.root_pos, pose.rotvecs, pose)
+        return None if out is None else _with_pose(*out)
+
+    def flush(self) -> list:
+        return [_with_pose(*o) for o in self._sm.flush()]
+
+    def reset(self) -> None:
+        self._sm = FixedLagPoseSmoother(N_JOINTS, self.lag, **self._settings)
+
+
+def _with_pose(root, rotvecs, pose: Pose) -> Pose:
+    return replace(pose, root_pos=root, rotvecs=rotvecs)
