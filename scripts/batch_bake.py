@@ -56,6 +56,8 @@ def parse(argv):
     ap.add_argument("--fps", type=float, default=30.0, help="scene frame rate; takes are resampled to it")
     ap.add_argument("--noise-cm", type=float, default=0.0, help="stand-in performer: sensor noise (cm)")
     ap.add_argument("--frame-start", type=int, default=1)
+    ap.add_argument("--no-smooth", action="store_true",
+                    help="no zero-phase smoothing of the take (exactly the poses the live view would show)")
     ap.add_argument("--foot-lock", action="store_true",
                     help="also bake each take with planted feet pinned (<name>_footlock; the raw take is kept)")
     ap.add_argument("--target-rig", type=Path, default=None,
@@ -192,7 +194,7 @@ def run(argv=None) -> int:
                 db = pipeline.load_database(args.db, args.db_cache)
                 log(f"database: {db.summary()}")
             motion = pipeline.take_from_file(f, mode=args.mode, db=db, joints=args.joints, method=args.method,
-                                             noise_cm=args.noise_cm)
+                                             noise_cm=args.noise_cm, smooth=not args.no_smooth)
             name = action_name_for(args.action_name, f, len(files))
             takes = [(name, motion)]
             if args.foot_lock:  # a cleaned take beside the raw one

@@ -65,6 +65,14 @@ def test_batch_bake_good_and_corrupt(bpy, tmp_path):
     loc = np.stack([_keys(curves[('pose.bones["root"].location', i)])[:, 1] for i in range(3)], -1)
     np.testing.assert_allclose(np.array(rig.data.bones["root"].head_local) + loc @ B[0].T, motion.root_pos, atol=1e-5)
 
+    # the bake smooths the take (zero phase); --no-smooth / smooth=False gives the live path's poses
+    from kinect_synth_addon.core.metrics import jitter
+
+    raw = pipeline.take_from_file(good, db=db, joints="six", method="local", smooth=False)
+    assert motion.meta["smoothed"] and not raw.meta["smoothed"] and len(raw) == T
+    fk = motion.skeleton.fk
+    assert jitter(fk(motion.root_pos, motion.rotvecs)) < 0.5 * jitter(fk(raw.root_pos, raw.rotvecs))
+
 
 def test_batch_bake_usage_error(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--output", str(tmp_path / "x.blend")],

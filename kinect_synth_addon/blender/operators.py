@@ -210,7 +210,7 @@ class KSYNTH_OT_bake(bpy.types.Operator):
                 wm.progress_update(int(100 * frac))
 
             motion = pipeline.take_from_file(path, mode=mode, db=db, joints=s.joint_set, method=s.method,
-                                             noise_cm=s.noise_cm, progress=progress)
+                                             noise_cm=s.noise_cm, progress=progress, smooth=s.smooth)
             if s.frame_end:
                 n = s.frame_end - s.frame_start + 1
                 if n < 1:
@@ -271,7 +271,7 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         s = _settings(context)
         obj = _target(context, s)
         db = _database(context, s)
-        step = pipeline.make_live_step(db, s.joint_set, s.method)
+        step = pipeline.make_live_step(db, s.joint_set, s.method, lag=s.live_lag)
         source = make_live_source(context, s)
         name = s.action_name.replace("{name}", "live") if s.action_name.strip() else "KinectSynthLive"
         return live.LiveSession(source, step, obj.name, record=s.record, action_name=name,

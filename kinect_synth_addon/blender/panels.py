@@ -106,6 +106,7 @@ class KSYNTH_PT_live(_Base, bpy.types.Panel):
             row.operator("ksynth.live_start", icon="PLAY")
         row.prop(s, "record", toggle=True, icon="REC")
         layout.prop(s, "realtime")
+        layout.prop(s, "live_lag")
         text = session.status() if running else live.last_message() or "stopped"
         layout.label(text=text, icon="INFO")
 
@@ -121,6 +122,7 @@ class KSYNTH_PT_bake(_Base, bpy.types.Panel):
         col.prop(s, "frame_start")
         col.prop(s, "frame_end")
         layout.prop(s, "match_scene_fps")
+        layout.prop(s, "smooth")
         layout.prop(s, "foot_lock")
         layout.operator("ksynth.bake", icon="ACTION")
 

@@ -87,12 +87,18 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
                          description="Keep every synthesized frame; Stop writes the take as an Action")
     realtime: BoolProperty(name="Real Time", default=True,
                            description="Files: play at their own pace (off: as fast as synthesis goes)")
+    live_lag: IntProperty(name="Smoothing Lag", default=3, min=0, max=15,
+                          description="Frames each live pose is held back to smooth it (3 = 0.1 s at 30 fps; "
+                                      "0: least latency, more jitter). The recorded take keeps every frame's time")
     # -- Bake
     action_name: StringProperty(name="Action", default="KinectSynthTake",
                                 description="Name of the new Action ('{name}' becomes the input's name)")
     frame_start: IntProperty(name="Start", default=1, description="Scene frame of the take's first key")
     frame_end: IntProperty(name="End", default=0, min=0,
                            description="Last scene frame to bake (0: the whole take)")
+    smooth: BoolProperty(name="Smooth Take", default=True,
+                         description="Smooth the whole take without lag before and after synthesis (off: exactly "
+                                     "the poses the live view would show)")
     foot_lock: BoolProperty(name="Foot Lock", default=False,
                             description="Also bake a take with planted feet pinned (the raw take is kept beside it)")
     match_scene_fps: BoolProperty(name="Scene Frame Rate", default=True,
