@@ -30,7 +30,7 @@ from kinect_synth_addon.core.evaluation import split_holdout
 from kinect_synth_addon.core.graph import NeighbourGraph
 from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.paths import data_dir
-from kinect_synth_addon.core.synthesis import Synthesizer
+from kinect_synth_addon.core.synthesis import LiveSmoother, Synthesizer
 
 
 def sized(db: MotionDatabase, n: int, noise_deg: float = 0.5, seed: int = 0) -> MotionDatabase:
@@ -63,13 +63,14 @@ def rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def run(syn, seqs):
+def run(syn, seqs, lag=0):
     lat = []
     for s in seqs:
         syn.reset()
+        step = LiveSmoother(syn.step, lag, syn.params).step if lag else syn.step
         for i in range(len(s)):
             t0 = time.perf_counter()
-            syn.step(s.frame(i))
+            step(s.frame(i))
             lat.append(time.perf_counter() - t0)
     lat = np.array(lat)
     return {"fps": float(len(lat) / lat.sum()), "latency_ms_p50": float(np.percentile(lat, 50) * 1e3),
@@ -118,15 +119,16 @@ def main(argv=None):
         syn.graph = graph
         syn.params.use_graph = True
         row["local_graph"] = run(syn, seqs)
+        row["local_graph_live"] = run(syn, seqs, lag=3)  # as the Live panel runs it: + fixed-lag smoothing
         nn = Synthesizer(db, method="nn", performer=performer, graph=graph)
         row["nn_graph"] = run(nn, seqs)
         results.append(row)
         print(f"{len(db):>8d} frames: features+tree {row['features_tree_s']:.1f} s, graph {row['graph_s']:.1f} s "
               f"({row['graph_mean_degree']:.1f} edges/frame, {row['graph_mb']:.0f} MB), db {row['db_mb']:.0f} MB, "
               f"peak RSS {row['rss_peak_mb']:.0f} MB", flush=True)
-        for k in ("local_graph", "local_global", "nn_graph"):
+        for k in ("local_graph", "local_graph_live", "local_global", "nn_graph"):
             r = row[k]
-            print(f"          {k:13s} {r['fps']:7.0f} fps  p50 {r['latency_ms_p50']:.2f} ms  p99 "
+            print(f"          {k:16s} {r['fps']:7.0f} fps  p50 {r['latency_ms_p50']:.2f} ms  p99 "
                   f"{r['latency_ms_p99']:.2f} ms", flush=True)
     if len(results) > 1:
         first, last = results[0], results[-1]
