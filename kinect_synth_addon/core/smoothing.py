@@ -57,7 +57,7 @@ class _CV:
 
     def __init__(self, C: int, noise, accel: float):
         self.R = np.maximum(np.broadcast_to(np.asarray(noise, dtype=np.float64) ** 2, (C,)).copy(), 1e-12)
-        q = accel * accel
+        q = np.broadcast_to(np.asarray(accel, dtype=np.float64) ** 2, (C,)).copy()
         self.q = (0.25 * q, 0.5 * q, q)
         self.x = np.zeros(C)
         self.v = np.zeros(C)
@@ -154,11 +154,13 @@ class FixedLagPoseSmoother:
                  noise_deg: float = 2.0, noise_cm: float = 0.7):
         self.lag = int(lag)
         self.J = n_joints
-        self.rot = _CV(n_joints * 4, np.radians(noise_deg) / 2.0, np.radians(accel_deg) / 2.0)
-        self.pos = _CV(3, noise_cm / 100.0, accel_cm / 100.0)
-        self.hist = []  # (frame payload, rot filt, rot pred, pos filt, pos pred) of the last lag + 1 frames
+        nq = n_joints * 4  # channels: the joints' quaternion components, then the root position
+        noise = np.r_[np.full(nq, np.radians(noise_deg) / 2.0), np.full(3, noise_cm / 100.0)]
+        accel = np.r_[np.full(nq, np.radians(accel_deg) / 2.0), np.full(3, accel_cm / 100.0)]
+        self.kf = _CV(nq + 3, noise, accel)
+        self.ok = np.ones(nq + 3, dtype=bool)
+        self.hist = []  # (frame payload, filtered state, predicted state) of the last lag + 1 frames
         self.q_last = None
-        self.n = 0
 
     def push(self, root, rotvecs, payload=None):
         """Add a frame; returns (root, rotvecs, payload) of the frame ``lag`` back, or None at the start."""
@@ -166,33 +168,28 @@ class FixedLagPoseSmoother:
         if self.q_last is not None:
             q = q * np.where(np.einsum("ij,ij->i", q, self.q_last) < 0, -1.0, 1.0)[:, None]
         self.q_last = q
-        okr = np.ones(self.J * 4, dtype=bool)
-        okp = np.ones(3, dtype=bool)
-        rp = self.rot.predict() if self.n else None
-        pp = self.pos.predict() if self.n else None
-        rf = self.rot.update(q.reshape(-1), okr)
-        pf = self.pos.update(np.asarray(root, dtype=np.float64), okp)
-        self.n += 1
-        self.hist = (self.hist + [(payload, rf, rp, pf, pp)])[-(self.lag + 1):]
+        pred = self.kf.predict() if self.hist else None
+        filt = self.kf.update(np.r_[q.reshape(-1), np.asarray(root, dtype=np.float64)], self.ok)
+        self.hist = (self.hist + [(payload, filt, pred)])[-(self.lag + 1):]
         if len(self.hist) < self.lag + 1:
             return None
         return self._estimate(0)
 
     def flush(self):
         """The frames still held back (at the end of a take), oldest first."""
-        out = [self._estimate(i) for i in range(len(self.hist))] if len(self.hist) <= self.lag else \
-            [self._estimate(i) for i in range(1, len(self.hist))]
+        first = 0 if len(self.hist) <= self.lag else 1  # hist[0] was already given out once it was full
+        out = [self._estimate(i) for i in range(first, len(self.hist))]
         self.hist = []
         return out
 
     def _estimate(self, i):
-        rs, ps = self.hist[-1][1], self.hist[-1][3]
+        sm = self.hist[-1][1]
         for j in range(len(self.hist) - 2, i - 1, -1):
-            rs = _rts_back(self.hist[j][1], self.hist[j + 1][2], rs)
-            ps = _rts_back(self.hist[j][3], self.hist[j + 1][4], ps)
-        q = rs[0].reshape(self.J, 4)
+            sm = _rts_back(self.hist[j][1], self.hist[j + 1][2], sm)
+        x = sm[0]
+        q = x[:self.J * 4].reshape(self.J, 4)
         q = q / np.linalg.norm(q, axis=1, keepdims=True)
-        return ps[0].copy(), quat_to_rotvec(q), self.hist[i][0]
+        return x[self.J * 4:].copy(), quat_to_rotvec(q), self.hist[i][0]
 
 
 def smooth_signal(seq: SkeletonSequence, accel_cm: float = 0.5, bypass_cm: float = 0.3, max_gap: int = 15,
