@@ -243,3 +243,28 @@ def test_database_accepts_mixed_sources(tmp_path):
     k = 1
     assert abs(int(db.clip_stops[k] - db.clip_starts[k]) - len(b)) <= 1  # 30.00003 fps resampled to 30
     assert db.clip_origins == ["cmu", "bandai", "bandai", "cmu_daz"]
+
+
+def test_bandai_missing_joints_are_the_same_identity_in_database_and_test_clips():
+    """What a held-out Bandai evaluation compares against: the DOFs Bandai's 22 joints lack (lower back,
+    upper neck, hands, fingers, thumbs) are exactly identity, the spine is not spread (lowerback rigid with
+    the pelvis), and a clip enters the database with the very rotations a test clip loads with."""
+    from kinect_synth_addon.core.database import MotionDatabase, normalise_heading
+
+    jm = load_joint_map("bandai")
+    assert not jm.spread
+    absent = [j for j, s in jm.joints.items() if not s]
+    assert set(absent) == {"lowerback", "upperneck", "lhand", "lfingers", "lthumb", "rhand", "rfingers", "rthumb"}
+    f = require_data(*BANDAI2, "dataset-2_walk_elderly_001.bvh")
+    m = load_motion(f)
+    idx = [JOINT_INDEX[j] for j in absent]
+    assert np.abs(m.rotvecs[:, idx]).max() < 1e-9
+    # the joints it has do move
+    present = [JOINT_INDEX[j] for j in ("upperback", "thorax", "lradius", "lwrist", "lfoot")]
+    assert np.degrees(np.linalg.norm(m.rotvecs[:, present], axis=2)).std(axis=0).min() > 0.3
+    db = MotionDatabase.build([f], fps=30.0, strict=True)
+    g = m.resampled(30.0)
+    n = min(len(db), len(g))
+    np.testing.assert_allclose(db.rotvecs[:n, 1:], g.rotvecs[:n, 1:], atol=1e-5)  # float32 in the database
+    _, root = normalise_heading(g.root_pos, g.rotvecs)
+    np.testing.assert_allclose(db.rotvecs[:n, 0], root[:n], atol=1e-5)
