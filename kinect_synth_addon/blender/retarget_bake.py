@@ -17,6 +17,8 @@ animated and is refused with a clear error.
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from ..core.errors import KinectSynthError
@@ -262,23 +264,275 @@ def org_skeleton(obj, names) -> TargetSkeleton:
     return TargetSkeleton(order, parents, heads, tails, rest, name=obj.name)
 
 
-def _rot(M):
-    u, _, vt = np.linalg.svd(M[:3, :3])
+_BONE_PATH = re.compile(r'pose\.bones\["((?:[^"\\]|\\.)*)"\]')
+_CUSTOM_PROP = re.compile(r'\["(?:[^"\\]|\\.)*"\]$')
+
+
+def _unescape(s: str) -> str:
+    return re.sub(r"\\(.)", r"\1", s)
+
+
+def _constant_driver(d) -> bool:
+    """A driver that reads only custom properties (or nothing): constant while the bake poses the controls."""
+    for v in d.driver.variables:
+        if v.type != "SINGLE_PROP":
+            return False
+        for tg in v.targets:
+            if tg.data_path and not _CUSTOM_PROP.search(tg.data_path):
+                return False
+    return True
+
+
+class _RigProxy:
+    """A stripped copy of a generated rig for the solve: only the bones the solved controls and ORG bones
+    depend on (parents, constraint targets and driver inputs, transitively), in a scene of its own.
+
+    Rigify's depsgraph has thousands of nodes (about 700 bones) and costs 10-25 ms per evaluation however
+    little changes; the copy has about 75 bones and evaluates in under half a millisecond, with the same
+    constraints and drivers, so it computes the same matrices (checked against the real rig after the
+    solve).  Constraints at zero influence whose drivers read only custom properties (the IK halves of the
+    IK/FK switches, held at FK during the bake) are dropped first: Blender skips them anyway."""
+
+    def __init__(self, obj, needed):
+        import bpy
+
+        self.obj = self.scene = None
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        ev = obj.evaluated_get(depsgraph)
+        self.scene = bpy.data.scenes.new("KinectSynth_rigify_solve")
+        self.view_layer = self.scene.view_layers[0]
+        cp = obj.copy()
+        cp.data = obj.data.copy()
+        self.obj = cp
+        self.scene.collection.objects.link(cp)
+        ad = cp.animation_data
+        if ad is not None:
+            ad.action = None
+        drivers = {d.data_path: d for d in ad.drivers} if ad is not None else {}
+        pb = cp.pose.bones
+        for b in pb:
+            for c in list(b.constraints):
+                path = f'pose.bones["{_escape(b.name)}"].constraints["{_escape(c.name)}"].influence'
+                d = drivers.get(path)
+                if ev.pose.bones[b.name].constraints[c.name].influence == 0.0 and (d is None or _constant_driver(d)):
+                    if d is not None:
+                        ad.drivers.remove(d)
+                        del drivers[path]
+                    b.constraints.remove(c)
+        by_bone = {}
+        for path, d in drivers.items():
+            m = _BONE_PATH.match(path)
+            if m:
+                by_bone.setdefault(_unescape(m.group(1)), []).append(d)
+        keep, todo = set(), list(needed)
+        while todo:
+            n = todo.pop()
+            if n in keep or n not in pb:
+                continue
+            keep.add(n)
+            b = pb[n]
+            if b.parent is not None:
+                todo.append(b.parent.name)
+            for c in b.constraints:
+                for t_attr, s_attr in (("target", "subtarget"), ("pole_target", "pole_subtarget")):
+                    if getattr(c, t_attr, None) == cp and getattr(c, s_attr, ""):
+                        todo.append(getattr(c, s_attr))
+                for tg in getattr(c, "targets", ()):
+                    if tg.target == cp and tg.subtarget:
+                        todo.append(tg.subtarget)
+            for d in by_bone.get(n, ()):
+                for v in d.driver.variables:
+                    for tg in v.targets:
+                        if tg.id == cp:
+                            if tg.bone_target:
+                                todo.append(tg.bone_target)
+                            m = _BONE_PATH.search(tg.data_path or "")
+                            if m:
+                                todo.append(_unescape(m.group(1)))
+        if ad is not None:
+            for path, d in drivers.items():
+                m = _BONE_PATH.match(path)
+                if m is None or _unescape(m.group(1)) not in keep:
+                    ad.drivers.remove(d)
+        if cp.data.animation_data is not None:  # B-bone drivers of the deformation bones
+            for d in list(cp.data.animation_data.drivers):
+                m = re.match(r'bones\["((?:[^"\\]|\\.)*)"\]', d.data_path)
+                if m is None or _unescape(m.group(1)) not in keep:
+                    cp.data.animation_data.drivers.remove(d)
+        with bpy.context.temp_override(scene=self.scene, view_layer=self.view_layer, active_object=cp, object=cp,
+                                       selected_objects=[cp], selected_editable_objects=[cp]):
+            self.view_layer.objects.active = cp
+            bpy.ops.object.mode_set(mode="EDIT")
+            eb = cp.data.edit_bones
+            for b in list(eb):
+                if b.name not in keep:
+                    eb.remove(b)
+            bpy.ops.object.mode_set(mode="OBJECT")
+        self.bones = len(cp.data.bones)
+
+    def remove(self):
+        import bpy
+
+        if self.obj is not None:
+            data = self.obj.data
+            bpy.data.objects.remove(self.obj)
+            if data is not None and data.users == 0:
+                bpy.data.armatures.remove(data)
+            self.obj = None
+        if self.scene is not None:
+            bpy.data.scenes.remove(self.scene)
+            self.scene = None
+
+
+def _inv(M):
+    """Inverse of an affine 4x4 matrix (pose matrices: rotation, scale, translation), in plain floats: a tiny
+    matrix costs less this way than through LAPACK."""
+    (a, b, c, x), (d, e, f, y), (g, h, i, z) = M[:3].tolist()
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    r = 1.0 / (a * A + b * B + c * C)
+    m = [[A * r, (c * h - b * i) * r, (b * f - c * e) * r],
+         [B * r, (a * i - c * g) * r, (c * d - a * f) * r],
+         [C * r, (b * g - a * h) * r, (a * e - b * d) * r]]
+    return np.array([row + [-(row[0] * x + row[1] * y + row[2] * z)] for row in m] + [[0.0, 0.0, 0.0, 1.0]])
+
+
+def _rots(M):
+    """The nearest rotations (polar factors) of a stack of (..., 3+, 3+) matrices."""
+    u, _, vt = np.linalg.svd(M[..., :3, :3])
     return u @ vt
+
+
+class _Pose:
+    """Bulk access to an armature's pose: every bone's evaluated matrix in one foreach_get, the bases of the
+    solved controls set in one foreach_set per channel."""
+
+    def __init__(self, obj):
+        self.obj = obj
+        self.pb = obj.pose.bones
+        n = len(self.pb)
+        self.index = {b.name: i for i, b in enumerate(self.pb)}
+        self._m = np.empty(n * 16, dtype=np.float32)
+        self.quat = np.empty(n * 4, dtype=np.float32)
+        self.loc = np.empty(n * 3, dtype=np.float32)
+        self.pb.foreach_get("rotation_quaternion", self.quat)
+        self.pb.foreach_get("location", self.loc)
+        self.quat = self.quat.reshape(n, 4)
+        self.loc = self.loc.reshape(n, 3)
+
+    def evaluate(self, view_layer):
+        self.pb.foreach_set("rotation_quaternion", self.quat.ravel())
+        self.pb.foreach_set("location", self.loc.ravel())
+        self.obj.update_tag()
+        view_layer.update()
+        self.pb.foreach_get("matrix", self._m)
+        self.matrices = self._m.reshape(-1, 4, 4).transpose(0, 2, 1).astype(np.float64)  # stored column-major
+
+    def matrix(self, name):
+        return self.matrices[self.index[name]]
+
+
+def _solve_levels(obj, view_layer, desired, T, record=()):
+    """Solve the FK controls frame by frame, level by level on the evaluated rig ``obj``: each control gets the
+    pose that puts its ORG bone where ``desired(o, t)`` wants it (rotation only, the torso also its location),
+    the rig evaluated between levels.  Returns the controls' quaternions and the torso's location per frame,
+    the worst ORG errors and, for the frames in ``record``, the solved rig's control and ORG matrices."""
+    from ..core.jointmap import swing
+    from ..core.rotations import matrix_to_quat
+
+    pose = _Pose(obj)
+    controls = [c for level in RIGIFY_CONTROLS for c, _, _ in level]
+    orgs = [o for level in RIGIFY_CONTROLS for _, o, _ in level]
+    quats = {c: np.empty((T, 4)) for c in controls}
+    locs = {c: np.empty((T, 3)) for level in RIGIFY_CONTROLS for c, _, loc in level if loc is True}
+    basis = {c: np.eye(4) for c in controls}  # the controls start at rest (the caller resets them)
+    for c in controls:
+        pose.quat[pose.index[c]] = (1.0, 0.0, 0.0, 0.0)
+        pose.loc[pose.index[c]] = 0.0
+    worst_p = worst_r = 0.0
+    err_p = {}
+    recorded = {}
+    record = set(record)
+    solved = [pose.index[n] for n in _solved_bones()]
+    org_rows = [pose.index[o] for o in orgs]
+    for t in range(T):
+        for level in RIGIFY_CONTROLS:
+            pose.evaluate(view_layer)
+            Bs = []
+            for c, o, with_loc in level:
+                Mc, Mo, D = pose.matrix(c), pose.matrix(o), desired(o, t)
+                if with_loc == "aim":  # swing the control about its head so o's head lands on its place
+                    S = np.eye(4)
+                    S[:3, :3] = swing(Mo[:3, 3] - Mc[:3, 3], D[:3, 3] - Mc[:3, 3])
+                    S[:3, 3] = Mc[:3, 3] - S[:3, :3] @ Mc[:3, 3]
+                    target = S @ Mc
+                else:
+                    target = D @ _inv(Mo) @ Mc  # the control where it puts o right
+                Bs.append(basis[c] @ _inv(Mc) @ target)
+            Bs = np.array(Bs)
+            R = _rots(Bs)
+            q = matrix_to_quat(R)
+            for k, (c, o, with_loc) in enumerate(level):
+                new = np.eye(4)
+                new[:3, :3] = R[k]
+                i = pose.index[c]
+                pose.quat[i] = q[k]
+                if with_loc is True:
+                    new[:3, 3] = Bs[k, :3, 3]
+                    pose.loc[i] = Bs[k, :3, 3]
+                basis[c] = new
+        pose.evaluate(view_layer)
+        for c in controls:
+            i = pose.index[c]
+            quats[c][t] = pose.quat[i]
+            if c in locs:
+                locs[c][t] = pose.loc[i]
+        D = np.array([desired(o, t) for o in orgs])
+        M = pose.matrices[org_rows]
+        dp = np.linalg.norm(D[:, :3, 3] - M[:, :3, 3], axis=1)
+        for o, e in zip(orgs, dp):
+            err_p[o] = max(err_p.get(o, 0.0), float(e))
+        worst_p = max(worst_p, float(dp.max()))
+        cosang = (np.einsum("kij,kij->k", _rots(D), _rots(M)) - 1) / 2
+        worst_r = max(worst_r, float(np.degrees(np.arccos(np.clip(cosang, -1, 1))).max()))
+        if t in record:
+            recorded[t] = pose.matrices[solved].copy()
+    return quats, locs, worst_p, worst_r, err_p, recorded
+
+
+def _solved_bones():
+    return [n for level in RIGIFY_CONTROLS for c, o, _ in level for n in (c, o)]
+
+
+def _matrices(obj, names):
+    pb = obj.pose.bones
+    return np.array([np.array(pb[n].matrix) for n in names])
+
+
+def _pose_controls(obj, quats, locs, t):
+    pb = obj.pose.bones
+    for c, q in quats.items():
+        pb[c].rotation_quaternion = q[t]
+    for c, v in locs.items():
+        pb[c].location = v[t]
 
 
 def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_start: int = 1,
                          fps: float | None = None, assign: bool = True, fake_user: bool = True,
-                         report: dict | None = None) -> BakeResult:
+                         report: dict | None = None, proxy: bool = True) -> BakeResult:
     """Retarget an engine take onto a generated Rigify rig's FK controls (IK/FK switches keyed to FK).
 
-    ``report`` (a dict) gets the solve's worst ORG bone position (m) and rotation (degrees) error."""
+    The controls are solved level by level on the evaluated rig.  With ``proxy`` (the default) that rig is a
+    stripped copy (:class:`_RigProxy`, the same constraints on the bones the controls and ORG bones depend on,
+    about 30 times cheaper to evaluate), checked against the real rig on a few frames after the solve; if it
+    differs (or cannot be made) the solve runs on the real rig.  ``proxy=False`` solves on the real rig.
+
+    ``report`` (a dict) gets the solve's worst ORG bone position (m) and rotation (degrees) error, and
+    ``solved_on`` ("proxy" or "rig") with ``proxy_mismatch`` (the worst difference, m, between the proxy's and
+    the real rig's matrices on the checked frames)."""
     import bpy
     from mathutils import Matrix
 
-    from ..core.jointmap import swing
     from ..core.retarget import target_fk
-    from ..core.rotations import matrix_to_quat
 
     check_animatable(obj)
     if fps and motion.fps and abs(fps - motion.fps) > 1e-6:
@@ -310,59 +564,61 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
         obj.animation_data.action = None
     saved = {n: pb[n].matrix_basis.copy() for n in controls + list(RIGIFY_AT_REST)}
     saved_switch = {n: pb[n]["IK_FK"] for n in RIGIFY_SWITCHES}
-    for n in controls + list(RIGIFY_AT_REST):
-        pb[n].rotation_mode = "QUATERNION"
-        pb[n].matrix_basis = Matrix.Identity(4)
-    for n in RIGIFY_SWITCHES:
-        pb[n]["IK_FK"] = 1.0
     vl = bpy.context.view_layer
-    quats = {c: np.empty((T, 4)) for c in controls}
-    locs = {c: np.empty((T, 3)) for level in RIGIFY_CONTROLS for c, _, loc in level if loc is True}
-    worst_p = worst_r = 0.0
-    err_p = {}
+    rig_proxy = None
+    solved_on, mismatch, proxy_error, proxy_bones = "rig", None, None, None
     try:
-        for t in range(T):
-            for level in RIGIFY_CONTROLS:
+        for n in controls + list(RIGIFY_AT_REST):
+            pb[n].rotation_mode = "QUATERNION"
+            pb[n].matrix_basis = Matrix.Identity(4)
+        for n in RIGIFY_SWITCHES:
+            pb[n]["IK_FK"] = 1.0
+        obj.update_tag()
+        vl.update()
+        check = sorted({int(round(x)) for x in np.linspace(0, T - 1, min(T, 4))})
+        sol = None
+        if proxy:
+            try:
+                rig_proxy = _RigProxy(obj, set(controls) | set(_solved_bones()) | set(RIGIFY_AT_REST)
+                                      | set(RIGIFY_SWITCHES))
+            except Exception as e:  # a rig the copy cannot be stripped like this: solve on the rig itself
+                proxy_error = f"{type(e).__name__}: {e}"
+                if rig_proxy is not None:
+                    rig_proxy.remove()
+                rig_proxy = None
+        if rig_proxy is not None:
+            proxy_bones = rig_proxy.bones
+            sol = _solve_levels(rig_proxy.obj, rig_proxy.view_layer, desired, T, record=check)
+            names = _solved_bones()
+            mismatch = 0.0
+            for t in check:  # the real rig, posed by the proxy's solution, is where the proxy was
+                _pose_controls(obj, sol[0], sol[1], t)
                 obj.update_tag()
                 vl.update()
-                for c, o, with_loc in level:
-                    Mc = np.array(pb[c].matrix)
-                    Mo = np.array(pb[o].matrix)
-                    if with_loc == "aim":  # swing the control about its head so o's head lands on its place
-                        S = np.eye(4)
-                        S[:3, :3] = swing(Mo[:3, 3] - Mc[:3, 3], desired(o, t)[:3, 3] - Mc[:3, 3])
-                        S[:3, 3] = Mc[:3, 3] - S[:3, :3] @ Mc[:3, 3]
-                        target = S @ Mc
-                    else:
-                        target = desired(o, t) @ np.linalg.inv(Mo) @ Mc  # the control where it puts o right
-                    B = np.array(pb[c].matrix_basis) @ np.linalg.inv(Mc) @ target
-                    new = np.eye(4)
-                    new[:3, :3] = _rot(B)
-                    if with_loc is True:
-                        new[:3, 3] = B[:3, 3]
-                    pb[c].matrix_basis = Matrix(new.tolist())
-            obj.update_tag()
-            vl.update()
-            for level in RIGIFY_CONTROLS:
-                for c, o, with_loc in level:
-                    quats[c][t] = tuple(pb[c].rotation_quaternion)
-                    if with_loc is True:
-                        locs[c][t] = tuple(pb[c].location)
-                    D, M = desired(o, t), np.array(pb[o].matrix)
-                    err_p[o] = max(err_p.get(o, 0.0), float(np.linalg.norm(D[:3, 3] - M[:3, 3])))
-                    worst_p = max(worst_p, err_p[o])
-                    c_ = np.clip((np.trace(_rot(D).T @ _rot(M)) - 1) / 2, -1, 1)
-                    worst_r = max(worst_r, float(np.degrees(np.arccos(c_))))
+                mismatch = max(mismatch, float(np.abs(_matrices(obj, names) - sol[5][t]).max()))
+            for n in controls:
+                pb[n].matrix_basis = Matrix.Identity(4)
+            size = max(1.0, max(float(np.abs(m[:, :3, 3]).max()) for m in sol[5].values()))
+            if mismatch > 1e-5 * size:  # float32 round-off is about 1e-6 of the rig's size
+                sol = None
+            else:
+                solved_on = "proxy"
+        if sol is None:
+            sol = _solve_levels(obj, vl, desired, T)
     finally:
+        if rig_proxy is not None:
+            rig_proxy.remove()
         for n, m in saved.items():
             pb[n].matrix_basis = m
         for n, v in saved_switch.items():
             pb[n]["IK_FK"] = v
         if saved_action is not None:
             obj.animation_data.action = saved_action
+    quats, locs, worst_p, worst_r, err_p, _ = sol
     if report is not None:
         report.update(position_error=worst_p, rotation_error_deg=worst_r, controls=controls, scale=res.scale,
-                      position_errors=err_p)
+                      position_errors=err_p, solved_on=solved_on, proxy_mismatch=mismatch,
+                      proxy_error=proxy_error, proxy_bones=None if proxy_bones is None else proxy_bones)
     from ..core.retarget import continuous_quats
 
     curves = []
