@@ -1,6 +1,7 @@
 """Benchmark the Blender layer (bpy module or ``blender --background --python ... --``).
 
     python scripts/bench_bake.py [--frames 1000 10000 50000] [--insert-max 10000] [--recording REC] [--db SRC ...]
+                                 [--sections 1 2 3 4] [--rigify-frames 150] [--rigify-runs 3]
 
 Prints:
 1. seconds to bake N frames (119 curves, every DOF on every frame) into an Action with the
@@ -8,7 +9,11 @@ Prints:
    same run (up to ``--insert-max`` frames: it is slow), and the speed-up;
 2. main-thread milliseconds per applied live frame (``LiveSession.tick``: take the newest
    pose, convert it, set the armature's pose);
-3. batch bake of a recording end to end (load, synthesis, bake) against its duration.
+3. batch bake of a recording end to end (load, synthesis, bake) against its duration;
+4. frames per second baking a take onto a generated Rigify rig's FK controls (bpy's Rigify add-on, the human
+   metarig generated), median of ``--rigify-runs`` runs: solved on the stripped copy of the rig (the default)
+   and on the real rig (``proxy=False``, the approach before the copy), with the solve's error for each and
+   a plain-bones bake of the same take onto the same rig for scale.
 
 Poses are a real clip's (CMU 35_01, tiled to N frames).  Figures only: no pass/fail.
 """
@@ -39,6 +44,9 @@ def main(argv=None) -> int:
                     help="recording for the end-to-end batch figure (default: UTKinect s01_e01 from the data folder)")
     ap.add_argument("--db", type=Path, nargs="+", default=None, help="database sources (default: data folder mocap)")
     ap.add_argument("--method", default="local")
+    ap.add_argument("--sections", type=int, nargs="+", default=[1, 2, 3, 4], help="which figures to print")
+    ap.add_argument("--rigify-frames", type=int, default=150, help="frames of the take baked onto the Rigify rig")
+    ap.add_argument("--rigify-runs", type=int, default=3, help="runs per Rigify figure (the median is printed)")
     args = ap.parse_args(argv)
 
     import bpy
@@ -52,6 +60,18 @@ def main(argv=None) -> int:
     clip = load_motion(data / "mocap" / "cmu" / "asfamc" / "35_01.amc")
     print(f"Blender {bpy.app.version_string}, poses from {clip.source or '35_01.amc'} ({len(clip)} frames, tiled)")
 
+    if 1 in args.sections:
+        bench_bulk(args, bpy, bake, bind_armature, build_rig, clip)
+    if 2 in args.sections:
+        bench_live(args, bpy, live, build_rig, clip)
+    if 3 in args.sections:
+        bench_batch(args, bpy, bake, pipeline, build_rig, data)
+    if 4 in args.sections:
+        bench_rigify(args, bpy, clip)
+    return 0
+
+
+def bench_bulk(args, bpy, bake, bind_armature, build_rig, clip):
     print("\n1. bake N frames x 119 curves into a new Action")
     print(f"{'frames':>8} {'bulk s':>8} {'insert s':>9} {'speed-up':>9}")
     for n in args.frames:
@@ -74,6 +94,9 @@ def main(argv=None) -> int:
         sp = f"{t_ins / t_bulk:8.0f}x" if t_ins is not None else f"{'-':>9}"
         print(f"{n:8d} {t_bulk:8.3f} {ins} {sp}", flush=True)
 
+
+
+def bench_live(args, bpy, live, build_rig, clip):
     print("\n2. main-thread time per applied live frame (LiveSession.tick with a new pose waiting)")
     bpy.ops.wm.read_factory_settings(use_empty=True)
     obj = build_rig(bpy.context)
@@ -104,6 +127,9 @@ def main(argv=None) -> int:
     print(f"   {len(t)} frames: mean {t.mean():.3f} ms, median {np.median(t):.3f} ms, p95 {np.percentile(t, 95):.3f} ms, "
           f"max {t.max():.3f} ms")
 
+
+
+def bench_batch(args, bpy, bake, pipeline, build_rig, data):
     print("\n3. batch bake of a recording end to end (load + synthesis + bake)")
     rec = args.recording or (data / "kinect" / "utkinect" / "joints_s01_e01.txt")
     t0 = time.perf_counter()
@@ -123,7 +149,57 @@ def main(argv=None) -> int:
           f"({db.summary()}) ready in {t_db:.1f} s")
     print(f"   load+synthesis ({args.method}) {t_syn:.2f} s + bake {t_bake:.3f} s = {total:.2f} s: "
           f"{dur / total:.1f}x faster than real time")
-    return 0
+
+
+def bench_rigify(args, bpy, clip):
+    import addon_utils
+
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted, bake_rigify_controls
+
+    print(f"\n4. bake onto a generated Rigify rig's FK controls ({args.rigify_frames} frames of "
+          f"{clip.name or '35_01'}, median of {args.rigify_runs} runs)")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    addon_utils.enable("rigify", default_set=True)
+    if "rigify" not in bpy.context.preferences.addons:
+        print("   skipped: bpy's Rigify add-on cannot be enabled here")
+        return
+    bpy.ops.object.armature_human_metarig_add()
+    bpy.ops.pose.rigify_generate()
+    rig = bpy.data.objects["rig"]
+    take = clip.slice(0, min(args.rigify_frames, len(clip)))
+    n = len(take)
+
+    def run(bake):
+        times, out = [], None
+        for k in range(args.rigify_runs):
+            t0 = time.perf_counter()
+            out = bake(k)
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times)), out
+
+    def controls(proxy):
+        def bake(k):
+            report = {}
+            res = bake_rigify_controls(rig, take, f"rigify_{proxy}_{k}", report=report, proxy=proxy)
+            keys = {(fc.data_path, fc.array_index): np.array([p.co[1] for p in fc.keyframe_points])
+                    for fc in action_fcurves(res.action, rig)}
+            return report, keys
+        return bake
+
+    t_proxy, (rep_proxy, keys_proxy) = run(controls(True))
+    t_rig, (rep_rig, keys_rig) = run(controls(False))
+    t_bones, _ = run(lambda k: bake_retargeted(rig, take, f"bones_{k}", onto="bones"))
+    print(f"   {len(rig.data.bones)} bones; the stripped copy has {rep_proxy['proxy_bones']} "
+          f"(proxy vs rig on the checked frames: {rep_proxy['proxy_mismatch']:.1e} m)")
+    print(f"{'solve':>24} {'s':>7} {'frames/s':>9} {'ms/frame':>9} {'worst ORG pos mm':>17} {'rot deg':>8}")
+    for what, t, rep in (("controls, stripped copy", t_proxy, rep_proxy), ("controls, real rig", t_rig, rep_rig),
+                         ("plain bones (no solve)", t_bones, None)):
+        err = f"{rep['position_error'] * 1000:17.3f} {rep['rotation_error_deg']:8.4f}" if rep else f"{'-':>17} {'-':>8}"
+        print(f"{what:>24} {t:7.2f} {n / t:9.1f} {t / n * 1000:9.2f} {err}")
+    diff = max(float(np.abs(keys_proxy[k] - keys_rig[k]).max()) for k in keys_rig)
+    print(f"   stripped copy {t_rig / t_proxy:.1f}x faster than solving on the real rig "
+          f"({t_proxy / t_bones:.1f}x a plain-bones bake); keys differ by at most {diff:.1e}")
 
 
 if __name__ == "__main__":

@@ -55,10 +55,15 @@ def test_bake_onto_rigify_controls(bpy, rig, clip):
     m = load_motion(require_data(*clip))
     m = m.slice(1, 61) if clip == DAZ else m.slice(60, 120)  # Daz: skip the T-pose frame; the kick's spin
     report = {}
+    counts = (len(bpy.data.objects), len(bpy.data.armatures), len(bpy.data.scenes))
     res = bake_rigify_controls(rig, m, "take", report=report)
+    # solved on the stripped copy of the rig, which matched the real rig on the checked frames, and left nothing
+    assert report["solved_on"] == "proxy", report
+    assert report["proxy_mismatch"] < 1e-5 and report["proxy_bones"] < len(rig.data.bones) / 4, report
+    assert (len(bpy.data.objects), len(bpy.data.armatures), len(bpy.data.scenes)) == counts
     # the solve puts every ORG bone (what the DEF bones follow) where the retarget wants it: the pelvis and
     # legs exactly, the upper body within a centimetre (Rigify interpolates the middle of the spine)
-    assert report["rotation_error_deg"] < 0.5, report
+    assert report["rotation_error_deg"] < 0.05, report
     assert report["position_error"] < 0.02, report
     for o in ("ORG-spine", "ORG-thigh.L", "ORG-shin.R", "ORG-foot.L", "ORG-toe.R"):
         assert report["position_errors"][o] < 1e-3, (o, report["position_errors"][o])
@@ -116,6 +121,39 @@ def test_bake_onto_rigify_controls(bpy, rig, clip):
     assert res2.action["kinect_synth_rigify_controls"]
     res3 = bake_retargeted(rig, m.slice(0, 5), "bones_take", onto="bones")
     assert "kinect_synth_rigify_controls" not in res3.action
+
+
+def test_rigify_proxy_solve_matches_the_real_rig(bpy, rig, monkeypatch):
+    """The stripped copy gives the keys the solve on the real rig gives; a rig it cannot be made for is solved
+    on itself."""
+    from kinect_synth_addon.blender import retarget_bake
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    m = load_motion(require_data(*BANDAI_KICK)).slice(80, 92)  # mid-spin: the torso turns fast
+    reports = {}
+    keys = {}
+    for proxy in (True, False):
+        reports[proxy] = {}
+        res = retarget_bake.bake_rigify_controls(rig, m, f"take_{proxy}", report=reports[proxy], proxy=proxy)
+        keys[proxy] = {(fc.data_path, fc.array_index): np.array([k.co[1] for k in fc.keyframe_points])
+                       for fc in action_fcurves(res.action, rig)}
+    assert reports[True]["solved_on"] == "proxy" and reports[False]["solved_on"] == "rig"
+    assert keys[True].keys() == keys[False].keys()
+    worst = max(float(np.abs(keys[True][k] - keys[False][k]).max()) for k in keys[False])
+    assert worst < 1e-5, worst  # float32 round-off of the pose channels
+    for o, e in reports[False]["position_errors"].items():
+        assert abs(reports[True]["position_errors"][o] - e) < 1e-5, o
+    assert abs(reports[True]["rotation_error_deg"] - reports[False]["rotation_error_deg"]) < 0.01
+
+    def refuse(*a, **k):
+        raise RuntimeError("no copy here")
+
+    monkeypatch.setattr(retarget_bake, "_RigProxy", refuse)
+    report = {}
+    res = retarget_bake.bake_rigify_controls(rig, m.slice(0, 3), "take_fallback", report=report)
+    assert report["solved_on"] == "rig" and "no copy here" in report["proxy_error"], report
+    assert report["position_errors"]["ORG-foot.L"] < 1e-3
+    assert res.frame_end - res.frame_start == 2
 
 
 def test_rigify_controls_refused_elsewhere(bpy, rig):

@@ -551,11 +551,16 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
     idx = skel.index
     T = len(motion)
 
+    placed = sorted({o for level in RIGIFY_CONTROLS for _, o, _ in level}, key=idx.get)
+    rows = [idx[o] for o in placed]
+    want = np.zeros((T, len(placed), 4, 4))  # every solved ORG bone's armature-space matrix per frame
+    want[..., :3, :3] = res.world_rotations[:, rows] @ skel.rest[rows]
+    want[..., :3, 3] = P[:, rows]
+    want[..., 3, 3] = 1.0
+    slot = {o: k for k, o in enumerate(placed)}
+
     def desired(o, t):
-        D = np.eye(4)
-        D[:3, :3] = res.world_rotations[t, idx[o]] @ skel.rest[idx[o]]
-        D[:3, 3] = P[t, idx[o]]
-        return D
+        return want[t, slot[o]]
 
     pb = obj.pose.bones
     controls = [c for level in RIGIFY_CONTROLS for c, _, _ in level]
