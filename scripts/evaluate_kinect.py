@@ -4,9 +4,11 @@
 For every UTKinect-Action3D and MSR Action3D sequence in the data folder (or
 the recordings given), synthesizes the take over the default database with
 the performer calibrated per subject, and reports how the synthesized body
-fits the sensor joints (cm), its jitter against the raw joints', foot sliding
+fits the sensor joints (cm; all scored joints, and the tracked ones only),
+its jitter against the raw joints', foot sliding
 while planted, the share of frames with joint angles outside the database's
-range, and NaN / exploded frames.
+range, and NaN / exploded frames.  Each take is first levelled to the floor
+(the sensor's camera sits at z = 0; see control.floor_offset).
 
     python scripts/evaluate_kinect.py --json docs/results/eval_kinect.json
     python scripts/evaluate_kinect.py REC... --joints six
@@ -23,7 +25,7 @@ from _common import script_args
 
 import numpy as np
 
-from kinect_synth_addon.core.control import calibrate_performer, parse_joint_set, resample_signal
+from kinect_synth_addon.core.control import calibrate_performer, level_to_floor, parse_joint_set, resample_signal
 from kinect_synth_addon.core.database import MotionDatabase, default_sources
 from kinect_synth_addon.core.errors import KinectSynthError
 from kinect_synth_addon.core.evaluation import _concat, database_ranges, sensor_fit_metrics
@@ -31,7 +33,7 @@ from kinect_synth_addon.core.paths import data_dir
 from kinect_synth_addon.core.synthesis import Synthesizer
 from kinect_synth_addon.sources.recordings import load_recording
 
-KEYS = ("fit_cm", "jitter", "jitter_raw", "foot_slide_cm_s", "out_of_range", "bad_frames")
+KEYS = ("fit_cm", "fit_tracked_cm", "jitter", "jitter_raw", "foot_slide_cm_s", "out_of_range", "bad_frames")
 
 
 def default_recordings():
@@ -45,12 +47,22 @@ def subject_of(path: Path) -> str:
     return f"{path.parent.name}:s{m.group(1) if m else '?'}"
 
 
+def _per_joint(seq, motion, perf):
+    """Per sensor joint: sum of distances (cm) over the frames it is scored, and that count."""
+    P = perf.sensor_points(motion.root_pos, motion.rotvecs, seq.joint_names)
+    ok = (seq.confidence >= 0.5) & np.isfinite(seq.positions).all(axis=2)
+    d = np.where(ok, np.linalg.norm(P - np.nan_to_num(seq.positions), axis=2) * 100.0, 0.0)
+    return d.sum(axis=0).tolist(), ok.sum(axis=0).tolist()
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("recordings", nargs="*", type=Path)
     ap.add_argument("--db", nargs="+", help="database sources (default: the data folder's CMU + HDM05)")
     ap.add_argument("--joints", default="all", help="control joints: all (default, the sensor's 20), six, or a list")
     ap.add_argument("--limit", type=int, help="at most this many recordings per dataset")
+    ap.add_argument("--no-floor", action="store_true",
+                    help="keep the sensor's own height (camera at z = 0) instead of levelling each take to the floor")
     ap.add_argument("--json")
     a = ap.parse_args(script_args(argv))
     try:
@@ -67,6 +79,8 @@ def main(argv=None):
         seqs = {}
         for r in recs:
             seqs[r] = resample_signal(load_recording(r), 30.0)
+            if not a.no_floor:  # the sensor's floor on the database's (z = 0): a rigid shift of the take
+                seqs[r] = level_to_floor(seqs[r], db)
         rows = []
         t0 = time.perf_counter()
         subjects = sorted({subject_of(r) for r in recs})
@@ -79,14 +93,15 @@ def main(argv=None):
             for r in mine:
                 motion = syn.run(seqs[r])
                 row = sensor_fit_metrics(seqs[r], motion, perf, ranges)
-                row.update(recording=str(r), dataset=r.parent.name if "msr" not in str(r) else "msr-action3d",
+                row["joint_cm_sum"], row["joint_n"] = _per_joint(seqs[r], motion, perf)
+                row.update(joints=list(seqs[r].joint_names), recording=str(r), dataset=r.parent.name if "msr" not in str(r) else "msr-action3d",
                            subject=subj)
                 rows.append(row)
             print(f"{subj}: {len(mine)} recordings, height {perf.height():.2f} m", flush=True)
     except KinectSynthError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    report = {"joints": list(joints), "seconds": time.perf_counter() - t0, "datasets": {}, "recordings": rows}
+    report = {"joints": list(joints), "floor": not a.no_floor, "seconds": time.perf_counter() - t0, "datasets": {}, "recordings": rows}
     print(f"{'dataset':16s} {'n':>4s} " + " ".join(f"{k:>16s}" for k in KEYS))
     for ds in sorted({r["dataset"] for r in rows}):
         sub = [r for r in rows if r["dataset"] == ds]
@@ -96,6 +111,9 @@ def main(argv=None):
         agg["recordings"] = len(sub)
         agg["worst_fit_cm"] = float(np.nanmax([r["fit_cm"] for r in sub]))
         agg["jitter_below_raw"] = int(sum(r["jitter"] < r["jitter_raw"] for r in sub if np.isfinite(r["jitter"])))
+        n = np.sum([r["joint_n"] for r in sub], axis=0)
+        agg["fit_by_joint_cm"] = dict(zip(rows[0]["joints"], (np.sum([r["joint_cm_sum"] for r in sub], axis=0)
+                                                              / np.maximum(n, 1)).round(2).tolist()))
         report["datasets"][ds] = agg
         print(f"{ds:16s} {len(sub):4d} " + " ".join(f"{agg[k]:16.3f}" for k in KEYS))
     if a.json:

@@ -157,3 +157,75 @@ def test_virtual_markers_bring_the_body_to_a_real_sensor(default_db):
 
     again = Skeleton.from_dict(perf.to_dict())
     assert np.allclose(again.marker_offsets(KINECT_V1_JOINTS), perf.marker_offsets(KINECT_V1_JOINTS))
+
+
+def test_floor_offset_levels_a_real_sensor_take(clip):
+    """A Kinect's skeleton space has the camera at z = 0: the floor of a real take sits about a
+    camera height below, mocap's feet at z = 0; a rigid shift of the take shifts the offset by as much."""
+    from kinect_synth_addon.core.control import floor_offset, level_to_floor, resample_signal
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    from conftest import require_data
+
+    seq = resample_signal(load_recording(require_data("kinect", "utkinect", "joints_s02_e01.txt")), 30.0)
+    dz = floor_offset(seq)
+    assert 0.5 < dz < 1.5  # the sensor stood at roughly hip height
+    lifted = level_to_floor(seq)
+    assert lifted.meta["floor_offset_m"] == dz
+    assert abs(floor_offset(lifted)) < 1e-9
+    shifted = SkeletonSequence(seq.timestamps, seq.positions + [0, 0, 0.3], seq.confidence, seq.joint_names)
+    assert abs(floor_offset(shifted) - (dz - 0.3)) < 1e-9
+    # mocap through FK already stands on z = 0: its feet are where the default reference puts them
+    assert abs(floor_offset(control_signal_from_motion(clip))) < 0.05
+    # no foot joint tracked: nothing to level by
+    blind = SkeletonSequence(seq.timestamps, seq.positions, np.where(
+        np.isin(np.arange(20), [14, 15, 18, 19]), 0.0, seq.confidence), seq.joint_names)
+    assert floor_offset(blind) == 0.0
+
+
+def test_sensor_segment_lengths_are_the_bones(clip):
+    """On a clean FK signal the sensor's segment lengths are the skeleton's bones; fitting them onto
+    another skeleton gives that skeleton those bones."""
+    from kinect_synth_addon.core.control import body_segment_lengths, fit_segment_lengths, sensor_segment_lengths
+    from kinect_synth_addon.core.skeleton import default_skeleton
+
+    seq = control_signal_from_motion(clip)
+    meas = sensor_segment_lengths(seq)
+    truth = body_segment_lengths(clip.skeleton, meas)
+    assert len(meas) == 19
+    for s in meas:  # one bone: exact; the spine and neck chains bend a little (median of the take)
+        chain = s in (("HipCenter", "Spine"), ("Spine", "ShoulderCenter"), ("ShoulderCenter", "Head"))
+        assert abs(meas[s][0] - truth[s]) < (0.01 if chain else 1e-6), s
+    fitted, factors = fit_segment_lengths(default_skeleton(), seq, KINECT_V1_JOINTS)
+    got = body_segment_lengths(fitted, meas)
+    for s in ("HipLeft", "KneeLeft"), ("KneeLeft", "AnkleLeft"), ("ShoulderRight", "ElbowRight"):
+        assert abs(got[s] - truth[s]) < 1e-6
+    assert len(factors) == 19
+
+
+def test_pelvis_calibration_puts_the_hips_where_the_sensor_has_them(default_db):
+    """A real Kinect's hips sit beside its hip centre (MSR Action3D: about level with it), not
+    10 cm below as a mocap skeleton's hip joints: calibration moves the body's hips there."""
+    from kinect_synth_addon.core.control import level_to_floor, resample_signal
+    from kinect_synth_addon.core.evaluation import _concat
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    from conftest import require_data
+
+    seqs = [level_to_floor(resample_signal(load_recording(require_data(
+        "kinect", "msr-action3d", "real_world_coordinates", f"a0{a}_s01_e01_skeleton3D.txt")), 30.0), default_db)
+        for a in (1, 2, 3)]
+    seq = _concat(seqs)
+    ref = default_db.reference_skeleton()
+    plain = calibrate_performer(seq, default_db, KINECT_V1_JOINTS, frames=40, pelvis=False)
+    cal = calibrate_performer(seq, default_db, KINECT_V1_JOINTS, frames=40)
+    names = list(seq.joint_names)
+    c, l = names.index("HipCenter"), names.index("HipLeft")
+    vz = np.nanmedian(seq.positions[:, l, 2] - seq.positions[:, c, 2])
+    from kinect_synth_addon.core.naming import JOINT_INDEX
+
+    j = JOINT_INDEX["lfemur"]
+    assert ref.offsets[j, 2] < -0.08 and plain.offsets[j, 2] < -0.05  # mocap: hips well below the root
+    # calibrated: near the sensor's height (in the pelvis' frame, which leans a little in the poses)
+    assert abs(cal.offsets[j, 2] - vz) < 0.5 * abs(plain.offsets[j, 2] - vz)
+    assert np.allclose(cal.offsets[JOINT_INDEX["ltibia"]], plain.offsets[JOINT_INDEX["ltibia"]])  # thigh untouched

@@ -47,3 +47,8 @@ def test_evaluate_kinect_script(tmp_path):
     assert set(rep["datasets"]) == {"utkinect", "msr-action3d"}
     for ds in rep["datasets"].values():
         assert ds["bad_frames"] == 0 and ds["recordings"] == 1 and np.isfinite(ds["fit_cm"])
+        assert np.isfinite(ds["fit_tracked_cm"]) and set(ds["fit_by_joint_cm"]) == set(rep["joints"])
+        # levelled to the floor, the database's standing poses reach a standing performer's knees
+        # (with the camera's height left in, they sat 16-25 cm off: the search found crouches)
+        assert max(ds["fit_by_joint_cm"]["KneeLeft"], ds["fit_by_joint_cm"]["KneeRight"]) < 10
+    assert rep["floor"] is True

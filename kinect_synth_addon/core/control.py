@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import KinectSynthError
 from .motion import Motion
-from .naming import KINECT_ON_SKELETON, KINECT_V1_JOINTS, PAPER_SIX
+from .naming import JOINT_INDEX, KINECT_ON_SKELETON, KINECT_SEGMENTS, KINECT_V1_JOINTS, PAPER_SIX
 from .signal import SkeletonSequence
 from .skeleton import SCALE_GROUPS, Skeleton
 
@@ -100,9 +100,85 @@ def group_design(skeleton: Skeleton, root_pos, rotvecs, joints):
     return np.stack(V, axis=-1), groups
 
 
+TRACKED = 0.75  # confidence from which a joint counts as tracked (sources' TRACKED_MIN)
+
+
+def sensor_segment_lengths(seq: SkeletonSequence, joints=KINECT_V1_JOINTS, min_frames: int = 10) -> dict:
+    """Median length of each sensor segment (:data:`naming.KINECT_SEGMENTS`) over the take.
+
+    Only segments with both ends in ``joints``; frames where both ends are
+    tracked (confidence >= 0.75), or scored (>= 0.5) when the sensor rarely
+    says tracked (MSR Action3D's hip centre, spine, feet).  Returns
+    {(a, b): (median metres, frames used)}.
+    """
+    names = list(seq.joint_names)
+    out = {}
+    for (a, b) in KINECT_SEGMENTS:
+        if a not in joints or b not in joints or a not in names or b not in names:
+            continue
+        ia, ib = names.index(a), names.index(b)
+        L = np.linalg.norm(seq.positions[:, ia] - seq.positions[:, ib], axis=1)
+        fin = np.isfinite(L)
+        ca, cb = seq.confidence[:, ia], seq.confidence[:, ib]
+        for lo in (TRACKED, 0.5):
+            use = fin & (ca >= lo) & (cb >= lo)
+            if use.sum() >= min_frames:
+                out[(a, b)] = (float(np.median(L[use])), int(use.sum()))
+                break
+    return out
+
+
+def body_segment_lengths(skel: Skeleton, segments) -> dict:
+    """The rest-pose distance between the body's points for each segment's two sensor joints."""
+    from .skeleton import sensor_specs
+
+    P = skel.rest_positions()
+    G = np.broadcast_to(np.eye(3), (len(P), 3, 3))
+    out = {}
+    for a, b in segments:
+        pa, pb = skel.points(P, G, sensor_specs((a, b)))
+        out[(a, b)] = float(np.linalg.norm(pa - pb))
+    return out
+
+
+def fit_segment_lengths(skel: Skeleton, seq: SkeletonSequence, joints, bounds=(0.5, 2.0)):
+    """The skeleton with every bone a sensor segment spans scaled to the sensor's median length.
+
+    A sensor measures these directly (two of its joints on one bone), whatever
+    the pose, so no synthesis is needed; bones no segment spans keep their
+    length.  Returns (skeleton, {segment name: factor}).
+    """
+    meas = sensor_segment_lengths(seq, joints)
+    if not meas:
+        return skel, {}
+    rest = body_segment_lengths(skel, meas)
+    off = skel.offsets.copy()
+    bones = skel.bone_vectors.copy()
+    factors = {}
+    for seg, (L, _) in meas.items():
+        if rest[seg] < 1e-4:
+            continue
+        f = float(np.clip(L / rest[seg], *bounds))
+        factors[f"{seg[0]}-{seg[1]}"] = f
+        for item in KINECT_SEGMENTS[seg]:
+            name, _, what = item.partition(":")
+            j = JOINT_INDEX[name]
+            if what == "bone":
+                bones[j] = skel.bone_vectors[j] * f
+            else:
+                off[j] = skel.offsets[j] * f
+    from .naming import PARENTS
+
+    for j, par in enumerate(PARENTS):  # a non-leaf bone vector ends at its child's joint
+        if par >= 0 and np.allclose(skel.bone_vectors[par], skel.offsets[j]) and np.linalg.norm(skel.offsets[j]) > 0:
+            bones[par] = off[j]
+    return Skeleton(off, bones, skel.name, dict(skel.meta), markers=dict(skel.markers)), factors
+
+
 def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: Skeleton | None = None,
                         frames: int = 90, schedule=("nn", "nn", "local", "local"), ridge: float = 0.05,
-                        bounds=(0.75, 1.33), marker_rounds: int = 0, max_marker_cm: float = 8.0) -> Skeleton:
+                        bounds=(0.75, 1.33), marker_rounds: int = 0, max_marker_cm: float = 8.0,
+                        lengths: bool = False, pelvis: bool = True) -> Skeleton:
     """Estimate the performer's proportions from their signal.
 
     Alternates (as Chai & Hodgins calibrate their virtual markers): replay the
@@ -116,6 +192,12 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
     determined.  ``marker_rounds`` then calibrates virtual markers: where each
     sensor joint sits relative to the body's point for it (a Kinect's hip
     centre, say, is not the mocap root), at most ``max_marker_cm`` away.
+
+    With ``lengths`` (default), every bone two of the signal's joints span
+    (:data:`naming.KINECT_SEGMENTS`: thigh from hip to knee, shin, forearm...)
+    takes the sensor's own median length over the take, measured directly
+    rather than through synthesized poses; the bone-group regression then
+    only runs for groups no segment measures (the paper's six points).
     """
     from .synthesis import Synthesizer
 
@@ -135,8 +217,11 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
         return ref
     pick = good[np.linspace(0, len(good) - 1, min(frames, len(good))).astype(int)]
     ip = joints.index("HipCenter")
-    skel, scales, groups = ref, None, None
-    for method in schedule:
+    skel, scales, groups = ref, {}, None
+    seg_factors = {}
+    if lengths:
+        skel, seg_factors = fit_segment_lengths(ref, seq, joints)
+    for method in (schedule if len(seg_factors) < len(KINECT_SEGMENTS) else ()):
         syn = Synthesizer(db, joints=joints, method=method, performer=skel, use_graph=False)
         rows_A, rows_b = [], []
         for i in pick:
@@ -156,11 +241,59 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
         s = np.clip(np.linalg.solve(A.T @ A + lam * np.eye(G), A.T @ b + lam * np.ones(G)), *bounds)
         scales = dict(zip(groups, s))
         skel = ref.scaled(scales, name="performer")
+        if lengths:
+            skel, seg_factors = fit_segment_lengths(skel, seq, joints)
+    skel.name = "performer"
+    if pelvis:
+        skel = _fit_pelvis(seq, db, joints, skel, pick, P, C)
     for _ in range(marker_rounds):
         skel.markers = _marker_round(seq, db, joints, skel, pick, P, C, max_marker_cm / 100.0)
     skel.meta = {"scales": {k: float(v) for k, v in scales.items()}, "frames": int(len(pick)),
+                 "segments": seg_factors,
                  "markers_cm": {k: float(np.linalg.norm(v) * 100) for k, v in skel.markers.items()}}
     return skel
+
+
+# Rigid parts whose offsets a sensor fixes as vectors, not only lengths: (engine joint, sensor
+# joint at it, sensor joint at its parent, the engine joint whose frame holds the offset).
+RIGID_OFFSETS = (("lfemur", "HipLeft", "HipCenter", "root"), ("rfemur", "HipRight", "HipCenter", "root"),
+                 ("upperback", "Spine", "HipCenter", "lowerback"))
+
+
+def _fit_pelvis(seq, db, joints, skel, pick, P, C, min_frames: int = 5):
+    """Where the sensor's hips and spine sit on the pelvis: each offset of :data:`RIGID_OFFSETS`
+    becomes the median, in the pelvis' frame of the synthesized calibration poses, of the
+    sensor's vector between the two joints (a Kinect's hips sit higher and wider than a mocap
+    skeleton's hip joints; the thighs then start there, with the sensor's thigh length)."""
+    from .synthesis import Synthesizer
+
+    todo = [r for r in RIGID_OFFSETS if r[1] in joints and r[2] in joints]
+    if not todo:
+        return skel
+    syn = Synthesizer(db, joints=joints, method="local", performer=skel, use_graph=False)
+    vec = {r[0]: [] for r in todo}
+    for i in pick:
+        syn.reset()
+        pose = syn.step(seq.frame(int(i)))
+        _, G = skel.fk(pose.root_pos, pose.rotvecs, return_rotations=True)
+        for j, a, b, frame in todo:
+            ca, cb = joints.index(a), joints.index(b)
+            if C[i, ca] >= 0.5 and C[i, cb] >= 0.5 and np.isfinite(P[i, [ca, cb]]).all():
+                vec[j].append(G[JOINT_INDEX[frame]].T @ (P[i, ca] - P[i, cb]))
+    off = skel.offsets.copy()
+    bones = skel.bone_vectors.copy()
+    from .naming import PARENTS
+
+    for j, v in vec.items():
+        if len(v) < min_frames:
+            continue
+        k = JOINT_INDEX[j]
+        new = np.median(np.array(v), axis=0)
+        par = PARENTS[k]
+        if par >= 0 and np.allclose(bones[par], off[k]):
+            bones[par] = new
+        off[k] = new
+    return Skeleton(off, bones, skel.name, dict(skel.meta), markers=dict(skel.markers))
 
 
 def _marker_round(seq, db, joints, skel, pick, P, C, max_len):
@@ -256,6 +389,45 @@ class TargetFilter:
         v[fresh] = 0.0
         self.x, self.v = x, v
         return np.where(ok[:, None], x, z)
+
+
+FOOT_JOINTS = ("FootLeft", "FootRight", "AnkleLeft", "AnkleRight")
+
+
+def floor_offset(seq: SkeletonSequence, db=None, min_frames: int = 5) -> float:
+    """How far to raise a recording so its floor is the engine's (z = 0), metres.
+
+    A depth sensor's skeleton space has the camera at the origin, so the floor
+    sits about a camera height below z = 0 and the database's poses (feet on
+    z = 0) are searched at the wrong height.  The floor is taken where the
+    performer's lowest foot joint usually is (the median over frames of the
+    lowest tracked foot/ankle joint), matched to the same statistic of the
+    database's poses (``db``'s features; 4 cm without one).  0.0 when no foot is
+    tracked in ``min_frames`` frames.
+    """
+    names = list(seq.joint_names)
+    cols = [names.index(j) for j in FOOT_JOINTS if j in names]
+    if not cols:
+        return 0.0
+    z = np.where(seq.confidence[:, cols] >= 0.5, seq.positions[:, cols, 2], np.nan)
+    low = z[np.isfinite(z).any(axis=1)]
+    if len(low) < min_frames:
+        return 0.0
+    sensor = float(np.median(np.nanmin(low, axis=1)))
+    ref = 0.04
+    if db is not None:
+        fc = [KINECT_V1_JOINTS.index(j) for j in FOOT_JOINTS if j in names]
+        ref = float(np.median(np.asarray(db.features)[:, fc, 2].min(axis=1)))
+    return ref - sensor
+
+
+def level_to_floor(seq: SkeletonSequence, db=None) -> SkeletonSequence:
+    """The recording raised by :func:`floor_offset` (a rigid shift; ``meta['floor_offset_m']``)."""
+    dz = floor_offset(seq, db)
+    meta = dict(seq.meta)
+    meta["floor_offset_m"] = dz
+    return SkeletonSequence(seq.timestamps, seq.positions + np.array([0.0, 0.0, dz]), seq.confidence,
+                            seq.joint_names, seq.source, seq.fps, meta)
 
 
 def resample_signal(seq: SkeletonSequence, fps: float = 30.0, max_gap: float = 0.5) -> SkeletonSequence:

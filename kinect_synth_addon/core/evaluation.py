@@ -221,7 +221,8 @@ def sensor_fit_metrics(seq: SkeletonSequence, motion, performer, ranges=None) ->
     """How a synthesized take fits a real sensor recording (no ground truth pose needed).
 
     ``fit_cm``: mean distance between the tracked sensor joints and the same
-    joints of the synthesized body; ``jitter`` of the synthesized joints
+    joints of the synthesized body (confidence >= 0.5: tracked or scored/inferred);
+    ``fit_tracked_cm`` the same over tracked joints only (confidence >= 0.75); ``jitter`` of the synthesized joints
     against ``jitter_raw`` of the sensor's (frames where all are tracked);
     ``foot_slide_cm_s``: mean ground-plane speed of the planted feet;
     ``out_of_range``: share of frames with a joint angle outside the
@@ -259,7 +260,9 @@ def sensor_fit_metrics(seq: SkeletonSequence, motion, performer, ranges=None) ->
     out = float("nan")
     if ranges is not None:  # beyond the limits by more than a degree (the clamp's own rounding aside)
         out = float(ranges.violations(motion.rotvecs, tolerance_deg=1.0).any(axis=1).mean())
-    return {"fit_cm": float(d[ok].mean() * 100.0) if ok.any() else float("nan"), "jitter": jit,
+    tracked = ok & (seq.confidence >= 0.75)  # sensor_fit_metrics: tracked only (inferred/scored < 0.75 left out)
+    return {"fit_cm": float(d[ok].mean() * 100.0) if ok.any() else float("nan"),
+            "fit_tracked_cm": float(d[tracked].mean() * 100.0) if tracked.any() else float("nan"), "jitter": jit,
             "jitter_raw": jit_raw, "foot_slide_cm_s": float(np.mean(slide) * 100.0) if slide else float("nan"),
             "out_of_range": out, "bad_frames": int(bad.sum()), "frames": int(len(seq)),
             "tracked_share": float(ok.mean())}

@@ -86,6 +86,32 @@ KINECT_ON_SKELETON = {
     "FootRight": ("rtoes", 0.0),
 }
 
+# Segments between two sensor joints whose length fixes the rest length of the engine's
+# bones: (sensor joint a, sensor joint b) -> the engine offsets (and leaf bone vectors) that
+# span it.  Calibration scales those so the body's distance between the two points matches
+# the sensor's median distance (each side on its own).
+KINECT_SEGMENTS = {
+    ("HipCenter", "Spine"): ("lowerback", "upperback"),
+    ("Spine", "ShoulderCenter"): ("thorax", "lowerneck"),
+    ("ShoulderCenter", "Head"): ("upperneck", "head", "head:bone"),
+    ("ShoulderCenter", "ShoulderLeft"): ("lhumerus",),
+    ("ShoulderLeft", "ElbowLeft"): ("lradius",),
+    ("ElbowLeft", "WristLeft"): ("lwrist",),
+    ("WristLeft", "HandLeft"): ("lhand", "lfingers", "lthumb", "lfingers:bone", "lthumb:bone"),
+    ("ShoulderCenter", "ShoulderRight"): ("rhumerus",),
+    ("ShoulderRight", "ElbowRight"): ("rradius",),
+    ("ElbowRight", "WristRight"): ("rwrist",),
+    ("WristRight", "HandRight"): ("rhand", "rfingers", "rthumb", "rfingers:bone", "rthumb:bone"),
+    ("HipCenter", "HipLeft"): ("lfemur",),
+    ("HipLeft", "KneeLeft"): ("ltibia",),
+    ("KneeLeft", "AnkleLeft"): ("lfoot",),
+    ("AnkleLeft", "FootLeft"): ("ltoes", "ltoes:bone"),
+    ("HipCenter", "HipRight"): ("rfemur",),
+    ("HipRight", "KneeRight"): ("rtibia",),
+    ("KneeRight", "AnkleRight"): ("rfoot",),
+    ("AnkleRight", "FootRight"): ("rtoes", "rtoes:bone"),
+}
+
 # The paper's six control points.
 PAPER_SIX = ("Head", "HipCenter", "HandLeft", "HandRight", "FootLeft", "FootRight")
 
