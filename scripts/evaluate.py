@@ -42,6 +42,8 @@ def main(argv=None):
                     help="run as a bake does (whole take, zero-phase smoothing); default: as live does")
     ap.add_argument("--lag", type=int, default=3,
                     help="live smoothing delay in frames, as the Live panel's default (0: none); ignored with --bake")
+    ap.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                    help="a synthesis setting (a SynthesisParams field, value as JSON), repeatable")
     ap.add_argument("--no-graph", action="store_true", help="search the whole database every frame")
     ap.add_argument("--oracle-skeleton", action="store_true", help="give the engine the test actor's true skeleton")
     ap.add_argument("--max-frames", type=int, help="stop after this many test frames")
@@ -58,10 +60,18 @@ def main(argv=None):
             if not a.test:
                 ap.error("give --test or --holdout-actor")
             test = a.test
+        options = {}
+        for o in a.option:
+            name, _, value = o.partition("=")
+            try:
+                options[name.strip()] = json.loads(value)
+            except ValueError:
+                ap.error(f"--option {o!r}: the value must be JSON (a number, true/false, a quoted string)")
         report = evaluate(db, test, joints=parse_joint_set(a.joints), methods=a.methods.split(","),
                           noise_cm=a.noise_cm, dropout=a.dropout, outliers=a.outliers, seed=a.seed, asf=a.asf,
                           solve=a.solve, calibrate=not a.oracle_skeleton, use_graph=not a.no_graph, cache=a.cache,
-                          max_frames=a.max_frames, offline=a.bake, lag=0 if a.bake else a.lag, log=lambda s: print(s, flush=True))
+                          max_frames=a.max_frames, offline=a.bake, lag=0 if a.bake else a.lag,
+                          log=lambda s: print(s, flush=True), **options)
     except KinectSynthError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
