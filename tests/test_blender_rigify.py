@@ -145,6 +145,21 @@ def test_rigify_proxy_solve_matches_the_real_rig(bpy, rig, monkeypatch):
         assert abs(reports[True]["position_errors"][o] - e) < 1e-5, o
     assert abs(reports[True]["rotation_error_deg"] - reports[False]["rotation_error_deg"]) < 0.01
 
+    # a copy that does not compute what the rig computes (a mechanism bone posed on the copy only) is caught
+    # by the check on the real rig, and the take is solved on the rig itself
+    build = retarget_bake._RigProxy._build
+
+    def skewed(self, obj, needed):
+        build(self, obj, needed)
+        self.obj.pose.bones["MCH-upper_arm_parent.L"].rotation_quaternion = (0.99, 0.1, 0.0, 0.0)
+
+    monkeypatch.setattr(retarget_bake._RigProxy, "_build", skewed)
+    report = {}
+    retarget_bake.bake_rigify_controls(rig, m.slice(0, 3), "take_skewed", report=report)
+    assert report["solved_on"] == "rig" and report["proxy_mismatch"] > 0.01, report
+    assert report["position_errors"]["ORG-hand.L"] < 0.01, report
+    assert rig.pose.bones["MCH-upper_arm_parent.L"].rotation_quaternion[0] == 1.0  # the real rig untouched
+
     def refuse(*a, **k):
         raise RuntimeError("no copy here")
 

@@ -7,7 +7,8 @@ quaternion per mapped bone per frame plus the root bone's location, as plain
 keyframes (no constraints are added).
 
 On a generated Rigify rig (DEF-/ORG- bones driven by constraints) the keys go on the FK controls instead
-(:func:`bake_rigify_controls`).  Ground root motion (the Unreal mannequin's default) puts the body's
+(:func:`bake_rigify_controls`), solved on a stripped copy of the rig that evaluates in a fraction of the
+time (about 6 ms per frame instead of 80-250 ms).  Ground root motion (the Unreal mannequin's default) puts the body's
 ground-plane path and heading on the rig's root bone.
 
 A linked character must have a library override (Object > Library Override >
@@ -197,7 +198,9 @@ def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | 
 # by) and solved onto the controls that drive them, with the limbs' IK/FK switches keyed to FK.  Each control
 # is given the pose that puts its ORG bone where the retarget wants it; levels are solved top-down with the
 # rig evaluated in between, so whatever Rigify does between a control and its ORG bone (MCH parents, follow
-# switches, tweaks) is taken as the rig computes it.
+# switches, tweaks) is taken as the rig computes it.  The rig evaluated is a stripped copy (_RigProxy) holding
+# only the bones the controls and ORG bones depend on: a full rig's depsgraph costs 10-25 ms per evaluation
+# whatever changes, the copy's about 0.3 ms, and it is checked against the real rig after the solve.
 RIGIFY_CONTROLS = (  # one level per tuple: (control, the ORG bone it places, keys its location | "aim")
     (("torso", "ORG-spine", True),),  # the whole body from the pelvis (the legs hang from it)
     (("spine_fk.002", "ORG-spine.003", "aim"),),  # swings the chest's base about the torso pivot
@@ -294,9 +297,16 @@ class _RigProxy:
     IK/FK switches, held at FK during the bake) are dropped first: Blender skips them anyway."""
 
     def __init__(self, obj, needed):
+        self.obj = self.scene = None
+        try:
+            self._build(obj, needed)
+        except BaseException:
+            self.remove()
+            raise
+
+    def _build(self, obj, needed):
         import bpy
 
-        self.obj = self.scene = None
         depsgraph = bpy.context.evaluated_depsgraph_get()
         ev = obj.evaluated_get(depsgraph)
         self.scene = bpy.data.scenes.new("KinectSynth_rigify_solve")
@@ -363,11 +373,13 @@ class _RigProxy:
                                        selected_objects=[cp], selected_editable_objects=[cp]):
             self.view_layer.objects.active = cp
             bpy.ops.object.mode_set(mode="EDIT")
-            eb = cp.data.edit_bones
-            for b in list(eb):
-                if b.name not in keep:
-                    eb.remove(b)
-            bpy.ops.object.mode_set(mode="OBJECT")
+            try:
+                eb = cp.data.edit_bones
+                for b in list(eb):
+                    if b.name not in keep:
+                        eb.remove(b)
+            finally:
+                bpy.ops.object.mode_set(mode="OBJECT")
         self.bones = len(cp.data.bones)
 
     def remove(self):
@@ -375,6 +387,10 @@ class _RigProxy:
 
         if self.obj is not None:
             data = self.obj.data
+            if self.obj.mode != "OBJECT" and self.scene is not None:
+                with bpy.context.temp_override(scene=self.scene, view_layer=self.scene.view_layers[0],
+                                               active_object=self.obj, object=self.obj):
+                    bpy.ops.object.mode_set(mode="OBJECT")
             bpy.data.objects.remove(self.obj)
             if data is not None and data.users == 0:
                 bpy.data.armatures.remove(data)
