@@ -68,6 +68,8 @@ def test_batch_bake_good_and_corrupt(bpy, tmp_path):
     # the bake smooths the take (zero phase); --no-smooth / smooth=False gives the live path's poses
     from kinect_synth_addon.core.metrics import jitter
 
+    # a Kinect take (camera at z = 0) is put on the floor: the pelvis about a metre up, not at camera height
+    assert 0.7 < np.median(motion.root_pos[:, 2]) < 1.2
     raw = pipeline.take_from_file(good, db=db, joints="six", method="local", smooth=False)
     assert motion.meta["smoothed"] and not raw.meta["smoothed"] and len(raw) == T
     fk = motion.skeleton.fk

@@ -148,3 +148,24 @@ def test_live_calibration_switches_to_the_performer(db, clip):
     batch = Synthesizer(db, performer=live.performer).run(seq.__class__(
         seq.timestamps[40:], seq.positions[40:], seq.confidence[40:], seq.joint_names))
     assert after < np.nanmean(batch.meta["fit_cm"]) + 1.0
+
+
+def test_live_puts_a_sensor_take_on_the_floor(db, clip):
+    """A sensor sees the performer from a camera at z = 0: the live path levels the take
+    onto the database's floor while it calibrates, so the body is not searched crouching."""
+    from kinect_synth_addon.core.synthesis import CalibratingSynthesizer
+
+    seq = control_signal_from_motion(clip, fps=None)
+    low = seq.__class__(seq.timestamps, seq.positions - np.array([0.0, 0.0, 1.1]), seq.confidence,
+                        seq.joint_names)
+    fits = {}
+    for name, floor in (("levelled", True), ("raw", False)):
+        live = CalibratingSynthesizer(Synthesizer(db, graph=None), frames=30, markers=False, floor=floor)
+        poses = [live.step(f) for f in low.frames()]
+        fits[name] = np.nanmean([p.fit_cm for p in poses[35:]])
+        if floor:
+            assert abs(live.floor_offset - 1.1) < 0.06
+            # the synthesized body stands on the scene's floor (z = 0), as the performer did
+            pelvis = np.median([p.root_pos[2] for p in poses[35:]])
+            assert abs(pelvis - np.median(clip.root_pos[35:, 2])) < 0.06
+    assert fits["levelled"] < 0.5 * fits["raw"]

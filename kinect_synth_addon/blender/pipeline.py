@@ -148,6 +148,10 @@ def take_from_file(path, mode: str = "auto", db=None, joints="six", method: str 
         raise KinectSynthError(f"{path}: the recording holds no frames")
     if db is None:
         db = load_database(db_sources, db_cache)
+    if not is_mocap(path):  # a sensor's camera is at z = 0: put the take on the database's floor
+        from ..core.control import level_to_floor
+
+        seq = level_to_floor(seq, db)
     synth = make_synthesizer(db, joints, method, performer=calibrate(seq, db, joints, markers=not is_mocap(path)))
     m = synth.run(seq, progress=progress, cancel=cancel, smooth=smooth)
     m.name = path.stem

@@ -559,11 +559,12 @@ class Synthesizer:
         return out
 
     # ------------------------------------------------------------------ batch
-    def run(self, seq: SkeletonSequence, progress=None, cancel=None, smooth: bool = False) -> Motion:
+    def run(self, seq: SkeletonSequence, progress=None, cancel=None, smooth: bool = False, lag: int = 0) -> Motion:
         """Synthesize a whole recording.
 
         ``smooth=False``: the same poses as calling :meth:`step` frame by frame
-        (live).  ``smooth=True`` (baking): the take is known in full, so the
+        (live); ``lag`` > 0 smooths them as the live path does (:class:`LiveSmoother`).
+        ``smooth=True`` (baking): the take is known in full, so the
         targets are smoothed zero-phase before the solve (short dropouts
         bridged) and the poses after it (:mod:`.smoothing`): no lag, less
         jitter and lower error than the causal filter."""
@@ -578,11 +579,16 @@ class Synthesizer:
         rvs = np.zeros((T, N_JOINTS, 3))
         fits = np.full(T, np.nan)
         t0 = time.perf_counter()
+        live = LiveSmoother(self.step, lag, p) if lag > 0 and not smooth else None
+        step = live.step if live else self.step
+        n = 0
         for i in range(T):
             if cancel is not None and cancel():
                 raise KinectSynthError(f"synthesis cancelled at frame {i}")
-            pose = self.step(seq.frame(i))
-            root[i], rvs[i], fits[i] = pose.root_pos, pose.rotvecs, pose.fit_cm
+            for pose in [step(seq.frame(i))] + (live.flush() if live and i == T - 1 else []):
+                if pose is not None:
+                    root[n], rvs[n], fits[n] = pose.root_pos, pose.rotvecs, pose.fit_cm
+                    n += 1
             if progress and (i % 100 == 0 or i == T - 1):
                 progress((i + 1) / T, f"synthesized {i + 1}/{T}")
         if smooth:
@@ -658,34 +664,52 @@ class CalibratingSynthesizer:
     """For live use: the first ``frames`` frames are synthesized with the database's
     reference proportions and kept; then the performer is calibrated from them
     (proportions and, with ``markers``, virtual markers), the synthesizer switches to
-    the calibrated skeleton and carries on.  Runs in the caller's thread (the live
-    worker), so the calibration pause never reaches Blender's UI."""
+    the calibrated skeleton and carries on.  With ``floor``, every frame is raised onto
+    the database's floor (a sensor has the camera at z = 0: :func:`.control.floor_offset`),
+    estimated from the frames so far and frozen at calibration.  Runs in the caller's
+    thread (the live worker), so the calibration pause never reaches Blender's UI."""
 
-    def __init__(self, synth: Synthesizer, frames: int = 90, markers: bool = True):
+    def __init__(self, synth: Synthesizer, frames: int = 90, markers: bool = True, floor: bool = True):
         self.synth = synth
         self.frames = int(frames)
         self.markers = markers
+        self.floor = floor
         self.buffer = []
-        self.calibrated = "HipCenter" not in synth.joints  # nothing to calibrate without a pelvis
+        self.calibrated = False
         self.performer = None
+        self.floor_offset = 0.0
 
     def step(self, frame: SkeletonFrame) -> Pose:
         if not self.calibrated:
             self.buffer.append(SkeletonFrame(frame.timestamp, np.array(frame.positions, dtype=np.float64),
                                              np.array(frame.confidence, dtype=np.float64), frame.frame_index,
                                              frame.user_id, tuple(frame.joint_names)))
-            if len(self.buffer) >= self.frames:
-                from .control import calibrate_performer
+            n = len(self.buffer)
+            if self.floor and (n <= 10 or n % 10 == 0 or n >= self.frames):
+                from .control import floor_offset
 
-                seq = SkeletonSequence.from_frames(self.buffer, source="live calibration")
-                self.performer = calibrate_performer(seq, self.synth.db, self.synth.joints, frames=40,
-                                                     schedule=("nn", "local"), ridge=0.2,
-                                                     marker_rounds=1 if self.markers else 0)
-                self.synth.set_performer(self.performer)
-                self.synth.reset()
-                self.calibrated = True
-                self.buffer = []
+                self.floor_offset = floor_offset(SkeletonSequence.from_frames(self.buffer), self.synth.db)
+            if n >= self.frames:
+                self._calibrate()
+        if self.floor_offset:
+            frame = SkeletonFrame(frame.timestamp, np.asarray(frame.positions, dtype=np.float64)
+                                  + np.array([0.0, 0.0, self.floor_offset]), frame.confidence, frame.frame_index,
+                                  frame.user_id, tuple(frame.joint_names))
         return self.synth.step(frame)
+
+    def _calibrate(self):
+        self.calibrated = True
+        if "HipCenter" in self.synth.joints:  # nothing to calibrate without a pelvis
+            from .control import calibrate_performer
+
+            seq = SkeletonSequence.from_frames(self.buffer, source="live calibration")
+            seq.positions = seq.positions + np.array([0.0, 0.0, self.floor_offset])
+            self.performer = calibrate_performer(seq, self.synth.db, self.synth.joints, frames=40,
+                                                 schedule=("nn", "local"), ridge=0.2,
+                                                 marker_rounds=1 if self.markers else 0)
+            self.synth.set_performer(self.performer)
+            self.synth.reset()
+        self.buffer = []
 
 
 class LiveSmoother:
