@@ -8,9 +8,12 @@ fits the sensor joints (cm; all scored joints, and the tracked ones only),
 its jitter against the raw joints', foot sliding
 while planted, the share of frames with joint angles outside the database's
 range, and NaN / exploded frames.  Each take is first levelled to the floor
-(the sensor's camera sits at z = 0; see control.floor_offset).
+(the sensor's camera sits at z = 0; see control.floor_offset).  Takes are
+synthesized as a bake does (zero-phase smoothing), or with --live as the
+live path does (frame by frame, poses smoothed with --lag frames of delay).
 
     python scripts/evaluate_kinect.py --json docs/results/eval_kinect.json
+    python scripts/evaluate_kinect.py --live --json docs/results/eval_kinect_live.json
     python scripts/evaluate_kinect.py REC... --joints six
 """
 
@@ -63,6 +66,10 @@ def main(argv=None):
     ap.add_argument("--limit", type=int, help="at most this many recordings per dataset")
     ap.add_argument("--no-floor", action="store_true",
                     help="keep the sensor's own height (camera at z = 0) instead of levelling each take to the floor")
+    ap.add_argument("--live", action="store_true",
+                    help="synthesize as the live path does (frame by frame, --lag frames of smoothing delay) "
+                         "instead of as a bake does (whole take, zero-phase smoothing)")
+    ap.add_argument("--lag", type=int, default=3, help="with --live: smoothing delay in frames (0: none)")
     ap.add_argument("--json")
     a = ap.parse_args(script_args(argv))
     try:
@@ -91,17 +98,18 @@ def main(argv=None):
             perf = calibrate_performer(_concat([seqs[r] for r in mine]), db, joints, marker_rounds=1)
             syn = Synthesizer(db, joints=joints, performer=perf)
             for r in mine:
-                motion = syn.run(seqs[r])
+                motion = syn.run(seqs[r], smooth=not a.live, lag=a.lag if a.live else 0)
                 row = sensor_fit_metrics(seqs[r], motion, perf, ranges)
                 row["joint_cm_sum"], row["joint_n"] = _per_joint(seqs[r], motion, perf)
-                row.update(joints=list(seqs[r].joint_names), recording=str(r), dataset=r.parent.name if "msr" not in str(r) else "msr-action3d",
-                           subject=subj)
+                dataset = "msr-action3d" if "msr" in str(r) else r.parent.name
+                row.update(joints=list(seqs[r].joint_names), recording=str(r), dataset=dataset, subject=subj)
                 rows.append(row)
             print(f"{subj}: {len(mine)} recordings, height {perf.height():.2f} m", flush=True)
     except KinectSynthError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    report = {"joints": list(joints), "floor": not a.no_floor, "seconds": time.perf_counter() - t0, "datasets": {}, "recordings": rows}
+    report = {"joints": list(joints), "floor": not a.no_floor, "mode": f"live, lag {a.lag}" if a.live else "bake",
+              "seconds": time.perf_counter() - t0, "datasets": {}, "recordings": rows}
     print(f"{'dataset':16s} {'n':>4s} " + " ".join(f"{k:>16s}" for k in KEYS))
     for ds in sorted({r["dataset"] for r in rows}):
         sub = [r for r in rows if r["dataset"] == ds]
