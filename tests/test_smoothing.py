@@ -174,3 +174,19 @@ def test_live_smoother_on_a_noisy_take(tmp_path_factory, clip):
     gt = sk.fk(clip.root_pos, clip.rotvecs)
     assert jitter(P_live) < 0.5 * jitter(P_raw)
     assert _err_cm(P_live - P_live[:, :1], gt - gt[:, :1]) <= _err_cm(P_raw - P_raw[:, :1], gt - gt[:, :1])
+
+
+def test_bake_refit_keeps_the_body_on_the_control_joints(tmp_path_factory, clip):
+    from kinect_synth_addon.core.naming import PAPER_SIX
+
+    db = small_db(tmp_path_factory.mktemp("db"))
+    graph = NeighbourGraph.build(db.rotvecs.reshape(len(db), -1), db.clip_stops)
+    seq = control_signal_from_motion(clip, fps=None)
+    sk = clip.skeleton
+    gt = sk.sensor_points(clip.root_pos, clip.rotvecs, PAPER_SIX)
+    ctrl = {}
+    for deg in (0.0, 3.0):
+        out = Synthesizer(db, performer=sk, graph=graph, smooth_refit_deg=deg).run(seq, smooth=True)
+        ctrl[deg] = _err_cm(sk.sensor_points(out.root_pos, out.rotvecs, PAPER_SIX), gt)
+        assert jitter(sk.fk(out.root_pos, out.rotvecs)) < 2.0 * jitter(sk.fk(clip.root_pos, clip.rotvecs))
+    assert ctrl[3.0] < 0.85 * ctrl[0.0]

@@ -103,6 +103,8 @@ class SynthesisParams:
     smooth_pose_deg: float = 2.0  # the poses: per-frame wobble removed (measured: 1-3 all help) ...
     smooth_pose_cm: float = 0.7  # ... and of the root
     smooth_pose_accel_deg: float = 0.6  # the poses' expected change of angular velocity per frame
+    smooth_refit_deg: float = 3.0  # then a step back onto the (smoothed) targets, each DOF held this close (0: off)
+    smooth_refit_cm: float = 1.0  # ... and the root
 
 
 class Synthesizer:
@@ -537,6 +539,32 @@ class Synthesizer:
         # the control points after the last step, to first order (saves a forward kinematics pass)
         return x[3:].reshape(N_JOINTS, 3).copy(), x[:3].copy(), C_lin
 
+    def _refit(self, seq: SkeletonSequence, root, rvs):
+        """In place: one Gauss-Newton step per frame from the smoothed pose back towards the
+        (smoothed) targets, every DOF held near the smoothed pose, so smoothing does not pull
+        the body off the sensor joints."""
+        p = self.params
+        cols = self._columns(seq.joint_names)
+        W = np.asarray(seq.positions, dtype=np.float64)[:, cols]
+        conf = np.asarray(seq.confidence, dtype=np.float64)[:, cols]
+        conf = np.where(np.isfinite(W).all(axis=2), conf, 0.0)
+        W = np.nan_to_num(W)
+        lam = np.empty(3 + 3 * N_JOINTS)
+        lam[:3] = 1.0 / (p.smooth_refit_cm / 100.0) ** 2
+        lam[3:] = 1.0 / np.radians(p.smooth_refit_deg) ** 2
+        lam = np.maximum(lam, np.diag(self._floor_inv))  # DOFs a joint never uses stay put
+        for t in range(len(W)):
+            if not conf[t].any():
+                continue
+            G, P, C, Jc = self._fk1(root[t], rvs[t], jac=True)
+            r = (C - W[t]).reshape(-1)
+            Wr = np.repeat(conf[t] / (p.sigma_control_cm / 100.0) ** 2, 3) * self._robust(r)
+            H = Jc.T @ (Wr[:, None] * Jc)
+            H[np.diag_indices_from(H)] += lam
+            dx = np.linalg.solve(H, Jc.T @ (Wr * r))
+            root[t] -= dx[:3]
+            rvs[t] -= dx[3:].reshape(N_JOINTS, 3)
+
     def _robust(self, r):
         tau = self.params.robust_cm / 100.0
         rr = (r.reshape(-1, 3) ** 2).sum(1)
@@ -594,6 +622,8 @@ class Synthesizer:
         if smooth:
             root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg, noise_deg=p.smooth_pose_deg,
                                      noise_cm=p.smooth_pose_cm)
+            if p.smooth_refit_deg > 0:
+                self._refit(seq, root, rvs)
             if self._limits is not None:
                 for i in range(T):  # an average of poses within the limits is all but always within them
                     rvs[i] = self._limits.clamp(rvs[i])[0]
