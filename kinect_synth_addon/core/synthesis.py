@@ -103,8 +103,9 @@ class SynthesisParams:
     smooth_pose_deg: float = 2.0  # the poses: per-frame wobble removed (measured: 1-3 all help) ...
     smooth_pose_cm: float = 0.7  # ... and of the root
     smooth_pose_accel_deg: float = 0.6  # the poses' expected change of angular velocity per frame
-    smooth_refit_deg: float = 3.0  # then a step back onto the (smoothed) targets, each DOF held this close (0: off)
+    smooth_refit_deg: float = 6.0  # then a step back onto the (smoothed) targets, each DOF held this close (0: off)
     smooth_refit_cm: float = 1.0  # ... and the root
+    smooth_refit_again: float = 0.5  # then smooth again, this x as strongly (0: not)
 
 
 class Synthesizer:
@@ -622,8 +623,12 @@ class Synthesizer:
         if smooth:
             root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg, noise_deg=p.smooth_pose_deg,
                                      noise_cm=p.smooth_pose_cm)
-            if p.smooth_refit_deg > 0:
+            if p.smooth_refit_deg > 0 and self.method == "local":  # part of the local model's fit
                 self._refit(seq, root, rvs)
+                if p.smooth_refit_again > 0:  # smooth what the step put back, lighter
+                    a = p.smooth_refit_again
+                    root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg,
+                                             noise_deg=a * p.smooth_pose_deg, noise_cm=a * p.smooth_pose_cm)
             if self._limits is not None:
                 for i in range(T):  # an average of poses within the limits is all but always within them
                     rvs[i] = self._limits.clamp(rvs[i])[0]
