@@ -67,7 +67,7 @@ def run(syn, seqs, lag=0):
     lat = []
     for s in seqs:
         syn.reset()
-        step = LiveSmoother(syn.step, lag, syn.params).step if lag else syn.step
+        step = LiveSmoother(syn.step, lag, syn.params, syn.limits).step if lag else syn.step
         for i in range(len(s)):
             t0 = time.perf_counter()
             step(s.frame(i))

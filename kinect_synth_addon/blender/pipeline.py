@@ -105,7 +105,7 @@ def make_live_step(db, joints="six", method: str = "local", calibrate_frames: in
 
     synth = make_synthesizer(db, joints, method)
     step = CalibratingSynthesizer(synth, frames=calibrate_frames).step
-    return LiveSmoother(step, lag, synth.params).step if lag > 0 else step
+    return LiveSmoother(step, lag, synth.params, synth.limits).step if lag > 0 else step
 
 
 def calibrate(seq, db, joints="six", markers: bool = False):

@@ -127,7 +127,7 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
                     syn.reset()
                     root = np.zeros((T, 3))
                     rv = np.zeros((T, 29, 3))
-                    live = LiveSmoother(syn.step, lag, syn.params) if lag else None
+                    live = LiveSmoother(syn.step, lag, syn.params, syn.limits) if lag else None
                     step = live.step if live else syn.step
                     out = []
                     for i in range(T):

@@ -138,6 +138,11 @@ class Synthesizer:
         self.set_performer(performer if performer is not None else db.reference_skeleton())
         self.reset()
 
+    @property
+    def limits(self):
+        """The joint limits the output is clamped to (None when off)."""
+        return self._limits
+
     # ------------------------------------------------------------------ setup
     def set_performer(self, skeleton: Skeleton) -> None:
         """Replay the database on the performer's skeleton and rebuild the search tree."""
@@ -608,7 +613,7 @@ class Synthesizer:
         rvs = np.zeros((T, N_JOINTS, 3))
         fits = np.full(T, np.nan)
         t0 = time.perf_counter()
-        live = LiveSmoother(self.step, lag, p) if lag > 0 and not smooth else None
+        live = LiveSmoother(self.step, lag, p, self._limits) if lag > 0 and not smooth else None
         step = live.step if live else self.step
         n = 0
         for i in range(T):
@@ -755,10 +760,11 @@ class LiveSmoother:
     ``step`` returns None while the first ``lag`` frames are held; ``flush`` returns
     the held frames at the end of a take.  ``lag=0`` smooths causally."""
 
-    def __init__(self, step, lag: int = 2, params: SynthesisParams | None = None):
+    def __init__(self, step, lag: int = 2, params: SynthesisParams | None = None, limits=None):
         p = params or SynthesisParams()
         self._step = step
         self.lag = int(lag)
+        self.limits = limits  # JointLimits: what reaches the rig stays within them after smoothing too
         self._settings = dict(accel_deg=p.smooth_pose_accel_deg, noise_deg=p.smooth_pose_deg,
                               noise_cm=p.smooth_pose_cm)
         self.reset()
@@ -766,14 +772,16 @@ class LiveSmoother:
     def step(self, frame: SkeletonFrame) -> Pose | None:
         pose = self._step(frame)
         out = self._sm.push(pose.root_pos, pose.rotvecs, pose)
-        return None if out is None else _with_pose(*out)
+        return None if out is None else self._out(*out)
 
     def flush(self) -> list:
-        return [_with_pose(*o) for o in self._sm.flush()]
+        return [self._out(*o) for o in self._sm.flush()]
 
     def reset(self) -> None:
         self._sm = FixedLagPoseSmoother(N_JOINTS, self.lag, **self._settings)
 
 
-def _with_pose(root, rotvecs, pose: Pose) -> Pose:
-    return replace(pose, root_pos=root, rotvecs=rotvecs)
+    def _out(self, root, rotvecs, pose: Pose) -> Pose:
+        if self.limits is not None:
+            rotvecs = self.limits.clamp(rotvecs)[0]
+        return replace(pose, root_pos=root, rotvecs=rotvecs)
