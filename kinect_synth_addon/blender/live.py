@@ -72,6 +72,7 @@ class LiveSession:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._mailbox: LivePose | None = None
+        self._received: dict = {}  # frame timestamp -> when the worker read it
         self.recorded: list[LivePose] = []
         self.produced = 0
         self.applied = 0
@@ -121,6 +122,7 @@ class LiveSession:
                     time.sleep(0.001)
                     continue
                 received = time.perf_counter()
+                self._received[float(frame.timestamp)] = received
                 pose = self.step(frame)
                 self.synth_ms.append((time.perf_counter() - received) * 1000.0)
                 if pose is not None:  # None: a smoothing step holding the frame back
@@ -143,6 +145,10 @@ class LiveSession:
     def _post(self, pose, frame, received):
         ts = getattr(pose, "timestamp", None)
         ts = float(frame.timestamp) if ts is None else float(ts)
+        # latency from when this pose's own frame was read (a smoother hands poses out late)
+        received = self._received.pop(ts, received)
+        while len(self._received) > 64:
+            self._received.pop(next(iter(self._received)))
         if frame is not None:
             tracked = int((np.asarray(frame.confidence) > 0).sum())
         else:
