@@ -52,7 +52,9 @@ def parse(argv):
     ap.add_argument("--mode", choices=MODES, default="auto",
                     help="mocap inputs: synthesize from their control points (auto/synth) or bake them as is (clip)")
     ap.add_argument("--method", choices=("local", "lwr", "nn"), default="local")
-    ap.add_argument("--joints", default="six", help="control joints: six, all, or a comma list of Kinect joints")
+    ap.add_argument("--joints", default="auto",
+                    help="control joints: auto (all 20 for a recording, the paper's six for a mocap clip), "
+                         "six, all, or a comma list of Kinect joints")
     ap.add_argument("--fps", type=float, default=30.0, help="scene frame rate; takes are resampled to it")
     ap.add_argument("--noise-cm", type=float, default=0.0, help="stand-in performer: sensor noise (cm)")
     ap.add_argument("--frame-start", type=int, default=1)

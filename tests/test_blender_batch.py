@@ -46,7 +46,7 @@ def test_batch_bake_good_and_corrupt(bpy, tmp_path):
     from kinect_synth_addon.blender.bake import action_fcurves
 
     db = pipeline.load_database([db_src], cache)  # the cache the script wrote
-    motion = pipeline.take_from_file(good, db=db, joints="six", method="local")
+    motion = pipeline.take_from_file(good, db=db, method="local")  # the script's default joints (auto)
     bpy.ops.wm.open_mainfile(filepath=str(out))
     assert [a.name for a in bpy.data.actions] == ["take_joints_s01_e01"]
     action = bpy.data.actions["take_joints_s01_e01"]
@@ -70,10 +70,23 @@ def test_batch_bake_good_and_corrupt(bpy, tmp_path):
 
     # a Kinect take (camera at z = 0) is put on the floor: the pelvis about a metre up, not at camera height
     assert 0.7 < np.median(motion.root_pos[:, 2]) < 1.2
-    raw = pipeline.take_from_file(good, db=db, joints="six", method="local", smooth=False)
+    raw = pipeline.take_from_file(good, db=db, method="local", smooth=False)
     assert motion.meta["smoothed"] and not raw.meta["smoothed"] and len(raw) == T
     fk = motion.skeleton.fk
     assert jitter(fk(motion.root_pos, motion.rotvecs)) < 0.5 * jitter(fk(raw.root_pos, raw.rotvecs))
+
+    # joints "auto": a recording drives the body by every joint its sensor gives, which fits the
+    # sensor far better than the paper's six (a mocap stand-in keeps the six)
+    from kinect_synth_addon.core.control import level_to_floor
+    from kinect_synth_addon.core.evaluation import sensor_fit_metrics
+    from kinect_synth_addon.core.naming import KINECT_V1_JOINTS, PAPER_SIX
+
+    assert pipeline.joint_set("auto") == KINECT_V1_JOINTS and pipeline.joint_set("auto", sensor=False) == PAPER_SIX
+    seq = level_to_floor(pipeline.load_signal(good), db)
+    six = pipeline.take_from_file(good, db=db, joints="six", method="local")
+    fit_auto = sensor_fit_metrics(seq, motion, motion.skeleton)["fit_cm"]
+    fit_six = sensor_fit_metrics(seq, six, six.skeleton)["fit_cm"]
+    assert fit_auto < 0.7 * fit_six  # (the full default database: 3.3 against 7.6 cm on this take)
 
 
 def test_batch_bake_usage_error(tmp_path):

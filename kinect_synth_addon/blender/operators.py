@@ -271,7 +271,8 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         s = _settings(context)
         obj = _target(context, s)
         db = _database(context, s)
-        step = pipeline.make_live_step(db, s.joint_set, s.method, lag=s.live_lag)
+        sensor = s.source_kind != "FILE" or not pipeline.is_mocap(s.source_path)
+        step = pipeline.make_live_step(db, s.joint_set, s.method, lag=s.live_lag, sensor=sensor)
         source = make_live_source(context, s)
         name = s.action_name.replace("{name}", "live") if s.action_name.strip() else "KinectSynthLive"
         return live.LiveSession(source, step, obj.name, record=s.record, action_name=name,

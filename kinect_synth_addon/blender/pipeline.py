@@ -18,7 +18,8 @@ from ..core.errors import KinectSynthError
 
 MOCAP_SUFFIXES = (".bvh", ".amc")
 MODES = ("auto", "synth", "clip")
-JOINT_SETS = {"six": "the paper's six (head, hip centre, hands, feet)", "all": "all 20 Kinect joints"}
+JOINT_SETS = {"auto": "all 20 for a sensor or recording, the paper's six for a mocap clip",
+              "six": "the paper's six (head, hip centre, hands, feet)", "all": "all 20 Kinect joints"}
 
 _DB_CACHE: dict = {}
 _DB_LOCK = threading.Lock()
@@ -60,9 +61,15 @@ def loaded_database(sources=None, cache=None):
         return _DB_CACHE.get((tuple(str(s.resolve()) for s in srcs), str(cache)))
 
 
-def joint_set(name: str):
+def joint_set(name, sensor: bool = True):
+    """The control joints for a name; ``"auto"``: every joint a real sensor gives (a
+    recording's or a live sensor's: fits them far better than six, measured), the paper's six
+    for a mocap clip standing in for a performer."""
     from ..core.control import parse_joint_set
+    from ..core.naming import KINECT_V1_JOINTS, PAPER_SIX
 
+    if isinstance(name, str) and name == "auto":
+        return KINECT_V1_JOINTS if sensor else PAPER_SIX
     return parse_joint_set(name)
 
 
@@ -91,24 +98,26 @@ def load_signal(path, noise_cm: float = 0.0, dropout: float = 0.0, seed: int = 0
     return resample_signal(load_recording(path), 30.0)
 
 
-def make_synthesizer(db, joints="six", method: str = "local", performer=None):
+def make_synthesizer(db, joints="auto", method: str = "local", performer=None):
     from ..core.synthesis import Synthesizer
 
     return Synthesizer(db, joints=joint_set(joints), method=method, performer=performer)
 
 
-def make_live_step(db, joints="six", method: str = "local", calibrate_frames: int = 90, lag: int = 3):
+def make_live_step(db, joints="auto", method: str = "local", calibrate_frames: int = 90, lag: int = 3,
+                   sensor: bool = True):
     """The live worker's step: synthesis that calibrates the performer from the first frames,
-    its poses smoothed with ``lag`` frames of delay (0: none).  The step returns None
+    its poses smoothed with ``lag`` frames of delay (0: none); ``sensor``: a real sensor or
+    recording (False: a mocap clip as stand-in, for ``joints="auto"``).  The step returns None
     while frames are held; ``step.__self__.flush()`` gives them at the end of a take."""
     from ..core.synthesis import CalibratingSynthesizer, LiveSmoother
 
-    synth = make_synthesizer(db, joints, method)
+    synth = make_synthesizer(db, joint_set(joints, sensor), method)
     step = CalibratingSynthesizer(synth, frames=calibrate_frames).step
     return LiveSmoother(step, lag, synth.params, synth.limits).step if lag > 0 else step
 
 
-def calibrate(seq, db, joints="six", markers: bool = False):
+def calibrate(seq, db, joints="auto", markers: bool = False):
     """The performer's proportions from a whole take (None when the joint set has no pelvis);
     with ``markers``, also where a real sensor's joints sit on the body (virtual markers)."""
     from ..core.control import calibrate_performer
@@ -120,7 +129,7 @@ def calibrate(seq, db, joints="six", markers: bool = False):
                                marker_rounds=1 if markers else 0)
 
 
-def take_from_file(path, mode: str = "auto", db=None, joints="six", method: str = "local", noise_cm: float = 0.0,
+def take_from_file(path, mode: str = "auto", db=None, joints="auto", method: str = "local", noise_cm: float = 0.0,
                    dropout: float = 0.0, seed: int = 0, progress=None, cancel=None, db_sources=None, db_cache=None,
                    smooth: bool = True):
     """The take for one input file as a Motion.
@@ -143,6 +152,7 @@ def take_from_file(path, mode: str = "auto", db=None, joints="six", method: str 
         m = load_motion(path)
         m.name = m.name or path.stem
         return m
+    joints = joint_set(joints, sensor=not is_mocap(path))
     seq = load_signal(path, noise_cm=noise_cm, dropout=dropout, seed=seed)
     if len(seq) == 0:
         raise KinectSynthError(f"{path}: the recording holds no frames")

@@ -37,9 +37,10 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
                             default=0.0, min=0.0, soft_max=5.0, unit="NONE")
     joint_set: EnumProperty(
         name="Joints",
-        items=(("six", "Six (paper)", "Head, hip centre, hands and feet"),
+        items=(("auto", "Auto", "Every joint a sensor or recording gives; the paper's six for a mocap clip"),
+               ("six", "Six (paper)", "Head, hip centre, hands and feet"),
                ("all", "All 20", "Every Kinect v1 joint the source gives")),
-        default="six",
+        default="auto",
     )
     method: EnumProperty(
         name="Method",
