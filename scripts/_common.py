@@ -1,5 +1,6 @@
-"""Shared bits of the command-line scripts: import path and argument handling."""
+"""Shared bits of the command-line scripts: import path, argument handling, reports."""
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -19,3 +20,13 @@ def script_args(argv=None):
     if "--" in argv:
         return argv[argv.index("--") + 1:]
     return argv[1:]
+
+
+def write_json(path, report) -> None:
+    """Write a report as JSON (folders made as needed) and say where."""
+    if not path:
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1))
+    print(f"wrote {path}")

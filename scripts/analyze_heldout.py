@@ -37,7 +37,6 @@ from kinect_synth_addon.core.graph import NeighbourGraph
 from kinect_synth_addon.core.metrics import MAJOR_INDEX, canonical_euler, euler_error, pose_metrics
 from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.naming import JOINTS, PAPER_SIX
-from kinect_synth_addon.core.rotations import wrap_deg
 from kinect_synth_addon.core.synthesis import Synthesizer
 
 

@@ -14,13 +14,11 @@ same-process baseline.
 """
 
 import argparse
-import json
 import resource
 import sys
 import time
-from pathlib import Path
 
-from _common import script_args
+from _common import script_args, write_json
 
 import numpy as np
 
@@ -135,9 +133,7 @@ def main(argv=None):
         for k in ("local_graph", "local_global"):
             ratio = (1 / last[k]["fps"]) / (1 / first[k]["fps"])
             print(f"per-frame cost {k}: {last['frames']} vs {first['frames']} frames = {ratio:.2f}x")
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps({"sizes": results, "test_frames": n}, indent=1))
+    write_json(a.json, {"sizes": results, "test_frames": n})
     return 0
 
 

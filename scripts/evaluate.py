@@ -15,9 +15,8 @@ pose out, smoothed with --lag frames of delay); with --bake as a bake does
 import argparse
 import json
 import sys
-from pathlib import Path
 
-from _common import script_args  # noqa: F401  (sets the import path)
+from _common import script_args, write_json  # noqa: F401  (sets the import path)
 
 from kinect_synth_addon.core.control import parse_joint_set
 from kinect_synth_addon.core.errors import KinectSynthError
@@ -76,10 +75,7 @@ def main(argv=None):
         print(f"error: {e}", file=sys.stderr)
         return 1
     print(format_table(report))
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(report, indent=1))
-        print(f"wrote {a.json}")
+    write_json(a.json, report)
     return 0
 
 

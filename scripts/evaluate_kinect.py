@@ -18,13 +18,12 @@ live path does (frame by frame, poses smoothed with --lag frames of delay).
 """
 
 import argparse
-import json
 import re
 import sys
 import time
 from pathlib import Path
 
-from _common import script_args
+from _common import script_args, write_json
 
 import numpy as np
 
@@ -124,10 +123,7 @@ def main(argv=None):
                                                               / np.maximum(n, 1)).round(2).tolist()))
         report["datasets"][ds] = agg
         print(f"{ds:16s} {len(sub):4d} " + " ".join(f"{agg[k]:16.3f}" for k in KEYS))
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(report, indent=1))
-        print(f"wrote {a.json}")
+    write_json(a.json, report)
     return 0
 
 
