@@ -10,6 +10,7 @@ from kinect_synth_addon.core.naming import JOINT_INDEX
 
 BANDAI_KICK = ("mocap", "bandai", "dataset-1", "data", "dataset-1_kick_normal_001.bvh")
 DAZ = ("mocap", "cmu-daz", "SheffieldML-GPmat-bvh", "10_01.bvh")
+CMU_WALK = ("mocap", "cmu", "asfamc", "35_01.amc")  # 3 s of walking (3.8 m), with finger joints
 
 
 @pytest.fixture(scope="module")
@@ -34,6 +35,81 @@ def rigify_blend(bpy, tmp_path_factory):
 def rig(bpy, rigify_blend):
     bpy.ops.wm.open_mainfile(filepath=str(rigify_blend))
     return bpy.data.objects["rig"]
+
+
+def bone_ends(bpy, obj, frames, prefix="DEF-"):
+    """Armature-space heads and tails of every bone named ``prefix``..., per frame: names, (F, B, 3) x 2."""
+    names = [b.name for b in obj.pose.bones if b.name.startswith(prefix)]
+    rows = [obj.pose.bones.find(n) for n in names]
+    n = len(obj.pose.bones)
+    heads, tails = np.empty((len(frames), len(names), 3)), np.empty((len(frames), len(names), 3))
+    buf = np.empty(n * 3, dtype=np.float32)
+    for k, f in enumerate(frames):
+        bpy.context.scene.frame_set(int(f))
+        obj.pose.bones.foreach_get("head", buf)
+        heads[k] = buf.reshape(n, 3)[rows]
+        obj.pose.bones.foreach_get("tail", buf)
+        tails[k] = buf.reshape(n, 3)[rows]
+    return names, heads, tails
+
+
+def def_retarget(rig, m):
+    """What the DEF-bone retarget gives (no controls): every bone's armature-space matrix (T, B, 4, 4) and tail."""
+    from kinect_synth_addon.blender.retarget_bake import read_target, resolve_map
+    from kinect_synth_addon.core.retarget import retarget, target_fk
+
+    target = read_target(rig)
+    _, mapping = resolve_map(rig, "rigify")
+    res = retarget(m, target, mapping, root_motion="none")
+    M = np.zeros((len(m), len(target.names), 4, 4))
+    M[..., :3, :3] = res.world_rotations @ target.rest
+    M[..., :3, 3] = target_fk(target, res)
+    M[..., 3, 3] = 1.0
+    tails = M[..., :3, 3] + np.einsum("tbij,bj->tbi", res.world_rotations, target.tails - target.heads)
+    return target.index, M, tails
+
+
+FINGERS = [f"{f}.{k:02d}.{s}" for s in "LR" for f in ("thumb", "f_index", "f_middle", "f_ring", "f_pinky")
+           for k in (1, 2, 3)]
+
+
+def rotation(M):
+    u, _, vt = np.linalg.svd(M[:3, :3])
+    return u @ vt
+
+
+def check_fingers(bpy, rig, m, res, report, frames):
+    """The DEF finger bones against the take: relative to their hand, where the DEF-bone retarget puts them
+    (a source with finger joints), else at the rig's rest.  Returns the worst errors (mm, degrees)."""
+    pb = rig.pose.bones
+    index, M_ref, tails_ref = def_retarget(rig, m)
+    has = bool(np.abs(m.rotvecs[:, [JOINT_INDEX[s + j] for s in "lr" for j in ("hand", "fingers", "thumb")]]).max()
+               > 1e-5)
+    assert report["finger_sides"] == ("LR" if has else ""), report["finger_sides"]
+    worst_p = worst_aim = worst_rot = 0.0
+    for f in frames:
+        bpy.context.scene.frame_set(int(f) + res.frame_start)
+        for n in FINGERS:
+            hand = "DEF-hand." + n[-1]
+            H = np.linalg.inv(np.array(pb[hand].matrix))
+            got = H @ np.array(pb["DEF-" + n].matrix)
+            got_tail = (H @ np.array((*pb["DEF-" + n].tail, 1.0)))[:3]
+            if has:  # the DEF-bone retarget, in its own hand's frame
+                Hr = np.linalg.inv(M_ref[f, index[hand]])
+                want = Hr @ M_ref[f, index["DEF-" + n]]
+                want_tail = (Hr @ np.array((*tails_ref[f, index["DEF-" + n]], 1.0)))[:3]
+            else:  # the rig's rest, relative to the hand's rest
+                b, bh = rig.data.bones["DEF-" + n], rig.data.bones[hand]
+                Hr = np.linalg.inv(np.array(bh.matrix_local))
+                want = Hr @ np.array(b.matrix_local)
+                want_tail = (Hr @ np.array((*b.tail_local, 1.0)))[:3]
+            worst_p = max(worst_p, np.linalg.norm(got[:3, 3] - want[:3, 3]), np.linalg.norm(got_tail - want_tail))
+            g, w = rotation(got), rotation(want)  # (the hand's matrix may carry a little stretch)
+            worst_aim = max(worst_aim, np.degrees(np.arccos(np.clip(g[:, 1] @ w[:, 1], -1, 1))))
+            if not n.endswith(("01.L", "01.R")):  # the first phalanx's roll is Rigify's (its MCH stretches)
+                c = (np.trace(g.T @ w) - 1) / 2
+                worst_rot = max(worst_rot, np.degrees(np.arccos(np.clip(c, -1, 1))))
+    return worst_p * 1000, worst_aim, worst_rot
 
 
 def def_points(bpy, obj, names, frames):
@@ -116,6 +192,26 @@ def test_bake_onto_rigify_controls(bpy, rig, clip):
     for path, comps in qs.items():
         q = np.stack(comps, axis=1)
         assert np.einsum("ti,ti->t", q[1:], q[:-1]).min() > 0.9, path
+    # the fingers: the FK finger controls are keyed (masters, tips and the palm at rest), and the DEF finger
+    # bones follow the take relative to their hands: where the DEF-bone retarget puts them when the source has
+    # finger joints (Daz), at the rig's rest when it has none (Bandai)
+    for n in ("f_index.02.L", "thumb.01.R", "f_pinky.03.L"):
+        assert f'pose.bones["{n}"].rotation_quaternion' in paths
+    for n in ("f_index.01_master.L", "thumb.01.L.001"):
+        assert f'pose.bones["{n}"].rotation_quaternion' in paths and f'pose.bones["{n}"].location' in paths
+    assert 'pose.bones["palm.L"].rotation_euler' in paths  # at rest, in its own (Euler) rotation mode
+    fp, aim, rot = check_fingers(bpy, rig, m, res, report, frames)
+    print(f"rigify DEF fingers vs {'the DEF-bone retarget' if report['finger_sides'] else 'rest'}: "
+          f"{fp * 1000:.1f} um, aim {aim:.3f} deg, rotation (2nd/3rd phalanges) {rot:.3f} deg")
+    assert fp < 0.05 and aim < 0.1 and rot < 0.1, (fp, aim, rot)  # (float32 matrices: arccos resolves 0.03 deg)
+    if report["finger_sides"]:
+        assert report["finger_position_error"] < 1e-4, report["finger_errors"]
+        # the fingers really move: the thumb's tip is not at its rest relative to the hand
+        tip = np.linalg.inv(np.array(rig.pose.bones["DEF-hand.L"].matrix)) @ np.array(
+            (*rig.pose.bones["DEF-thumb.03.L"].tail, 1.0))
+        rest = np.linalg.inv(np.array(rig.data.bones["DEF-hand.L"].matrix_local)) @ np.array(
+            (*rig.data.bones["DEF-thumb.03.L"].tail_local, 1.0))
+        assert np.linalg.norm(tip - rest) > 0.01
     # the auto path: bake_retargeted picks the controls on a generated Rigify rig
     res2 = bake_retargeted(rig, m.slice(0, 5), "auto_take")
     assert res2.action["kinect_synth_rigify_controls"]
@@ -180,4 +276,98 @@ def test_rigify_controls_refused_elsewhere(bpy, rig):
     with pytest.raises(KinectSynthError, match="not a generated Rigify rig"):
         bake_retargeted(meta, m, onto="controls")
     with pytest.raises(KinectSynthError, match="root motion"):
-        bake_retargeted(rig, m, root_motion="ground")
+        bake_retargeted(rig, m, root_motion="sideways")
+
+
+def test_rigify_ground_root_motion(bpy, rig):
+    """Root Motion: Ground onto a Rigify rig's controls: the root control carries the ground-plane path and the
+    heading (it stays on the ground and turns about Z only), the torso the rest, and every deformation bone
+    lands where it does without root motion."""
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+
+    m = load_motion(require_data(*BANDAI_KICK)).slice(40, 130)  # steps in, kicks and spins
+    rep_on, rep_off = {}, {}
+    from kinect_synth_addon.blender import retarget_bake
+
+    on = retarget_bake.bake_rigify_controls(rig, m, "kick_rm", root_motion="ground", report=rep_on)
+    off = bake_retargeted(rig, m, "kick", root_motion="auto")  # the Rigify map's default: no root motion
+    assert on.action["kinect_synth_root_motion"] == "ground:root" and off.action["kinect_synth_root_motion"] == "none"
+    assert rep_on["solved_on"] == "proxy", rep_on
+    paths = {fc.data_path for fc in action_fcurves(on.action, rig)}
+    assert {'pose.bones["root"].location', 'pose.bones["root"].rotation_quaternion'} <= paths
+    frames = np.arange(0, len(m), 3)
+    rig.animation_data.action = on.action
+    names, h_on, t_on = bone_ends(bpy, rig, frames + on.frame_start)
+    root = []
+    for f in frames:
+        bpy.context.scene.frame_set(int(f) + on.frame_start)
+        root.append(np.array(rig.pose.bones["root"].matrix) @ np.linalg.inv(np.array(rig.data.bones["root"].matrix_local)))
+    rig.animation_data.action = off.action
+    _, h_off, t_off = bone_ends(bpy, rig, frames + off.frame_start)
+    bpy.context.scene.frame_set(off.frame_start + 10)
+    np.testing.assert_allclose(np.array(rig.pose.bones["root"].matrix), np.array(rig.data.bones["root"].matrix_local),
+                               atol=1e-6)  # without root motion the root is keyed at rest
+    worst = max(np.abs(h_on - h_off).max(), np.abs(t_on - t_off).max())
+    print(f"rigify ground root motion: {len(names)} DEF bones within {worst * 1000:.3f} mm of the bake without it")
+    assert worst < 1e-3, worst
+    root = np.array(root)
+    np.testing.assert_allclose(root[:, 2, 3], 0.0, atol=1e-6)  # on the ground
+    np.testing.assert_allclose(root[:, :3, 2], np.broadcast_to([0.0, 0.0, 1.0], (len(root), 3)), atol=1e-6)  # yaw
+    yaw = np.unwrap(np.arctan2(root[:, 1, 0], root[:, 0, 0]))
+    assert np.ptp(yaw) > np.radians(90)  # the spin is on the root
+    travel = np.linalg.norm(root[:, :2, 3] - root[:1, :2, 3], axis=1).max()
+    assert travel > 0.05, travel
+    # the root follows the pelvis on the ground: the pelvis stays above it, within a hip's sway
+    pelvis = h_on[:, names.index("DEF-spine")]
+    assert np.linalg.norm(pelvis[:, :2] - root[:, :2, 3], axis=1).max() < 0.25
+
+
+def test_batch_bake_controls_onto_a_linked_rigify_character(bpy, rigify_blend, tmp_path):
+    """batch_bake.py links the generated rig from its .blend (library override) and bakes onto its controls,
+    with ground root motion: keys on the override's controls, and its deformation bones where a bake on the
+    local rig without root motion puts them."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.blender.retarget_bake import bake_rigify_controls
+
+    root = Path(__file__).resolve().parents[1]
+    clip = require_data(*CMU_WALK)
+    out = tmp_path / "shot.blend"
+    r = subprocess.run([sys.executable, str(root / "scripts" / "batch_bake.py"), "--input", str(clip), "--output",
+                        str(out), "--mode", "clip", "--target-rig", str(rigify_blend), "--target-object", "rig",
+                        "--bake-onto", "controls", "--root-motion", "ground", "--action-name", "walk"],
+                       capture_output=True, text=True, timeout=300, env=dict(os.environ, HOME=str(tmp_path)), cwd=root)
+    assert r.returncode == 0, r.stdout + r.stderr
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    o = bpy.data.objects["rig"]
+    assert o.override_library is not None and o.library is None
+    act = o.animation_data.action
+    assert act.name == "walk" and act["kinect_synth_rigify_controls"]
+    assert act["kinect_synth_root_motion"] == "ground:root"
+    paths = {fc.data_path for fc in action_fcurves(act, o)}
+    for n in ("torso", "spine_fk.003", "upper_arm_fk.L", "shin_fk.R", "f_index.02.L", "thumb.01.R", "root"):
+        assert f'pose.bones["{n}"].rotation_quaternion' in paths, n
+    assert 'pose.bones["root"].location' in paths and 'pose.bones["torso"].location' in paths
+    assert not any(p.startswith(('pose.bones["DEF-', 'pose.bones["ORG-')) for p in paths)
+    span = tuple(act.frame_range)
+    assert span == (1.0, 90.0), span  # 358 frames at 120 fps, resampled to the scene's 30
+    frames = np.arange(0, 90, 4)
+    names, heads, tails = bone_ends(bpy, o, frames + 1)
+    bpy.context.scene.frame_set(80)
+    assert np.linalg.norm(np.array(o.pose.bones["root"].matrix)[:2, 3]) > 1.0  # walked off with the root
+    # the same take baked onto the local rig without root motion
+    bpy.ops.wm.open_mainfile(filepath=str(rigify_blend))
+    rig = bpy.data.objects["rig"]
+    res = bake_rigify_controls(rig, load_motion(clip), "walk", fps=30.0)
+    assert (res.frame_start, res.frame_end) == span
+    names2, heads2, tails2 = bone_ends(bpy, rig, frames + res.frame_start)
+    assert names == names2
+    worst = max(np.abs(heads - heads2).max(), np.abs(tails - tails2).max())
+    print(f"batch bake onto a linked Rigify character: {len(names)} DEF bones within {worst * 1000:.3f} mm "
+          f"of the local bake")
+    assert worst < 1e-3, worst

@@ -101,10 +101,8 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
     if onto == "controls" or (onto == "auto" and rigify_map and is_rigify_rig(obj)):
         if not rigify_map:
             raise KinectSynthError(f"baking onto controls works with the rigify bone map, not {bone_map!r}")
-        if root_motion_mode(root_motion) == "ground":
-            raise KinectSynthError("ground root motion is not available on Rigify controls: the torso control "
-                                   "carries the body's path (bake onto bones, or root motion Auto/Off)")
-        return bake_rigify_controls(obj, motion, action_name, frame_start, fps, assign, fake_user)
+        return bake_rigify_controls(obj, motion, action_name, frame_start, fps, assign, fake_user,
+                                    root_motion=root_motion_mode(root_motion) or "none")
     check_animatable(obj)
     if fps and motion.fps and abs(fps - motion.fps) > 1e-6:
         motion = motion.resampled(fps)
@@ -219,6 +217,14 @@ RIGIFY_CONTROLS = (  # one level per tuple: (control, the ORG bone it places, ke
 # Rigify interpolates it)
 RIGIFY_AT_REST = ("hips", "chest", "spine_fk", "spine_fk.001")
 RIGIFY_SWITCHES = ("upper_arm_parent.L", "upper_arm_parent.R", "thigh_parent.L", "thigh_parent.R")  # IK_FK = 1: FK
+# Fingers (Rigify's super_finger): each phalanx has an FK control f_index.01.L ... whose MCH bone copies its
+# location and stretches to the next control's head, and the ORG/DEF phalanx copies that MCH bone; solved a
+# phalanx level at a time after the hands.  The masters (rotation and curl by scale), the tips and the palm
+# control are keyed at rest.  A hand whose take has no finger motion (the source had no finger joints: the
+# engine's hand, fingers and thumb at identity all through) keeps its fingers at the rig's rest.
+RIGIFY_FINGERS = ("thumb", "f_index", "f_middle", "f_ring", "f_pinky")
+RIGIFY_FINGER_JOINTS = ("hand", "fingers", "thumb")  # engine joints l*/r* that carry the fingers
+RIGIFY_ROOT = "root"  # the rig's ground-level root control: ground root motion goes on it
 
 
 def is_rigify_rig(obj) -> bool:
@@ -230,9 +236,43 @@ def is_rigify_rig(obj) -> bool:
     return need <= names and all(n in obj.pose.bones and "IK_FK" in obj.pose.bones[n] for n in RIGIFY_SWITCHES)
 
 
+def rigify_fingers(obj, sides="LR"):
+    """The finger chains the rig has on ``sides``: [(side, [(control, ORG bone) per phalanx]), ...]."""
+    names = set(obj.data.bones.keys())
+    out = []
+    for side in sides:
+        for f in RIGIFY_FINGERS:
+            chain = [(f"{f}.{k:02d}.{side}", f"ORG-{f}.{k:02d}.{side}") for k in (1, 2, 3)]
+            chain = [(c, o) for c, o in chain if c in names and o in names]
+            if chain:
+                out.append((side, chain))
+    return out
+
+
+def rigify_finger_rest(obj, sides="LR"):
+    """The finger controls keyed at rest: masters, tips and the palm control, those the rig has."""
+    names = set(obj.data.bones.keys())
+    out = []
+    for side in sides:
+        for f in RIGIFY_FINGERS:
+            out += [n for n in (f"{f}.01_master.{side}", f"{f}.01.{side}.001") if n in names]
+        if f"palm.{side}" in names:
+            out.append(f"palm.{side}")
+    return out
+
+
+def take_has_fingers(motion, side: str, tol: float = 1e-5) -> bool:
+    """True when the take moves the engine's hand, fingers or thumb joints of ``side`` ("L"/"R")."""
+    from ..core.naming import JOINT_INDEX
+
+    rows = [JOINT_INDEX[side.lower() + j] for j in RIGIFY_FINGER_JOINTS]
+    return bool(len(motion) and np.abs(motion.rotvecs[:, rows]).max() > tol)
+
+
 def org_skeleton(obj, names) -> TargetSkeleton:
-    """The ORG- bones ``names`` as a skeleton of their own: each bone's parent is its nearest ORG ancestor, else
-    the ORG bone whose tail meets its head (Rigify parents ORG- bones under MCH and tweak bones)."""
+    """The ORG- bones ``names`` as a skeleton of their own: each bone's parent is its nearest ORG ancestor (a DEF-
+    ancestor standing for its ORG- twin: the palms hang from DEF-hand), else the ORG bone whose tail meets its head
+    (Rigify parents ORG- bones under MCH and tweak bones)."""
     bones = obj.data.bones
     names = [n for n in names if n in bones]
     keep = set(names)
@@ -242,6 +282,9 @@ def org_skeleton(obj, names) -> TargetSkeleton:
         while b is not None:
             if b.name in keep:
                 p = b.name
+                break
+            if b.name.startswith("DEF-") and "ORG-" + b.name[4:] in keep:  # ORG-palm under DEF-hand: ORG-hand
+                p = "ORG-" + b.name[4:]
                 break
             b = b.parent
         if p is None:
@@ -312,8 +355,10 @@ class _RigProxy:
         self.scene = bpy.data.scenes.new("KinectSynth_rigify_solve")
         self.view_layer = self.scene.view_layers[0]
         cp = obj.copy()
-        cp.data = obj.data.copy()
         self.obj = cp
+        if cp.override_library is not None:  # a linked character's override: the copy is a plain local object
+            cp.make_local(clear_liboverride=True)
+        cp.data = obj.data.copy()  # (the armature of an override is the linked one: its copy is local)
         self.scene.collection.objects.link(cp)
         ad = cp.animation_data
         if ad is not None:
@@ -447,31 +492,40 @@ class _Pose:
         return self.matrices[self.index[name]]
 
 
-def _solve_levels(obj, view_layer, desired, T, record=()):
+def _solve_levels(obj, view_layer, desired, T, levels=RIGIFY_CONTROLS, fixed=None, record=()):
     """Solve the FK controls frame by frame, level by level on the evaluated rig ``obj``: each control gets the
     pose that puts its ORG bone where ``desired(o, t)`` wants it (rotation only, the torso also its location),
-    the rig evaluated between levels.  Returns the controls' quaternions and the torso's location per frame,
-    the worst ORG errors and, for the frames in ``record``, the solved rig's control and ORG matrices."""
+    the rig evaluated between levels.  ``fixed`` ({bone: (quats (T, 4), locations (T, 3))}, the root control
+    with ground root motion) is posed first on every frame and the levels solved under it.  Returns the
+    controls' quaternions and locations per frame (the fixed bones' included), the worst ORG errors and, for
+    the frames in ``record``, the solved rig's control and ORG matrices."""
     from ..core.jointmap import swing
     from ..core.rotations import matrix_to_quat
 
+    fixed = fixed or {}
     pose = _Pose(obj)
-    controls = [c for level in RIGIFY_CONTROLS for c, _, _ in level]
-    orgs = [o for level in RIGIFY_CONTROLS for _, o, _ in level]
+    controls = [c for level in levels for c, _, _ in level]
+    orgs = [o for level in levels for _, o, _ in level]
     quats = {c: np.empty((T, 4)) for c in controls}
-    locs = {c: np.empty((T, 3)) for level in RIGIFY_CONTROLS for c, _, loc in level if loc is True}
+    locs = {c: np.empty((T, 3)) for level in levels for c, _, loc in level if loc is True}
+    for c, (q, v) in fixed.items():
+        quats[c], locs[c] = np.asarray(q, dtype=np.float64), np.asarray(v, dtype=np.float64)
     basis = {c: np.eye(4) for c in controls}  # the controls start at rest (the caller resets them)
     for c in controls:
         pose.quat[pose.index[c]] = (1.0, 0.0, 0.0, 0.0)
         pose.loc[pose.index[c]] = 0.0
+    fixed_rows = [(pose.index[c], q, v) for c, (q, v) in fixed.items()]
     worst_p = worst_r = 0.0
-    err_p = {}
+    err_p, err_r = {}, {}
     recorded = {}
     record = set(record)
-    solved = [pose.index[n] for n in _solved_bones()]
+    solved = [pose.index[n] for n in _solved_bones(levels)]
     org_rows = [pose.index[o] for o in orgs]
     for t in range(T):
-        for level in RIGIFY_CONTROLS:
+        for i, q, v in fixed_rows:
+            pose.quat[i] = q[t]
+            pose.loc[i] = v[t]
+        for level in levels:
             pose.evaluate(view_layer)
             Bs = []
             for c, o, with_loc in level:
@@ -500,23 +554,58 @@ def _solve_levels(obj, view_layer, desired, T, record=()):
         for c in controls:
             i = pose.index[c]
             quats[c][t] = pose.quat[i]
-            if c in locs:
+            if c in locs and c not in fixed:
                 locs[c][t] = pose.loc[i]
         D = np.array([desired(o, t) for o in orgs])
         M = pose.matrices[org_rows]
         dp = np.linalg.norm(D[:, :3, 3] - M[:, :3, 3], axis=1)
-        for o, e in zip(orgs, dp):
-            err_p[o] = max(err_p.get(o, 0.0), float(e))
-        worst_p = max(worst_p, float(dp.max()))
         cosang = (np.einsum("kij,kij->k", _rots(D), _rots(M)) - 1) / 2
-        worst_r = max(worst_r, float(np.degrees(np.arccos(np.clip(cosang, -1, 1))).max()))
+        dr = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
+        for o, e, r in zip(orgs, dp, dr):
+            err_p[o] = max(err_p.get(o, 0.0), float(e))
+            err_r[o] = max(err_r.get(o, 0.0), float(r))
         if t in record:
             recorded[t] = pose.matrices[solved].copy()
-    return quats, locs, worst_p, worst_r, err_p, recorded
+    body = {o for level in RIGIFY_CONTROLS for _, o, _ in level}
+    worst_p = max((e for o, e in err_p.items() if o in body), default=0.0)
+    worst_r = max((e for o, e in err_r.items() if o in body), default=0.0)
+    return quats, locs, worst_p, worst_r, err_p, recorded, err_r
 
 
-def _solved_bones():
-    return [n for level in RIGIFY_CONTROLS for c, o, _ in level for n in (c, o)]
+def _solved_bones(levels=RIGIFY_CONTROLS):
+    return [n for level in levels for c, o, _ in level for n in (c, o)]
+
+
+def _solve_fingers(rest, chains, want_rel):
+    """The finger FK controls' rotations, in closed form: with the masters, tips and palm control at rest each
+    chain below the hand is plain FK (control -> MCH drv bone at rest -> next control), so each control's pose
+    basis follows from where its ORG phalanx must be relative to the hand.  ``rest``: armature-space matrices
+    of the hands, controls and ORG phalanges evaluated with every control at rest; ``chains``: [(side,
+    [(control, ORG), ...]), ...]; ``want_rel(o)``: (T, 4, 4) where ORG bone o must be relative to its side's
+    ORG-hand.  A phalanx's ORG bone aims at the next control's head (Rigify's stretch-to), so it takes the
+    control's swing exactly; the first phalanx's roll is Rigify's own (the palm's), not the control's."""
+    from ..core.rotations import matrix_to_quat
+
+    out = {}
+    for side, chain in chains:
+        hand = np.linalg.inv(rest[f"ORG-hand.{side}"])
+        prev = None  # the previous control's achieved matrix, relative to the hand (T, 4, 4)
+        prev_rest = None
+        for c, o in chain:
+            C0 = rest[c]
+            org_in_c = np.linalg.inv(C0) @ rest[o]  # the ORG bone in its control's frame (rigid at rest)
+            parent = (hand @ C0) if prev is None else (np.linalg.inv(prev_rest) @ C0)  # control at rest, in its
+            target = want_rel(o) @ np.linalg.inv(org_in_c)  # chain parent's frame; the control wanted (hand frame)
+            base = parent[None] if prev is None else prev @ parent
+            B = np.linalg.inv(base) @ target
+            R = _rots(B)
+            out[c] = matrix_to_quat(R)
+            M = base.copy() if prev is not None else np.broadcast_to(base, target.shape).copy()
+            Rb = np.zeros_like(target)
+            Rb[..., :3, :3] = R
+            Rb[..., 3, 3] = 1.0
+            prev, prev_rest = M @ Rb, C0
+    return out
 
 
 def _matrices(obj, names):
@@ -532,9 +621,54 @@ def _pose_controls(obj, quats, locs, t):
         pb[c].location = v[t]
 
 
+def _rest_curves(pb, names, T):
+    """Curves keying bones at rest (rotation in each bone's own rotation mode, location; scale too for the
+    finger masters, whose Y scale curls the finger)."""
+    curves = []
+    for n in names:
+        mode = pb[n].rotation_mode
+        if mode == "QUATERNION":
+            rot = ("rotation_quaternion", (1.0, 0.0, 0.0, 0.0))
+        elif mode == "AXIS_ANGLE":
+            rot = ("rotation_axis_angle", (0.0, 0.0, 1.0, 0.0))
+        else:
+            rot = ("rotation_euler", (0.0, 0.0, 0.0))
+        channels = [rot, ("location", (0.0, 0.0, 0.0))]
+        if n.endswith(("_master.L", "_master.R")):
+            channels.append(("scale", (1.0, 1.0, 1.0)))
+        for what, values in channels:
+            for i, v in enumerate(values):
+                curves.append((f'pose.bones["{_escape(n)}"].{what}', i, n, np.full(T, v)))
+    return curves
+
+
+def rigify_root_path(obj, motion, P_pelvis, root=RIGIFY_ROOT):
+    """Ground root motion for the rig's root control, as :func:`core.retarget.retarget` does it for a root bone:
+    the root slides on its ground level under the pelvis and turns with the body's heading; its pose basis
+    (quaternions (T, 4), locations (T, 3)) from the pelvis' armature-space path ``P_pelvis`` (T, 3)."""
+    from ..core.naming import JOINT_INDEX
+    from ..core.rotations import heading_of, matrix_to_quat, yaw_matrix
+
+    bones = obj.data.bones
+    if root not in bones:
+        raise KinectSynthError(f"ground root motion on {obj.name!r}: the rig has no {root!r} control")
+    _, G = motion.skeleton.fk(motion.root_pos, motion.rotvecs, return_rotations=True)
+    yaw = yaw_matrix(np.unwrap(heading_of(G[:, JOINT_INDEX["root"]])))
+    h_root = np.array(bones[root].head_local)
+    R_rest = np.array([list(r) for r in bones[root].matrix_local.to_3x3()])
+    off = yaw @ (np.array(bones["ORG-spine"].head_local) - h_root)
+    P_r = P_pelvis - off
+    P_r[:, 2] = h_root[2]  # the root stays on its ground level
+    from ..core.retarget import continuous_quats
+
+    q = continuous_quats(matrix_to_quat(R_rest.T[None] @ yaw @ R_rest[None]))
+    return q, (P_r - h_root) @ R_rest  # the root control has no parent: basis = B^T g B, B^T (p - head)
+
+
 def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_start: int = 1,
                          fps: float | None = None, assign: bool = True, fake_user: bool = True,
-                         report: dict | None = None, proxy: bool = True) -> BakeResult:
+                         report: dict | None = None, proxy: bool = True, root_motion: str = "none",
+                         fingers: bool = True) -> BakeResult:
     """Retarget an engine take onto a generated Rigify rig's FK controls (IK/FK switches keyed to FK).
 
     The controls are solved level by level on the evaluated rig.  With ``proxy`` (the default) that rig is a
@@ -542,9 +676,15 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
     about 30 times cheaper to evaluate), checked against the real rig on a few frames after the solve; if it
     differs (or cannot be made) the solve runs on the real rig.  ``proxy=False`` solves on the real rig.
 
-    ``report`` (a dict) gets the solve's worst ORG bone position (m) and rotation (degrees) error, and
-    ``solved_on`` ("proxy" or "rig") with ``proxy_mismatch`` (the worst difference, m, between the proxy's and
-    the real rig's matrices on the checked frames)."""
+    ``root_motion``: "none" keys the rig's ``root`` control at rest; "ground" puts the body's ground-plane path
+    and heading on it (it slides on the ground and turns about Z) and the torso carries the rest, so every
+    bone lands where it would without root motion.  ``fingers``: the finger FK controls follow the take's
+    hands, fingers and thumbs (where the take has them; else, and with False, they are keyed at rest).
+
+    ``report`` (a dict) gets the solve's worst ORG bone position (m) and rotation (degrees) error over the body,
+    per ORG bone ``position_errors`` / ``rotation_errors``, ``finger_position_error`` and the finger sides
+    solved, and ``solved_on`` ("proxy" or "rig") with ``proxy_mismatch`` (the worst difference, m, between
+    the proxy's and the real rig's matrices on the checked frames)."""
     import bpy
     from mathutils import Matrix
 
@@ -557,17 +697,28 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
         raise KinectSynthError("nothing to bake: the take has no frames")
     if not is_rigify_rig(obj):
         raise KinectSynthError(f"{obj.name!r} is not a generated Rigify rig (no FK controls and IK/FK switches)")
+    root_motion = root_motion_mode(root_motion) or "none"
+    if root_motion == "ground" and RIGIFY_ROOT not in obj.data.bones:
+        raise KinectSynthError(f"ground root motion on {obj.name!r}: the rig has no {RIGIFY_ROOT!r} control")
     bm = load_bone_map("rigify")
     org = BoneMap_with_prefix(bm, "ORG-")
     mapping, _ = org.resolve(obj.data.bones.keys())
-    skel = org_skeleton(obj, list(mapping))
+    finger_sides = "".join(side for side in "LR" if fingers and take_has_fingers(motion, side)
+                           and rigify_fingers(obj, side))
+    levels = RIGIFY_CONTROLS
+    chains = rigify_fingers(obj, finger_sides)
+    # every finger bone and palm goes in the ORG skeleton (unmapped ones follow their parent, as on DEF bones)
+    finger_orgs = [o for _, ch in rigify_fingers(obj) for _, o in ch]
+    palms = [n for n in obj.data.bones.keys() if n.startswith("ORG-palm.")]
+    skel = org_skeleton(obj, list(mapping) + [n for n in palms + finger_orgs if n not in mapping])
     mapping = {b: j for b, j in mapping.items() if b in skel.index}
     res = retarget(motion, skel, mapping, root_motion="none")
     P = target_fk(skel, res)
     idx = skel.index
     T = len(motion)
 
-    placed = sorted({o for level in RIGIFY_CONTROLS for _, o, _ in level}, key=idx.get)
+    placed = sorted({o for level in levels for _, o, _ in level} | {o for _, ch in chains for _, o in ch},
+                    key=idx.get)
     rows = [idx[o] for o in placed]
     want = np.zeros((T, len(placed), 4, 4))  # every solved ORG bone's armature-space matrix per frame
     want[..., :3, :3] = res.world_rotations[:, rows] @ skel.rest[rows]
@@ -578,29 +729,46 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
     def desired(o, t):
         return want[t, slot[o]]
 
+    fixed = {}
+    if root_motion == "ground":
+        fixed[RIGIFY_ROOT] = rigify_root_path(obj, motion, P[:, idx["ORG-spine"]])
     pb = obj.pose.bones
-    controls = [c for level in RIGIFY_CONTROLS for c, _, _ in level]
+    controls = [c for level in levels for c, _, _ in level]
+    finger_controls = [c for _, ch in chains for c, _ in ch]
+    at_rest = list(RIGIFY_AT_REST) + rigify_finger_rest(obj)
+    at_rest += [c for side, ch in rigify_fingers(obj) if side not in finger_sides for c, _ in ch]
+    if root_motion != "ground" and RIGIFY_ROOT in pb:
+        at_rest.append(RIGIFY_ROOT)
+    reset = controls + finger_controls + list(fixed) + at_rest
     saved_action = obj.animation_data.action if obj.animation_data else None
     if obj.animation_data:
         obj.animation_data.action = None
-    saved = {n: pb[n].matrix_basis.copy() for n in controls + list(RIGIFY_AT_REST)}
+    saved = {n: pb[n].matrix_basis.copy() for n in reset}
     saved_switch = {n: pb[n]["IK_FK"] for n in RIGIFY_SWITCHES}
     vl = bpy.context.view_layer
     rig_proxy = None
     solved_on, mismatch, proxy_error, proxy_bones = "rig", None, None, None
     try:
-        for n in controls + list(RIGIFY_AT_REST):
+        for n in controls + finger_controls + list(fixed) + list(RIGIFY_AT_REST):
             pb[n].rotation_mode = "QUATERNION"
+        for n in reset:
             pb[n].matrix_basis = Matrix.Identity(4)
         for n in RIGIFY_SWITCHES:
             pb[n]["IK_FK"] = 1.0
         obj.update_tag()
         vl.update()
         check = sorted({int(round(x)) for x in np.linspace(0, T - 1, min(T, 4))})
+        finger_q = {}
+        if chains:  # closed form, from the rig at rest (every control reset above)
+            rest = {n: np.array(pb[n].matrix) for n in {f"ORG-hand.{s}" for s, _ in chains}
+                    | {n for _, ch in chains for co in ch for n in co}}
+            hands = {o: f"ORG-hand.{s}" for s, ch in chains for _, o in ch}
+            finger_q = _solve_fingers(rest, chains, lambda o: np.linalg.inv(want[:, slot[hands[o]]])
+                                      @ want[:, slot[o]])
         sol = None
         if proxy:
             try:
-                rig_proxy = _RigProxy(obj, set(controls) | set(_solved_bones()) | set(RIGIFY_AT_REST)
+                rig_proxy = _RigProxy(obj, set(controls) | set(fixed) | set(RIGIFY_AT_REST) | set(_solved_bones(levels))
                                       | set(RIGIFY_SWITCHES))
             except Exception as e:  # a rig the copy cannot be stripped like this: solve on the rig itself
                 proxy_error = f"{type(e).__name__}: {e}"
@@ -609,15 +777,15 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
                 rig_proxy = None
         if rig_proxy is not None:
             proxy_bones = rig_proxy.bones
-            sol = _solve_levels(rig_proxy.obj, rig_proxy.view_layer, desired, T, record=check)
-            names = _solved_bones()
+            sol = _solve_levels(rig_proxy.obj, rig_proxy.view_layer, desired, T, levels, fixed, record=check)
+            names = _solved_bones(levels)
             mismatch = 0.0
             for t in check:  # the real rig, posed by the proxy's solution, is where the proxy was
                 _pose_controls(obj, sol[0], sol[1], t)
                 obj.update_tag()
                 vl.update()
                 mismatch = max(mismatch, float(np.abs(_matrices(obj, names) - sol[5][t]).max()))
-            for n in controls:
+            for n in controls + list(fixed):
                 pb[n].matrix_basis = Matrix.Identity(4)
             size = max(1.0, max(float(np.abs(m[:, :3, 3]).max()) for m in sol[5].values()))
             if mismatch > 1e-5 * size:  # float32 round-off is about 1e-6 of the rig's size
@@ -625,7 +793,24 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
             else:
                 solved_on = "proxy"
         if sol is None:
-            sol = _solve_levels(obj, vl, desired, T)
+            sol = _solve_levels(obj, vl, desired, T, levels, fixed)
+        finger_err = {}
+        if chains:  # the fingers on the real rig, posed with the body: each ORG phalanx against the take,
+            for t in check:  # relative to the hand the rig reached
+                _pose_controls(obj, {**sol[0], **{c: q for c, q in finger_q.items()}}, sol[1], t)
+                obj.update_tag()
+                vl.update()
+                for side, ch in chains:
+                    H = np.array(pb[f"ORG-hand.{side}"].matrix)
+                    Dh = want[t, slot[f"ORG-hand.{side}"]]
+                    for _, o in ch:
+                        D = H @ _inv(Dh) @ want[t, slot[o]]
+                        M = np.array(pb[o].matrix)
+                        ang = np.degrees(np.arccos(np.clip((np.trace(_rots(D) @ _rots(M).T) - 1) / 2, -1, 1)))
+                        aim = np.degrees(np.arccos(np.clip(D[:3, 1] @ M[:3, 1] / np.linalg.norm(D[:3, 1])
+                                                           / np.linalg.norm(M[:3, 1]), -1, 1)))
+                        e = (float(np.linalg.norm(D[:3, 3] - M[:3, 3])), float(ang), float(aim))
+                        finger_err[o] = tuple(max(a, b) for a, b in zip(finger_err.get(o, (0, 0, 0)), e))
     finally:
         if rig_proxy is not None:
             rig_proxy.remove()
@@ -635,15 +820,19 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
             pb[n]["IK_FK"] = v
         if saved_action is not None:
             obj.animation_data.action = saved_action
-    quats, locs, worst_p, worst_r, err_p, _ = sol
+    quats, locs, worst_p, worst_r, err_p, _, err_r = sol
     if report is not None:
         report.update(position_error=worst_p, rotation_error_deg=worst_r, controls=controls, scale=res.scale,
-                      position_errors=err_p, solved_on=solved_on, proxy_mismatch=mismatch,
-                      proxy_error=proxy_error, proxy_bones=None if proxy_bones is None else proxy_bones)
+                      position_errors=err_p, rotation_errors=err_r, solved_on=solved_on, proxy_mismatch=mismatch,
+                      proxy_error=proxy_error, proxy_bones=None if proxy_bones is None else proxy_bones,
+                      finger_sides=finger_sides, root_motion=root_motion, finger_errors=finger_err,
+                      finger_position_error=max((e[0] for e in finger_err.values()), default=None),
+                      finger_aim_error_deg=max((e[2] for e in finger_err.values()), default=None))
     from ..core.retarget import continuous_quats
 
     curves = []
-    for c in controls:
+    quats = {**quats, **finger_q}
+    for c in controls + finger_controls + list(fixed):
         q = continuous_quats(quats[c])
         path = f'pose.bones["{_escape(c)}"].rotation_quaternion'
         for i in range(4):
@@ -652,10 +841,7 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
         path = f'pose.bones["{_escape(c)}"].location'
         for i in range(3):
             curves.append((path, i, c, v[:, i]))
-    for n in RIGIFY_AT_REST:
-        for what, values in (("rotation_quaternion", (1.0, 0.0, 0.0, 0.0)), ("location", (0.0, 0.0, 0.0))):
-            for i, v in enumerate(values):
-                curves.append((f'pose.bones["{_escape(n)}"].{what}', i, n, np.full(T, v)))
+    curves += _rest_curves(pb, at_rest, T)
     for n in RIGIFY_SWITCHES:
         curves.append((f'pose.bones["{_escape(n)}"]["IK_FK"]', 0, n, np.ones(T)))
     frames = frame_start + np.arange(T, dtype=np.float64)
@@ -667,6 +853,7 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
     action["kinect_synth_bone_map"] = "rigify"
     action["kinect_synth_scale"] = float(res.scale)
     action["kinect_synth_rigify_controls"] = True
+    action["kinect_synth_root_motion"] = root_motion + (f":{RIGIFY_ROOT}" if fixed else "")
     if assign:
         channels.assign(obj)
     return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves))
