@@ -8,8 +8,9 @@ keyframes (no constraints are added).
 
 On a generated Rigify rig (DEF-/ORG- bones driven by constraints) the keys go on the FK controls instead
 (:func:`bake_rigify_controls`), solved on a stripped copy of the rig that evaluates in a fraction of the
-time (about 6 ms per frame instead of 80-250 ms).  Ground root motion (the Unreal mannequin's default) puts the body's
-ground-plane path and heading on the rig's root bone.
+time (about 6 ms per frame instead of 80-250 ms), the finger FK controls in closed form.  Ground root motion
+(the Unreal mannequin's default) puts the body's ground-plane path and heading on the rig's root bone (on a
+Rigify rig: its ``root`` control, the torso carrying the rest).
 
 A linked character must have a library override (Object > Library Override >
 Make): keys go on the override's own Action; a plain linked object cannot be
@@ -198,7 +199,9 @@ def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | 
 # rig evaluated in between, so whatever Rigify does between a control and its ORG bone (MCH parents, follow
 # switches, tweaks) is taken as the rig computes it.  The rig evaluated is a stripped copy (_RigProxy) holding
 # only the bones the controls and ORG bones depend on: a full rig's depsgraph costs 10-25 ms per evaluation
-# whatever changes, the copy's about 0.3 ms, and it is checked against the real rig after the solve.
+# whatever changes, the copy's about 0.3 ms, and it is checked against the real rig after the solve.  The
+# fingers need no evaluation (:func:`_solve_fingers`); with ground root motion the root control is posed first
+# on every frame and the levels are solved under it.
 RIGIFY_CONTROLS = (  # one level per tuple: (control, the ORG bone it places, keys its location | "aim")
     (("torso", "ORG-spine", True),),  # the whole body from the pelvis (the legs hang from it)
     (("spine_fk.002", "ORG-spine.003", "aim"),),  # swings the chest's base about the torso pivot
