@@ -9,11 +9,12 @@ from conftest import require_data
 from kinect_synth_addon.core.errors import KinectSynthError
 from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.naming import JOINT_INDEX
-from kinect_synth_addon.core.retarget import retarget, target_fk
-from test_retarget import MIXAMO_NAMES, RIGIFY_NAMES, mixamo_rig, rigify_rig
+from kinect_synth_addon.core.retarget import detect_bone_map, retarget, target_fk
+from test_retarget import MIXAMO_NAMES, RIGIFY_NAMES, mixamo_hand_rig, mixamo_rig, rigify_rig
 
 BANDAI_KICK = ("mocap", "bandai", "dataset-1", "data", "dataset-1_kick_normal_001.bvh")
 DAZ = ("mocap", "cmu-daz", "SheffieldML-GPmat-bvh", "11_01.bvh")
+CMU_WALK = ("mocap", "cmu", "asfamc", "35_01.amc")  # with finger joints
 
 
 @pytest.fixture
@@ -57,27 +58,32 @@ def posed_heads(bpy, obj, names, frames):
     return out
 
 
-@pytest.mark.parametrize("rig_name", ["rigify", "mixamo"])
+@pytest.mark.parametrize("rig_name", ["rigify", "mixamo", "mixamo_hands"])
 def test_bake_onto_named_rigs_matches_the_retarget(scene, bpy, rig_name):
+    """The keys put the rig where the retarget does (on a Mixamo rig with four-fingered hands, index, ring and
+    pinky copying the middle finger under a CMU take's fingers joint)."""
     from kinect_synth_addon.blender.retarget_bake import bake_retargeted, read_target
 
-    skel = rigify_rig() if rig_name == "rigify" else mixamo_rig()
+    skel = {"rigify": rigify_rig, "mixamo": mixamo_rig, "mixamo_hands": mixamo_hand_rig}[rig_name]()
     names = RIGIFY_NAMES if rig_name == "rigify" else MIXAMO_NAMES
     obj = build_armature(bpy, skel, rig_name.title() + "Rig")
     target = read_target(obj)
     assert set(target.names) == set(skel.names)
-    m = load_motion(require_data(*BANDAI_KICK))
-    res = bake_retargeted(obj, m, bone_map=None if rig_name == "mixamo" else "rigify")  # auto-detect for Mixamo
-    assert res.action["kinect_synth_bone_map"] == rig_name
+    m = load_motion(require_data(*(CMU_WALK if rig_name == "mixamo_hands" else BANDAI_KICK)))
+    res = bake_retargeted(obj, m, bone_map="rigify" if rig_name == "rigify" else None)  # auto-detect for Mixamo
+    assert res.action["kinect_synth_bone_map"] == rig_name.split("_")[0]
     assert res.frame_end - res.frame_start + 1 == len(m)
     # plain keys, nothing left behind
     assert all(len(pb.constraints) == 0 for pb in obj.pose.bones)
-    ref = retarget(m, target, __import__("kinect_synth_addon.core.retarget", fromlist=["x"]).detect_bone_map(
-        target.names)[1])
+    ref = retarget(m, target, detect_bone_map(target.names)[0])  # the preset itself: its copies too
     expect = target_fk(target, ref)
     frames = np.linspace(0, len(m) - 1, 6).astype(int)
     got = posed_heads(bpy, obj, target.names, frames + res.frame_start)
     np.testing.assert_allclose(got, expect[frames], atol=2e-4)
+    if rig_name == "mixamo_hands":  # the copies are in the keys: without them the index would stay with the hand
+        rigid = target_fk(target, retarget(m, target, detect_bone_map(target.names)[1]))
+        k = target.index["mixamorig:LeftHandIndex3"]
+        assert np.linalg.norm(got[:, k] - rigid[frames, k], axis=1).min() > 2e-3
     # end effectors follow the take, scaled by the size ratio
     E = m.positions()
     for bone, joint in (("hand.L", "lwrist"), ("foot.R", "rfoot"), ("head", "head")):

@@ -59,8 +59,8 @@ def def_retarget(rig, m):
     from kinect_synth_addon.core.retarget import retarget, target_fk
 
     target = read_target(rig)
-    _, mapping = resolve_map(rig, "rigify")
-    res = retarget(m, target, mapping, root_motion="none")
+    bm, mapping = resolve_map(rig, "rigify")
+    res = retarget(m, target, mapping, root_motion="none", copies=bm.resolve_copies(target.names))
     M = np.zeros((len(m), len(target.names), 4, 4))
     M[..., :3, :3] = res.world_rotations @ target.rest
     M[..., :3, 3] = target_fk(target, res)
@@ -371,3 +371,99 @@ def test_batch_bake_controls_onto_a_linked_rigify_character(bpy, rigify_blend, t
     print(f"batch bake onto a linked Rigify character: {len(names)} DEF bones within {worst * 1000:.3f} mm "
           f"of the local bake")
     assert worst < 1e-3, worst
+
+
+FOUR = ("f_index", "f_middle", "f_ring", "f_pinky")
+
+
+def finger_pose(bpy, obj, frames, prefix):
+    """Per frame, side and finger (index, middle, ring, pinky): the angle (degrees) of the first phalanx from its
+    rest relative to the hand, its bend to the second phalanx, its spread from the middle's first phalanx, and the
+    two phalanges' directions relative to the hand (as if the hand were at its rest: the same on rigs whose hand
+    bones' rolls differ); the thumb's angle from rest too (key "thumb")."""
+    pb, bones = obj.pose.bones, obj.data.bones
+
+    def ang(a, b):
+        return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+
+    out = {}
+    for f in frames:
+        bpy.context.scene.frame_set(int(f))
+        for s in "LR":
+            H = rotation(np.array(pb[f"{prefix}hand.{s}"].matrix))
+            Hr = rotation(np.array(bones[f"{prefix}hand.{s}"].matrix_local))
+            y = {(n, k): Hr @ H.T @ rotation(np.array(pb[f"{prefix}{n}.0{k}.{s}"].matrix))[:, 1]
+                 for n in FOUR for k in (1, 2)}
+            for n in FOUR + ("thumb",):
+                R = H.T @ rotation(np.array(pb[f"{prefix}{n}.01.{s}"].matrix))
+                Rr = Hr.T @ rotation(np.array(bones[f"{prefix}{n}.01.{s}"].matrix_local))
+                turn = np.degrees(np.arccos(np.clip((np.trace(R @ Rr.T) - 1) / 2, -1, 1)))
+                if n != "thumb":
+                    out.setdefault((s, n), []).append((turn, ang(y[n, 1], y[n, 2]), ang(y[n, 1], y["f_middle", 1]),
+                                                       y[n, 1], y[n, 2]))
+                else:
+                    out.setdefault((s, n), []).append((turn,))
+    return out
+
+
+def rest_fingers(obj, prefix):
+    """At the rig's rest: each finger's bend (1st to 2nd phalanx) and spread from the middle finger (degrees)."""
+    bones = obj.data.bones
+    out = {}
+    for s in "LR":
+        y = {(n, k): np.array(bones[f"{prefix}{n}.0{k}.{s}"].matrix_local)[:3, 1] for n in FOUR for k in (1, 2)}
+        for n in FOUR:
+            out[s, n] = tuple(float(np.degrees(np.arccos(np.clip(a @ b, -1, 1))))
+                              for a, b in ((y[n, 1], y[n, 2]), (y[n, 1], y["f_middle", 1])))
+    return out
+
+
+def test_every_finger_follows_cmus_fingers_joint(bpy, rig):
+    """CMU's one "fingers" joint drives all four fingers: on the generated rig's deformation bones through the
+    finger FK controls, and on the metarig's own bones (Bake Onto: Bones).  Each finger's first phalanx moves
+    with the take relative to the hand, each finger curls as the middle does (whatever its own rest curl) and
+    keeps its rest spread, the two bakes agree; a source without finger joints (Bandai) leaves every finger and
+    the thumb at rest with the hand."""
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted, bake_rigify_controls
+
+    meta = bpy.data.objects["metarig"]
+    walk = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 45)  # the hand joint moves
+    report = {}
+    on_rig = bake_rigify_controls(rig, walk, "walk", report=report)
+    assert report["finger_sides"] == "LR" and report["finger_position_error"] < 1e-4, report["finger_errors"]
+    on_meta = bake_retargeted(meta, walk, "walk_meta", bone_map="rigify", onto="bones")
+    frames = np.arange(0, len(walk), 4)
+    got = {"rig": finger_pose(bpy, rig, frames + on_rig.frame_start, "DEF-"),
+           "metarig": finger_pose(bpy, meta, frames + on_meta.frame_start, "")}
+    rest = rest_fingers(meta, "")
+    figures = {}
+    for what, pose in got.items():
+        for s in "LR":
+            middle = np.array([p[1] for p in pose[s, "f_middle"]])
+            assert middle.min() > 3.0, middle  # the take's curl (CMU's fingers joint: 7 degrees), not the rest's
+            for n in FOUR:
+                turn, bend, spread = (np.array([p[i] for p in pose[s, n]]) for i in range(3))
+                assert turn.min() > 2.0 and np.ptp(turn) > 0.5, (what, s, n, turn)  # moves with the take
+                assert np.abs(bend - middle).max() < 2.0, (what, s, n, bend, middle)
+                assert np.abs(spread - rest[s, n][1]).max() < 1.5, (what, s, n, spread, rest[s, n])
+                figures[what, s, n] = (round(float(bend.mean()), 2), round(float(spread.mean() - rest[s, n][1]), 2))
+    for s in "LR":  # the controls bake puts the DEF fingers where the bones bake puts the metarig's
+        for n in FOUR:
+            for a, b in zip(got["rig"][s, n], got["metarig"][s, n]):
+                for va, vb in ((a[3], b[3]), (a[4], b[4])):
+                    assert np.degrees(np.arccos(np.clip(va @ vb, -1, 1))) < 0.2, (s, n)
+    print("four fingers (bend deg, spread change deg):", {f"{w}/{s}/{n}": v for (w, s, n), v in figures.items()
+                                                          if s == "L"},
+          "rest bends:", {n: round(rest["L", n][0], 1) for n in FOUR})
+
+    kick = load_motion(require_data(*BANDAI_KICK)).slice(60, 80)  # no finger joints
+    report = {}
+    on_rig = bake_rigify_controls(rig, kick, "kick", report=report)
+    assert report["finger_sides"] == ""
+    on_meta = bake_retargeted(meta, kick, "kick_meta", bone_map="rigify", onto="bones")
+    worst = 0.0
+    for obj, res, prefix in ((rig, on_rig, "DEF-"), (meta, on_meta, "")):
+        pose = finger_pose(bpy, obj, np.arange(0, len(kick), 5) + res.frame_start, prefix)
+        worst = max(worst, max(p[0] for v in pose.values() for p in v))
+    print(f"no finger joints: every finger within {worst:.4f} deg of its rest relative to the hand")
+    assert worst < 0.05, worst

@@ -383,3 +383,124 @@ def test_bad_bone_maps(tmp_path):
     rig = mixamo_rig()
     with pytest.raises(KinectSynthError, match="lacks"):
         retarget(take("cmu").slice(0, 3), rig, {"NotABone": "root"})
+
+
+# --- four fingers from CMU's one "fingers" joint ---------------------------------
+
+HAND_FINGERS = {  # finger: (sideways offset of its base on the palm (m), rest spread (deg), rest curl per joint (deg))
+    "Index": (-0.025, -9.0, 10.0), "Middle": (-0.008, 0.0, 14.0), "Ring": (0.008, 7.0, 8.0),
+    "Pinky": (0.024, 17.0, 4.0)}
+
+
+def mixamo_hand_rig():
+    """The Mixamo test rig with a full hand: four three-phalanx fingers fanned out on the palm, each with its own
+    rest curl (the middle's the most, as on real rigs), and a thumb."""
+    names = {k: v for k, v in MIXAMO_NAMES.items() if not k.startswith(("fingers", "thumb"))}
+    rig = humanoid(names, height=1.6)
+    rng = np.random.default_rng(3)
+    out = [list(rig.names), list(rig.parents), list(rig.heads), list(rig.tails), list(rig.rest)]
+    for side, sx in (("Left", 1.0), ("Right", -1.0)):
+        hand = rig.index[f"mixamorig:{side}Hand"]
+        base = rig.tails[hand]
+        for finger, (dy, spread, curl) in HAND_FINGERS.items():
+            head = base + np.array([0.0, dy, 0.0])
+            parent = hand
+            for k, length in ((1, 0.04), (2, 0.025), (3, 0.02)):
+                a, c = np.radians(spread), np.radians(curl * (k - 1))  # the hand lies palm down along +-X
+                d = np.array([sx * np.cos(a) * np.cos(c), np.sin(a) * np.cos(c), -np.sin(c)])
+                tail = head + length * d
+                out[0].append(f"mixamorig:{side}Hand{finger}{k}")
+                out[1].append(parent)
+                out[2].append(head)
+                out[3].append(tail)
+                out[4].append(bone_frame(head, tail, rng.uniform(-np.pi, np.pi)))
+                parent, head = len(out[0]) - 1, tail
+        head = base + np.array([-sx * 0.03, -0.035, -0.01])
+        tail = head + np.array([sx * 0.03, -0.03, -0.01])
+        out[0].append(f"mixamorig:{side}HandThumb1")
+        out[1].append(hand)
+        out[2].append(head)
+        out[3].append(tail)
+        out[4].append(bone_frame(head, tail, 0.3))
+    return TargetSkeleton(*out, name="mixamo_hands")
+
+
+def finger_angles(rig, res, side, finger):
+    """Per frame: the bend between the finger's 1st and 2nd phalanges and its 1st phalanx's angle to the middle
+    finger's (its spread), posed (degrees), and the same at the rig's rest."""
+    idx = rig.index
+
+    def dirs(n):
+        b = idx[f"mixamorig:{side}Hand{n}"]
+        v = rig.tails[b] - rig.heads[b]
+        return np.einsum("tij,j->ti", res.world_rotations[:, b], v), v
+
+    def ang(a, b):
+        return np.degrees(np.arccos(np.clip(np.einsum("...i,...i", a, b) / np.linalg.norm(a, axis=-1)
+                                            / np.linalg.norm(b, axis=-1), -1, 1)))
+
+    (p1, r1), (p2, r2), (pm, rm) = dirs(finger + "1"), dirs(finger + "2"), dirs("Middle1")
+    return ang(p1, p2), ang(p1, pm), ang(r1, r2), ang(r1, rm)
+
+
+def test_four_fingers_follow_cmus_fingers_joint():
+    """On a Mixamo rig with a full hand, index, ring and pinky copy the middle finger (CMU's one "fingers" joint
+    stands for all four): each moves, curls as the middle does whatever its own rest curl, and keeps its rest
+    spread; a source without finger joints leaves every finger at rest with the hand."""
+    rig = mixamo_hand_rig()
+    bm, mapping = detect_bone_map(rig.names)
+    assert bm.name == "mixamo"
+    copies = bm.resolve_copies(rig.names)
+    for side in ("Left", "Right"):
+        for f in ("Index", "Ring", "Pinky"):
+            for k in (1, 2):
+                assert copies[f"mixamorig:{side}Hand{f}{k}"] == f"mixamorig:{side}HandMiddle{k}"
+            assert f"mixamorig:{side}Hand{f}3" not in copies and f"mixamorig:{side}Hand{f}1" not in mapping
+    m = take("cmu")  # CMU 02_01: the hand joint moves, the fingers joint is bent 7 degrees
+    res = retarget(m, rig, bm)
+    idx = rig.index
+    g = res.world_rotations
+    for side in ("Left", "Right"):
+        hand = idx[f"mixamorig:{side}Hand"]
+        bend_m = finger_angles(rig, res, side, "Middle")[0]
+        assert bend_m.min() > 3.0, bend_m.min()  # the take's curl, not the rig's rest curl (14 degrees)
+        for f in HAND_FINGERS:
+            bend, spread, bend_rest, spread_rest = finger_angles(rig, res, side, f)
+            np.testing.assert_allclose(bend, bend_m, atol=0.5, err_msg=f"{side} {f}")
+            np.testing.assert_allclose(spread, spread_rest, atol=1.5, err_msg=f"{side} {f}")
+            for k in (1, 2, 3):  # every phalanx moves relative to the hand, and over the take
+                rel = np.swapaxes(g[:, hand], -1, -2) @ g[:, idx[f"mixamorig:{side}Hand{f}{k}"]]
+                turn = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+                assert turn.min() > 2.0 and np.ptp(turn) > 1.0, (side, f, k, turn.min(), np.ptp(turn))
+    print("four fingers, CMU 02_01: bend", {f: round(float(finger_angles(rig, res, "Left", f)[0].mean()), 2)
+                                            for f in HAND_FINGERS}, "deg")
+    # Bandai has no finger joints: all fingers (and the thumb) stay at rest relative to the hand
+    res = retarget(take("bandai").slice(0, 60), rig, bm)
+    g = res.world_rotations
+    for side in ("Left", "Right"):
+        hand = g[:, idx[f"mixamorig:{side}Hand"]]
+        for n in [f"{f}{k}" for f in HAND_FINGERS for k in (1, 2, 3)] + ["Thumb1"]:
+            np.testing.assert_allclose(g[:, idx[f"mixamorig:{side}Hand{n}"]], hand, atol=1e-9, err_msg=n)
+
+
+def test_bone_map_copies():
+    """A bone map's copies: mirrored, checked, resolved on the armature, and left out when the rig lacks a bone."""
+    bm = BoneMap.from_dict({"bones": {"Hips": "root", "Middle.L": "lhand"}, "mirror": True,
+                            "copies": {"Index.L": "Middle.L"}})
+    assert bm.copies == {"Index.L": "Middle.L", "Index.R": "Middle.R"}
+    assert bm.resolve_copies(["Hips", "Middle.L", "Index.L", "Middle.R"]) == {"Index.L": "Middle.L"}
+    with pytest.raises(JointMapError, match="not a mapped bone"):
+        BoneMap.from_dict({"bones": {"Hips": "root"}, "copies": {"Index.L": "Middle.L"}})
+    with pytest.raises(JointMapError, match="both mapped"):
+        BoneMap.from_dict({"bones": {"Hips": "root", "Middle.L": "lhand"}, "copies": {"Middle.L": "Middle.L"}})
+    with pytest.raises(JointMapError, match="must be an object"):
+        BoneMap.from_dict({"bones": {"Hips": "root"}, "copies": ["Index.L"]})
+    ue = [f"{f}_0{k}_{s}" for f in ("index", "middle", "ring", "pinky") for k in (1, 2, 3) for s in "lr"]
+    assert load_bone_map("unreal").resolve_copies(ue)["pinky_02_r"] == "middle_02_r"
+    rig = load_bone_map("rigify").resolve_copies([f"DEF-f_{f}.0{k}.{s}" for f in ("index", "middle", "ring")
+                                                  for k in (1, 2) for s in "LR"])
+    assert rig == {f"DEF-f_{f}.0{k}.{s}": f"DEF-f_middle.0{k}.{s}" for f in ("index", "ring") for k in (1, 2)
+                   for s in "LR"}
+    with pytest.raises(KinectSynthError, match="copied bone must be a mapped bone"):
+        retarget(take("cmu").slice(0, 3), mixamo_rig(), {"mixamorig:Hips": "root"},
+                 copies={"mixamorig:LeftHand": "mixamorig:LeftForeArm"})

@@ -8,9 +8,10 @@ keyframes (no constraints are added).
 
 On a generated Rigify rig (DEF-/ORG- bones driven by constraints) the keys go on the FK controls instead
 (:func:`bake_rigify_controls`), solved on a stripped copy of the rig that evaluates in a fraction of the
-time (about 6 ms per frame instead of 80-250 ms), the finger FK controls in closed form.  Ground root motion
-(the Unreal mannequin's default) puts the body's ground-plane path and heading on the rig's root bone (on a
-Rigify rig: its ``root`` control, the torso carrying the rest).
+time (about 6 ms per frame instead of 80-250 ms), the finger FK controls in closed form (all four fingers
+follow CMU's one fingers joint: index, ring and pinky copy the middle finger through the bone map's
+``copies``).  Ground root motion (the Unreal mannequin's default) puts the body's ground-plane path and heading
+on the rig's root bone (on a Rigify rig: its ``root`` control, the torso carrying the rest).
 
 A linked character must have a library override (Object > Library Override >
 Make): keys go on the override's own Action; a plain linked object cannot be
@@ -119,7 +120,8 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
         raise KinectSynthError(f"ground root motion on {obj.name!r}: bone map {bm.name!r} names no root bone the "
                                f"armature has" + (f" (looked for {bm.root_bone!r})" if bm.root_bone else
                                                   "; give one as 'root_bone' in a bone map file"))
-    res = retarget(motion, target, mapping, root_motion=mode, root_bone=root_bone)
+    res = retarget(motion, target, mapping, root_motion=mode, root_bone=root_bone,
+                   copies=bm.resolve_copies(target.names))
     for name in res.bone_names:
         obj.pose.bones[name].rotation_mode = "QUATERNION"
     curves = []
@@ -223,10 +225,11 @@ RIGIFY_SWITCHES = ("upper_arm_parent.L", "upper_arm_parent.R", "thigh_parent.L",
 # Fingers (Rigify's super_finger): each phalanx has an FK control f_index.01.L ... whose MCH bone copies its
 # location and stretches to the next control's head, and the ORG/DEF phalanx copies that MCH bone; solved a
 # phalanx level at a time after the hands.  The masters (rotation and curl by scale), the tips and the palm
-# control are keyed at rest.  A hand whose take has no finger motion (the source had no finger joints: the
+# control are keyed at rest.  Where each ORG phalanx goes is the DEF-bone retarget's: the middle finger and the
+# thumb from the engine's hand, fingers and thumb joints, index, ring and pinky copying the middle (the bone map's
+# "copies", core.retarget).  A hand whose take has no finger motion (the source had no finger joints: the
 # engine's hand, fingers and thumb at identity all through) keeps its fingers at the rig's rest.
 RIGIFY_FINGERS = ("thumb", "f_index", "f_middle", "f_ring", "f_pinky")
-RIGIFY_FINGER_JOINTS = ("hand", "fingers", "thumb")  # engine joints l*/r* that carry the fingers
 RIGIFY_ROOT = "root"  # the rig's ground-level root control: ground root motion goes on it
 
 
@@ -266,10 +269,9 @@ def rigify_finger_rest(obj, sides="LR"):
 
 def take_has_fingers(motion, side: str, tol: float = 1e-5) -> bool:
     """True when the take moves the engine's hand, fingers or thumb joints of ``side`` ("L"/"R")."""
-    from ..core.naming import JOINT_INDEX
+    from ..core.retarget import has_finger_motion
 
-    rows = [JOINT_INDEX[side.lower() + j] for j in RIGIFY_FINGER_JOINTS]
-    return bool(len(motion) and np.abs(motion.rotvecs[:, rows]).max() > tol)
+    return has_finger_motion(motion, side, tol)
 
 
 def org_skeleton(obj, names) -> TargetSkeleton:
@@ -715,7 +717,9 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
     palms = [n for n in obj.data.bones.keys() if n.startswith("ORG-palm.")]
     skel = org_skeleton(obj, list(mapping) + [n for n in palms + finger_orgs if n not in mapping])
     mapping = {b: j for b, j in mapping.items() if b in skel.index}
-    res = retarget(motion, skel, mapping, root_motion="none")
+    copies = {c: src for c, src in org.resolve_copies(obj.data.bones.keys()).items()
+              if c in skel.index and src in mapping}  # index, ring and pinky copy the middle finger
+    res = retarget(motion, skel, mapping, root_motion="none", copies=copies)
     P = target_fk(skel, res)
     idx = skel.index
     T = len(motion)

@@ -17,6 +17,18 @@ Per mapped bone ``b`` driven by engine joint ``j``:
   ``G_j`` the engine joint's global rotation; unmapped bones follow their
   parent (``g_b = g_parent``), and several bones may follow one joint (twist
   bones, extra spine bones).
+* copies (a bone map's ``copies``: bone -> the mapped bone it copies): a copy
+  follows its source's engine joint, ``g_c = G_j C_c``, with an alignment of
+  its own: it aims where its source aims, turned by the rest rotation between
+  the first bones of the two chains (the top copy and its source).  CMU's
+  single ``fingers`` joint stands for all four fingers: the presets map it
+  onto the middle finger and let index, ring and pinky copy the middle's
+  phalanges, so each keeps its own rest spread (and roll) and takes the
+  middle's curl; a copy's children follow it as unmapped bones do.
+* finger joints (``FINGER_JOINTS``): a side whose engine hand, fingers and
+  thumb never move in the take (the source had no finger joints) keeps the
+  bones mapped to them (and their copies) at the rig's rest relative to the
+  hand, instead of straightening them onto the engine's rest fingers.
 * Blender's pose basis ``B_b^T (g_parent^T g_b) B_b`` (``B_b`` the bone's rest
   rotation), as quaternions made continuous over time.
 * root motion: the engine root's path scaled by the ratio of leg lengths
@@ -44,6 +56,8 @@ from .naming import (ENGINE_MIRROR, JOINT_INDEX, JOINTS, canonical_bone_name, mi
 from .rotations import heading_of, matrix_to_quat, yaw_matrix
 
 ROOT_MOTION_MODES = ("none", "ground")
+
+FINGER_JOINTS = ("hand", "fingers", "thumb")  # engine joints l*/r* that carry the fingers (CMU topology)
 
 CORE_JOINTS = ("root", "lowerback", "thorax", "head", "lhumerus", "lradius", "lwrist", "rhumerus", "rradius",
                "rwrist", "lfemur", "ltibia", "lfoot", "rfemur", "rtibia", "rfoot")
@@ -140,6 +154,7 @@ class BoneMap:
     root_bone: str | None = None  # a ground-level root-motion bone above the pelvis (Unreal "root")
     description: str = ""
     root_motion: str = "none"  # default root motion when the armature has root_bone: "none" or "ground"
+    copies: dict = field(default_factory=dict)  # preset bone -> the preset bone (in ``bones``) it copies
 
     @classmethod
     def from_dict(cls, d: dict, path: str = "") -> "BoneMap":
@@ -156,6 +171,20 @@ class BoneMap:
         bad = sorted({j for j in bones.values() if j not in JOINT_INDEX})
         if bad:
             raise JointMapError(f"{where}: unknown engine joints {', '.join(bad)}")
+        copies = d.get("copies") or {}
+        if not isinstance(copies, dict):
+            raise JointMapError(f"{where}: 'copies' must be an object (bone -> the mapped bone it copies)")
+        copies = dict(copies)
+        if d.get("mirror"):
+            for c, src in list(copies.items()):
+                mc = mirror_bone_name(c)
+                if mc != c:
+                    copies.setdefault(mc, mirror_bone_name(src))
+        for c, src in copies.items():
+            if c in bones:
+                raise JointMapError(f"{where}: {c!r} is both mapped to {bones[c]!r} and a copy of {src!r}")
+            if src not in bones:
+                raise JointMapError(f"{where}: {c!r} copies {src!r}, which is not a mapped bone of 'bones'")
         if "root" not in bones.values():
             raise JointMapError(f"{where}: some bone must follow the engine root")
         root_motion = str(d.get("root_motion", "none")).lower()
@@ -165,7 +194,7 @@ class BoneMap:
         if root_motion != "none" and not d.get("root_bone"):
             raise JointMapError(f"{where}: root_motion {root_motion!r} needs a 'root_bone' (the ground-level bone)")
         return cls(d.get("name") or Path(path).stem, bones, tuple(d.get("prefixes", [""])), d.get("root_bone"),
-                   d.get("description", ""), root_motion)
+                   d.get("description", ""), root_motion, copies)
 
     def resolve_root_bone(self, bone_names) -> str | None:
         """The armature's bone for :attr:`root_bone` (exact, with a prefix, or by canonical name), or None."""
@@ -179,34 +208,49 @@ class BoneMap:
         key = canonical_bone_name(self.root_bone)
         return next((n for n in names if canonical_bone_name(n) == key), None)
 
-    def resolve(self, bone_names) -> tuple[dict, list]:
-        """(armature bone -> engine joint, preset bones not found) on an armature's bone names."""
+    def _finder(self, bone_names):
+        """A function: preset bone name -> the armature's bone (exact with a prefix, else by canonical name,
+        preferring the layer the preset asks for: DEF- before ORG-), or None."""
         names = list(bone_names)
         exact = set(names)
         canon = {}
         for n in names:
             canon.setdefault(canonical_bone_name(n), []).append(n)
-        out, missing = {}, []
-        for b, j in self.bones.items():
-            hit = None
+
+        def find(b):
             for p in self.prefixes:
                 if p + b in exact:
-                    hit = p + b
-                    break
-            if hit is None:
-                cands = canon.get(canonical_bone_name(b), [])
-                # prefer the layer the preset asks for (DEF- before ORG-)
-                for p in self.prefixes:
-                    hit = next((c for c in cands if c.startswith(p) and (p or ":" in c or c.lower() == b.lower())), None)
-                    if hit:
-                        break
-                if hit is None and cands:
-                    hit = cands[0]
+                    return p + b
+            cands = canon.get(canonical_bone_name(b), [])
+            for p in self.prefixes:
+                hit = next((c for c in cands if c.startswith(p) and (p or ":" in c or c.lower() == b.lower())), None)
+                if hit:
+                    return hit
+            return cands[0] if cands else None
+
+        return find
+
+    def resolve(self, bone_names) -> tuple[dict, list]:
+        """(armature bone -> engine joint, preset bones not found) on an armature's bone names."""
+        find = self._finder(bone_names)
+        out, missing = {}, []
+        for b, j in self.bones.items():
+            hit = find(b)
             if hit is None:
                 missing.append(b)
             else:
                 out[hit] = j
         return out, missing
+
+    def resolve_copies(self, bone_names) -> dict:
+        """The :attr:`copies` the armature has: armature bone -> the armature bone it copies (both found)."""
+        find = self._finder(bone_names)
+        out = {}
+        for c, src in self.copies.items():
+            hc, hs = find(c), find(src)
+            if hc is not None and hs is not None and hc != hs:
+                out[hc] = hs
+        return out
 
 
 def load_bone_map(name_or_path) -> BoneMap:
@@ -263,13 +307,21 @@ class RetargetResult:
         return out
 
 
-def _alignment(target: TargetSkeleton, mapping: dict, skeleton) -> np.ndarray:
-    """C_b (B, 3, 3) for every bone (identity for unmapped ones)."""
+def _alignment(target: TargetSkeleton, mapping: dict, skeleton, copies: dict | None = None) -> np.ndarray:
+    """C_b (B, 3, 3) for every bone (identity for unmapped ones).
+
+    A mapped bone is swung so it aims (at the head of its nearest mapped descendant on its joint's chain, else
+    along itself) where the engine's rest pose aims the joint.  A copy (``copies``: bone -> mapped bone) aims
+    where its source aims, turned by the rest rotation between the first bones of the two chains (the top copy
+    and its source: the finger spread), so every copied finger keeps its spread and takes the source's shape
+    (straight fingers for CMU's straight rest hand, whatever each finger's own rest curl)."""
     H, Tl = target.tpose_points()
     eng = skeleton.rest_positions()
     idx = target.index
     by_bone = {idx[b]: JOINT_INDEX[j] for b, j in mapping.items()}
+    copy_of = {idx[c]: idx[s] for c, s in (copies or {}).items()}
     C = target.tpose.copy()
+    aim = {}  # mapped bone -> (its aim in the T-pose, the engine's rest direction, the descendant aimed at)
 
     def chain(j):
         out, c = [], MAIN_CHILD.get(JOINTS[j])
@@ -301,7 +353,38 @@ def _alignment(target: TargetSkeleton, mapping: dict, skeleton) -> np.ndarray:
             last = below[-1] if below else j
             e_dir = eng[last] + skeleton.bone_vectors[last] - eng[j]
         C[b] = swing(t_dir, e_dir) @ target.tpose[b]
+        aim[b] = (t_dir, e_dir, found)
+
+    t_copy = {}
+    for c, s in copy_of.items():  # a copy aims at its counterpart of what its source aims at, else along itself
+        t_copy[c] = Tl[c] - H[c]
+        found = aim[s][2] if s in aim else None
+        if found is not None:
+            stack = list(target.children(c))
+            while stack:
+                k = stack.pop(0)
+                if copy_of.get(k) == found:
+                    t_copy[c] = H[k] - H[c]
+                    break
+                stack += target.children(k)
+    for c, s in copy_of.items():
+        if s not in aim:  # (a copy of the root bone: the same alignment)
+            C[c] = C[s]
+            continue
+        top = c
+        while target.parents[top] in copy_of:
+            top = target.parents[top]
+        s0 = copy_of[top]
+        spread = swing(aim[s0][0], t_copy[top]) if s0 in aim else np.eye(3)
+        C[c] = swing(t_copy[c], spread @ aim[s][1]) @ target.tpose[c]
     return C
+
+
+def has_finger_motion(motion, side: str, tol: float = 1e-5) -> bool:
+    """True when the take moves the engine's hand, fingers or thumb joints (``FINGER_JOINTS``) of ``side``
+    ("l"/"r", either case); a source without finger joints leaves them at identity all through."""
+    rows = [JOINT_INDEX[side.lower() + j] for j in FINGER_JOINTS]
+    return bool(len(motion) and np.abs(motion.rotvecs[:, rows]).max() > tol)
 
 
 def _is_ancestor(target: TargetSkeleton, a: int, b: int) -> bool:
@@ -314,32 +397,44 @@ def _is_ancestor(target: TargetSkeleton, a: int, b: int) -> bool:
 
 
 def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "auto", root_motion: str | None = None,
-             root_bone: str | None = None) -> RetargetResult:
+             root_bone: str | None = None, copies: dict | None = None) -> RetargetResult:
     """Bone rotations (and root location) that put ``target`` in the poses of an engine ``motion``.
 
+    ``bone_map``: a :class:`BoneMap` (resolved on the target's bone names, its copies too) or a resolved
+    {armature bone: engine joint}; ``copies``: {armature bone: the mapped armature bone it copies (it follows
+    that bone's engine joint, aimed with its own rest spread: see the module notes)} (default: the BoneMap's,
+    none for a plain dict).  A side whose take never moves the engine's finger joints keeps its fingers at rest.
     ``root_motion``: "none" (the bone mapped to the engine root carries all of the motion), "ground"
     (``root_bone``, a bone above it, carries the ground-plane translation and heading) or None: the
     bone map's default ("ground" for the Unreal preset when the armature has its root bone)."""
     if isinstance(bone_map, BoneMap):
         mapping, missing = bone_map.resolve(target.names)
+        if copies is None:
+            copies = bone_map.resolve_copies(target.names)
         if root_bone is None:
             root_bone = bone_map.resolve_root_bone(target.names)
         if root_motion is None:
             root_motion = bone_map.root_motion if root_bone is not None else "none"
     else:
         mapping = dict(bone_map)
+    copies = dict(copies or {})
     root_motion = (root_motion or "none").lower()
     if root_motion not in ROOT_MOTION_MODES:
         raise KinectSynthError(f"root motion must be one of {', '.join(ROOT_MOTION_MODES)}, not {root_motion!r}")
-    unknown = [b for b in mapping if b not in target.index]
+    unknown = [b for b in list(mapping) + list(copies) if b not in target.index]
     if unknown:
         raise KinectSynthError(f"bone map names bones the armature lacks: {', '.join(unknown[:6])}")
+    bad = [f"{c} -> {s}" for c, s in copies.items() if s not in mapping or c in mapping]
+    if bad:
+        raise KinectSynthError(f"a copied bone must be a mapped bone and a copy not mapped itself: "
+                               f"{', '.join(bad[:6])}")
     roots = [b for b, j in mapping.items() if j == "root"]
     if not roots:
         raise KinectSynthError("the bone map has no bone for the engine root")
     idx = target.index
     root_b = min((idx[b] for b in roots))
     by_bone = {idx[b]: JOINT_INDEX[j] for b, j in mapping.items()}
+    copy_of = {idx[c]: idx[s] for c, s in copies.items()}
     motion_b = None
     if root_motion == "ground":
         if not root_bone or root_bone not in idx:
@@ -350,9 +445,9 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
         if not _is_ancestor(target, motion_b, root_b):
             raise KinectSynthError(f"root motion bone {root_bone!r} is not above {target.names[root_b]!r} "
                                    f"in {target.name!r}: moving it would not move the body")
-        if motion_b in by_bone:
+        if motion_b in by_bone or motion_b in copy_of:
             raise KinectSynthError(f"root motion bone {root_bone!r} is also mapped to engine joint "
-                                   f"{JOINTS[by_bone[motion_b]]!r}")
+                                   f"{JOINTS[by_bone.get(motion_b, by_bone.get(copy_of.get(motion_b)))]!r}")
 
     if scale == "auto":
         lt = target.leg_length(mapping)
@@ -360,7 +455,12 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
     scale = float(scale)
 
     _, G = motion.skeleton.fk(motion.root_pos, motion.rotvecs, return_rotations=True)
-    C = _alignment(target, mapping, motion.skeleton)
+    C = _alignment(target, mapping, motion.skeleton, copies)
+    # a side whose take has no finger motion keeps its finger bones at rest relative to the hand (not
+    # straightened onto the engine's rest fingers): they and their copies follow their parents
+    still = {JOINT_INDEX[s + j] for s in "lr" if not has_finger_motion(motion, s) for j in FINGER_JOINTS}
+    moving = {b: j for b, j in by_bone.items() if j not in still}
+    copy_of = {c: s for c, s in copy_of.items() if s in moving}
     T, B = len(motion), len(target.names)
     yaw = None
     if motion_b is not None:  # the heading of the body, continuous over time (no wrap at +-180 degrees)
@@ -368,8 +468,11 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
     g = np.empty((T, B, 3, 3))
     active = np.zeros(B, dtype=bool)  # bones at or below a mapped bone
     for b, p in enumerate(target.parents):
-        if b in by_bone:
-            g[:, b] = G[:, by_bone[b]] @ C[b]
+        if b in moving:
+            g[:, b] = G[:, moving[b]] @ C[b]
+            active[b] = True
+        elif b in copy_of:  # the source's engine joint, with the copy's own alignment
+            g[:, b] = G[:, moving[copy_of[b]]] @ C[b]
             active[b] = True
         elif b == motion_b:
             g[:, b] = yaw_matrix(yaw)
