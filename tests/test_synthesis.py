@@ -169,3 +169,41 @@ def test_live_puts_a_sensor_take_on_the_floor(db, clip):
             pelvis = np.median([p.root_pos[2] for p in poses[35:]])
             assert abs(pelvis - np.median(clip.root_pos[35:, 2])) < 0.06
     assert fits["levelled"] < 0.5 * fits["raw"]
+
+
+def _twist_swings(motion):
+    """Mean turn of the forearms' twist (the wrist joints: the sensor sees no roll) per frame, degrees."""
+    from kinect_synth_addon.core.naming import JOINT_INDEX
+    from kinect_synth_addon.core.rotations import rotvec_to_matrix
+
+    out = []
+    for name in ("lwrist", "rwrist"):
+        R = rotvec_to_matrix(motion.rotvecs[:, JOINT_INDEX[name]])
+        tr = np.einsum("tij,tij->t", R[1:], R[:-1])
+        out.append(np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))))
+    return float(np.mean(out))
+
+
+def test_what_the_sensor_does_not_hold_does_not_swing(db, graph):
+    """A real Kinect take: its wrist and hand joints fix neither forearm's roll, and the database's
+    neighbours disagree on it. With the paper's constant-velocity smoothness the roll swung back and
+    forth (with the default database: +-60 degrees within a few frames, 10 degrees a frame or more on
+    a quarter of the frames of a bake); the damped prediction holds it."""
+    from kinect_synth_addon.core.control import calibrate_performer, level_to_floor, resample_signal
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    from conftest import require_data
+
+    seq = resample_signal(load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt")), 30.0)
+    seq = level_to_floor(seq, db)
+    seq = seq.__class__(seq.timestamps[:450], seq.positions[:450], seq.confidence[:450], seq.joint_names, seq.source)
+    perf = calibrate_performer(seq, db, KINECT_V1_JOINTS, frames=40)
+    swings = {}
+    for b in (1.0, 0.5):
+        syn = Synthesizer(db, joints=KINECT_V1_JOINTS, performer=perf, graph=graph, predict_velocity=b)
+        out = syn.run(seq, smooth=True)
+        swings[b] = _twist_swings(out)
+        assert np.nanmean(out.meta["fit_cm"]) < 6.0
+    assert swings[0.5] < 1.5  # degrees per frame (measured 0.9 here; 2.6 with constant velocity)
+    assert swings[0.5] < 0.5 * swings[1.0]
+    assert Synthesizer(db).params.predict_velocity == 0.5

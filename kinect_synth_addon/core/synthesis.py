@@ -10,8 +10,9 @@ Per frame (method.md):
    to the targets gives heading and position.
 4. ``nn``: the nearest pose; ``lwr``: the kernel-weighted mean of the k;
    ``local``: a weighted local PCA of the k, then a Gauss-Newton solve of
-   control error + smoothness ``|q_t - 2q_{t-1} + q_{t-2}|^2`` + a prior within
-   the local model, warm-started from the previous frame.  ``solve="soft"``
+   control error + smoothness ``|q_t - q_{t-1} - b (q_{t-1} - q_{t-2})|^2`` (the
+   paper's second difference at b = 1; b = 0.5 damps what the signal does not
+   hold) + a prior within the local model, warm-started from the previous frame.  ``solve="soft"``
    (default) solves all DOFs with the local model as a Gaussian prior;
    ``solve="hard"`` keeps the paper's hard constraint ``q = mean + U w``.
 """
@@ -78,8 +79,10 @@ class SynthesisParams:
     lwr_kernel_scale: float = 1.0  # the LWR baseline's (its best setting, measured)
     sigma_control_cm: float = 1.5  # control term: expected target noise
     robust_cm: float = 12.0  # residuals beyond this are down-weighted (outliers)
-    smooth_rot_deg: float = 6.0  # smoothness: expected second difference per frame
+    smooth_rot_deg: float = 6.0  # smoothness: expected deviation per frame from the prediction ...
     smooth_pos_cm: float = 1.5
+    predict_velocity: float = 0.5  # ... around the previous pose + this x its last change (1: constant velocity;
+    # less damps the DOFs the signal does not hold, e.g. forearm twist, which otherwise swing; measured)
     prior_scale: float = 1.0  # weight of the local model prior
     prior_floor_scale: float = 0.3  # soft prior floor: this x each joint's database-wide spread ...
     prior_floor_deg: float = 0.1  # ... plus this isotropic floor (small: DOFs a joint never uses stay put)
@@ -481,7 +484,7 @@ class Synthesizer:
         pred = None
         if len(hist) == 2:
             h0 = _same_branch(hist[0], hist[1])
-            pred = 2.0 * hist[1] - h0
+            pred = hist[1] + p.predict_velocity * (hist[1] - h0)
         elif len(hist) == 1:
             pred = hist[0]
             S = S * 0.25
