@@ -71,7 +71,8 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
         items=[("AUTO", "Auto", "The bone map's default: on for the Unreal mannequin when it has its 'root' bone"),
                ("NONE", "Off", "The pelvis carries all of the motion; a ground-level root bone stays put"),
                ("GROUND", "Ground", "The ground-level root bone carries the ground-plane translation and the "
-                                    "heading (yaw); the pelvis its height and tilt relative to it")],
+                                    "heading (yaw); the pelvis its height and tilt relative to it (on a "
+                                    "Rigify rig's controls: its 'root' control, the torso the rest)")],
         default="AUTO", description="Game-style root motion on a rig with a ground-level root bone")
     bake_onto: EnumProperty(
         name="Bake Onto",
