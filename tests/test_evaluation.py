@@ -49,6 +49,20 @@ def test_holdout_split():
         split_holdout([root], "zz")
 
 
+def test_bandai_clips_are_one_performer_per_dataset():
+    """Bandai Namco aligned its actors' proportions to one figure per dataset (every clip of a
+    dataset has the same skeleton), so a held-out style is calibrated as one performer."""
+    from kinect_synth_addon.core.catalog import actor_of
+    from kinect_synth_addon.core.motion import load_motion
+
+    files = sorted(require_data("mocap", "bandai", "dataset-2", "data").glob("*.bvh"))
+    assert {actor_of(f) for f in files} == {"bandai-dataset-2"}
+    a, b = load_motion(files[0]).skeleton, load_motion(files[-1]).skeleton
+    assert abs(a.offsets - b.offsets).max() < 1e-9
+    assert actor_of("HDM_bk_01-01_01_120.amc") == "bk" and actor_of("35_01.amc") == "35"
+    assert actor_of("my_take.bvh") == "my_take"
+
+
 def test_evaluate_script(tmp_path):
     files = hdm05_files(("bd", "mm"), patterns=("*squat*", "*jog*"), per_pattern=2)
     test = held_out_clips()[0]

@@ -76,7 +76,8 @@ def file_class(path) -> str:
 
 
 def actor_of(path) -> str:
-    """The performer of a clip: HDM05 actor (``bk``) or CMU subject (``35``)."""
+    """The performer of a clip: HDM05 actor (``bk``), CMU subject (``35``) or Bandai Namco figure
+    (``bandai-dataset-2``: its actors' proportions are aligned to one skeleton per dataset)."""
     stem = Path(path).stem
     m = re.match(r"^HDM_([A-Za-z]+)_", stem)
     if m:
@@ -84,4 +85,7 @@ def actor_of(path) -> str:
     m = re.match(r"^(\d+)_\d+", stem)
     if m:
         return m.group(1)
+    m = re.match(r"^(dataset-\d+)_[a-z-]+_[a-z-]+_\d+$", stem)
+    if m:  # Bandai Namco: three actors, their proportions aligned to one figure per dataset
+        return f"bandai-{m.group(1)}"
     return stem
