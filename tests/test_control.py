@@ -229,3 +229,39 @@ def test_pelvis_calibration_puts_the_hips_where_the_sensor_has_them(default_db):
     # calibrated: near the sensor's height (in the pelvis' frame, which leans a little in the poses)
     assert abs(cal.offsets[j, 2] - vz) < 0.5 * abs(plain.offsets[j, 2] - vz)
     assert np.allclose(cal.offsets[JOINT_INDEX["ltibia"]], plain.offsets[JOINT_INDEX["ltibia"]])  # thigh untouched
+
+
+def test_calibration_starts_from_the_library_that_explains_the_signal(tmp_path):
+    """Six points cannot tell a stoop from a short spine. A database of two libraries (HDM05 and
+    Bandai Namco, whose actors share one figure) calibrates from each library's skeleton too and
+    keeps the body the local model fits best: for a held-out Bandai style that is Bandai's figure,
+    and the elderly walk's stoop no longer comes out as a short spine."""
+    from kinect_synth_addon.core.database import MotionDatabase
+    from kinect_synth_addon.core.naming import JOINT_INDEX
+
+    from conftest import require_data
+    from engine_data import hdm05_files
+
+    bandai = sorted(require_data("mocap", "bandai", "dataset-2", "data").glob("*.bvh"))
+    db_files = hdm05_files(("bd", "dg", "mm"), per_pattern=2) + [
+        f for f in bandai if "walk_" in f.name and "elderly" not in f.name][::2]
+    db = MotionDatabase.load_or_build(db_files, cache=tmp_path)
+    assert set(db.clip_origins) == {"bandai", "cmu"}
+    test = [load_motion(f) for f in bandai if "walk_elderly" in f.name][:3]
+    seqs = [control_signal_from_motion(m) for m in test]
+    seq = SkeletonSequence(np.concatenate([s.timestamps for s in seqs]), np.concatenate([s.positions for s in seqs]),
+                           np.concatenate([s.confidence for s in seqs]))
+
+    def spine(s):
+        return sum(np.linalg.norm(s.offsets[JOINT_INDEX[j]]) for j in ("upperback", "thorax", "lowerneck"))
+
+    truth = spine(test[0].skeleton)
+    cal = calibrate_performer(seq, db, frames=40)
+
+    assert cal.meta["template"] == "bandai mean"
+    assert set(cal.meta["template_fit_cm"]) == {"database mean", "bandai mean", "cmu mean"}
+    assert min(cal.meta["template_fit_cm"].values()) == cal.meta["template_fit_cm"]["bandai mean"]
+    plain = calibrate_performer(seq, db, frames=40, templates=False)
+    assert "template" not in plain.meta
+    assert abs(spine(cal) - truth) < 0.03
+    assert abs(spine(cal) - truth) < 0.5 * abs(spine(plain) - truth)

@@ -178,7 +178,7 @@ def fit_segment_lengths(skel: Skeleton, seq: SkeletonSequence, joints, bounds=(0
 def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: Skeleton | None = None,
                         frames: int = 90, schedule=("nn", "nn", "local", "local"), ridge: float = 0.05,
                         bounds=(0.75, 1.33), marker_rounds: int = 0, max_marker_cm: float = 8.0,
-                        lengths: bool = False, pelvis: bool = True) -> Skeleton:
+                        lengths: bool = False, pelvis: bool = True, templates: bool = True) -> Skeleton:
     """Estimate the performer's proportions from their signal.
 
     Alternates (as Chai & Hodgins calibrate their virtual markers): replay the
@@ -198,14 +198,48 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
     takes the sensor's own median length over the take, measured directly
     rather than through synthesized poses; the bone-group regression then
     only runs for groups no segment measures (the paper's six points).
-    """
-    from .synthesis import Synthesizer
 
-    joints = tuple(joints)
-    if "HipCenter" not in joints:
-        raise KinectSynthError("calibration needs HipCenter (the pelvis) in the joint set; "
-                               "give the performer's skeleton instead")
-    ref = reference if reference is not None else db.reference_skeleton()
+    Without a ``reference``, and with ``templates``, a database of several
+    libraries (:attr:`MotionDatabase.clip_origins`) calibrates from each
+    library's mean skeleton as well as from the mean of all, and keeps the
+    body the local model fits the calibration frames best with (a multi-start
+    fit of the same objective, :func:`_calibration_fit`; six points cannot
+    tell a stoop from a short spine, a library's own proportions often can).  ``meta["template"]`` names the one kept, ``meta["template_fit_cm"]``
+    gives each one's fit.
+    """
+    cands = [(None, reference)] if reference is not None else library_templates(db) if templates else [(None, None)]
+    if len(cands) == 1:
+        return _calibrate(seq, db, joints, cands[0][1], frames, schedule, ridge, bounds, marker_rounds,
+                          max_marker_cm, lengths, pelvis)
+    best, fits = None, {}
+    for name, ref in cands:
+        skel = _calibrate(seq, db, joints, ref, frames, schedule, ridge, bounds, marker_rounds, max_marker_cm,
+                          lengths, pelvis)
+        fits[name] = _calibration_fit(seq, db, joints, skel, frames)
+        if best is None or fits[name] < best[0]:
+            best = (fits[name], name, skel)
+    skel = best[2]
+    skel.meta = {**skel.meta, "template": best[1], "template_fit_cm": fits}
+    return skel
+
+
+def library_templates(db) -> list:
+    """[(name, skeleton)]: the database's mean skeleton, then, when its clips come from several
+    libraries, each library's mean skeleton (over its distinct skeletons)."""
+    from .skeleton import mean_skeleton
+
+    out = [("database mean", db.reference_skeleton())]
+    origins = list(getattr(db, "clip_origins", None) or [])
+    if len(set(origins)) > 1:
+        per = {}
+        for o, k in zip(origins, np.asarray(db.clip_skeleton)):
+            per.setdefault(o, set()).add(int(k))
+        for o in sorted(per):
+            out.append((f"{o} mean", mean_skeleton([db.skeletons[k] for k in sorted(per[o])], f"{o}-mean")))
+    return out
+
+
+def _calibration_frames(seq, joints, frames):
     cols = select_joints(seq.joint_names, joints)
     P = seq.positions[:, cols]
     C = seq.confidence[:, cols]
@@ -213,9 +247,37 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
     good = np.flatnonzero((C > 0.9).all(axis=1) & finite)
     if len(good) < 5:  # sensors that never say "tracked" (MSR Action3D's scores): take what they give
         good = np.flatnonzero((C >= 0.5).all(axis=1) & finite)
-    if len(good) < 5:
+    pick = good[np.linspace(0, len(good) - 1, min(frames, len(good))).astype(int)] if len(good) >= 5 else good[:0]
+    return P, C, pick
+
+
+def _calibration_fit(seq, db, joints, skel, frames) -> float:
+    """Mean distance (cm) of the local model's control joints from the signal on the calibration
+    frames, each synthesized on its own: what the calibration minimises, so comparing it across
+    starting skeletons makes the calibration a multi-start fit."""
+    from .synthesis import Synthesizer
+
+    _, _, pick = _calibration_frames(seq, tuple(joints), frames)
+    syn = Synthesizer(db, joints=joints, method="local", performer=skel, use_graph=False)
+    fits = []
+    for i in pick:
+        syn.reset()
+        fits.append(syn.step(seq.frame(int(i))).fit_cm)
+    return float(np.nanmean(fits)) if fits else float("inf")
+
+
+def _calibrate(seq, db, joints, reference, frames, schedule, ridge, bounds, marker_rounds, max_marker_cm,
+               lengths, pelvis):
+    from .synthesis import Synthesizer
+
+    joints = tuple(joints)
+    if "HipCenter" not in joints:
+        raise KinectSynthError("calibration needs HipCenter (the pelvis) in the joint set; "
+                               "give the performer's skeleton instead")
+    ref = reference if reference is not None else db.reference_skeleton()
+    P, C, pick = _calibration_frames(seq, joints, frames)
+    if len(pick) < 5:
         return ref
-    pick = good[np.linspace(0, len(good) - 1, min(frames, len(good))).astype(int)]
     ip = joints.index("HipCenter")
     skel, scales, groups = ref, {}, None
     seg_factors = {}
@@ -238,7 +300,9 @@ def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: 
         b = np.concatenate(rows_b)
         G = A.shape[1]
         lam = ridge * np.trace(A.T @ A) / G
-        s = np.clip(np.linalg.solve(A.T @ A + lam * np.eye(G), A.T @ b + lam * np.ones(G)), *bounds)
+        a1 = A.sum(axis=1)  # the ridge keeps the reference's proportions, not its size
+        s0 = float(np.clip(a1 @ b / max(a1 @ a1, 1e-12), *bounds))
+        s = np.clip(np.linalg.solve(A.T @ A + lam * np.eye(G), A.T @ b + lam * s0 * np.ones(G)), *bounds)
         scales = dict(zip(groups, s))
         skel = ref.scaled(scales, name="performer")
         if lengths:
