@@ -107,7 +107,10 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
               "settings": {"joints": list(joints), "noise_cm": noise_cm, "dropout": dropout, "outliers": outliers,
                            "seed": seed, "fps": fps, "solve": solve, "calibrate": calibrate,
                            "use_graph": use_graph, "offline": offline, "lag": lag, "database_frames": len(db), "database_clips": db.n_clips,
-                           "test_files": [str(c[0]) for c in clips], **options}}
+                           "test_files": [str(c[0]) for c in clips], **options},
+              "performers": {a: {"height_m": float(sk.height()), "template": sk.meta.get("template"),
+                                 "template_fit_cm": sk.meta.get("template_fit_cm"),
+                                 "scales": sk.meta.get("scales")} for a, sk in perf_skel.items()}}
     for method in methods:
         rows = []
         lat = []
