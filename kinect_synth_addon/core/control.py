@@ -251,14 +251,28 @@ def _calibration_frames(seq, joints, frames):
     return P, C, pick
 
 
+# The calibration's own solve settings, fixed so that it does not move with the synthesis tuning: a
+# looser control term than the synthesis default keeps "how well does this body let the local model
+# reach the signal" discriminating (with a tight one every body reaches it and the multi-start picks
+# at random: measured, held-out Bandai elderly MPJPE 0.42x -> 0.90x NN), and each calibration frame is
+# solved on its own with the database-wide prior (no history, no coverage estimate).
+CALIBRATION_SOLVE = dict(use_graph=False, sigma_control_cm=1.5, coverage_cm=0.0, floor_per_origin=False)
+
+
+def _frame_solver(db, joints, method, skel):
+    """A synthesizer for calibration frames, each solved on its own (reset before each)."""
+    from .synthesis import Synthesizer
+
+    return Synthesizer(db, joints=joints, method=method, performer=skel, **CALIBRATION_SOLVE)
+
+
 def _calibration_fit(seq, db, joints, skel, frames) -> float:
     """Mean distance (cm) of the local model's control joints from the signal on the calibration
     frames, each synthesized on its own: what the calibration minimises, so comparing it across
     starting skeletons makes the calibration a multi-start fit."""
-    from .synthesis import Synthesizer
 
     _, _, pick = _calibration_frames(seq, tuple(joints), frames)
-    syn = Synthesizer(db, joints=joints, method="local", performer=skel, use_graph=False)
+    syn = _frame_solver(db, joints, "local", skel)
     fits = []
     for i in pick:
         syn.reset()
@@ -268,7 +282,6 @@ def _calibration_fit(seq, db, joints, skel, frames) -> float:
 
 def _calibrate(seq, db, joints, reference, frames, schedule, ridge, bounds, marker_rounds, max_marker_cm,
                lengths, pelvis):
-    from .synthesis import Synthesizer
 
     joints = tuple(joints)
     if "HipCenter" not in joints:
@@ -284,7 +297,7 @@ def _calibrate(seq, db, joints, reference, frames, schedule, ridge, bounds, mark
     if lengths:
         skel, seg_factors = fit_segment_lengths(ref, seq, joints)
     for method in (schedule if len(seg_factors) < len(KINECT_SEGMENTS) else ()):
-        syn = Synthesizer(db, joints=joints, method=method, performer=skel, use_graph=False)
+        syn = _frame_solver(db, joints, method, skel)
         rows_A, rows_b = [], []
         for i in pick:
             syn.reset()  # each calibration frame on its own: global search, heading from the data
@@ -329,12 +342,11 @@ def _fit_pelvis(seq, db, joints, skel, pick, P, C, min_frames: int = 5):
     becomes the median, in the pelvis' frame of the synthesized calibration poses, of the
     sensor's vector between the two joints (a Kinect's hips sit higher and wider than a mocap
     skeleton's hip joints; the thighs then start there, with the sensor's thigh length)."""
-    from .synthesis import Synthesizer
 
     todo = [r for r in RIGID_OFFSETS if r[1] in joints and r[2] in joints]
     if not todo:
         return skel
-    syn = Synthesizer(db, joints=joints, method="local", performer=skel, use_graph=False)
+    syn = _frame_solver(db, joints, "local", skel)
     vec = {r[0]: [] for r in todo}
     for i in pick:
         syn.reset()
@@ -364,11 +376,10 @@ def _marker_round(seq, db, joints, skel, pick, P, C, max_len):
     """Virtual markers: the median offset, in each joint's frame, of the sensor joint from the
     synthesized body's point for it, added to the current markers (bounded in length)."""
     from .skeleton import sensor_specs
-    from .synthesis import Synthesizer
 
     specs = sensor_specs(joints)
     cur = skel.marker_offsets(joints)
-    syn = Synthesizer(db, joints=joints, method="local", performer=skel, use_graph=False)
+    syn = _frame_solver(db, joints, "local", skel)
     res = [[] for _ in joints]
     for i in pick:
         syn.reset()

@@ -65,6 +65,7 @@ class _CV:
         self.b = np.zeros(C)
         self.c = np.full(C, self.BIG)
         self.seen = np.zeros(C, dtype=bool)
+        self.loglik = np.zeros(C)  # of the innovations so far (what :func:`fit_accel` maximises)
 
     def predict(self):
         q00, q01, q11 = self.q
@@ -88,6 +89,7 @@ class _CV:
             s = a + self.R
             k0, k1 = a / s, b / s
             r = np.where(upd, z - self.x, 0.0)
+            self.loglik -= np.where(upd, 0.5 * (np.log(s) + r * r / s), 0.0)
             self.x = np.where(upd, self.x + k0 * r, self.x)
             self.v = np.where(upd, self.v + k1 * r, self.v)
             self.a = np.where(upd, (1 - k0) * a, a)
@@ -115,6 +117,26 @@ def _rts_back(filt, pred, smoothed_next):
     nb = b + G00 * (G10 * da + G11 * db) + G01 * (G10 * db + G11 * dc)
     nc = c + G10 * (G10 * da + G11 * db) + G11 * (G10 * db + G11 * dc)
     return x + G00 * dx + G01 * dv, v + G10 * dx + G11 * dv, na, nb, nc
+
+
+def fit_accel(z: np.ndarray, noise, grid, pool: int = 1) -> np.ndarray:
+    """Per channel of ``z`` (T, C), the process noise (std of the change of velocity per
+    frame) among ``grid`` under which the data is most likely, given the measurement noise
+    ``noise`` (scalar or per channel): how fast the motion really changes, so a run is not
+    smoothed like a walk.  Channels are pooled in consecutive groups of ``pool``."""
+    z = np.asarray(z, dtype=np.float64)
+    T, C = z.shape
+    grid = np.asarray(grid, dtype=np.float64)
+    G = len(grid)
+    kf = _CV(C * G, np.tile(np.broadcast_to(noise, (C,)), G), np.repeat(grid, C))
+    zz = np.tile(z, (1, G))
+    ok = np.ones(C * G, dtype=bool)
+    for t in range(T):
+        if t > 0:
+            kf.predict()
+        kf.update(zz[t], ok)
+    ll = kf.loglik.reshape(G, C // pool, pool).sum(axis=2)
+    return np.repeat(grid[np.argmax(ll, axis=0)], pool)
 
 
 def rts_smooth(z: np.ndarray, ok: np.ndarray, noise, accel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -234,11 +256,13 @@ def _short_gaps(ok: np.ndarray, max_gap: int) -> np.ndarray:
 
 def smooth_poses(root: np.ndarray, rotvecs: np.ndarray, accel_deg: float = 0.6, accel_cm: float = 0.5,
                  bypass_deg: float = 0.05, noise_deg: float | None = None,
-                 noise_cm: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 noise_cm: float | None = None, accel_grid_deg=None) -> tuple[np.ndarray, np.ndarray]:
     """Zero-phase smoothing of synthesized poses: root (T, 3) metres, rotvecs (T, J, 3).
 
     Rotations are smoothed as sign-aligned unit quaternions (re-normalised),
-    with the noise estimated per joint; returns (root, rotvecs)."""
+    with the noise estimated per joint (or ``noise_deg``), and the process noise ``accel_deg``
+    or, with ``accel_grid_deg``, per joint the likeliest of those figures (:func:`fit_accel`);
+    returns (root, rotvecs)."""
     root = np.asarray(root, dtype=np.float64)
     rv = np.asarray(rotvecs, dtype=np.float64)
     T, J, _ = rv.shape
@@ -253,6 +277,9 @@ def smooth_poses(root: np.ndarray, rotvecs: np.ndarray, accel_deg: float = 0.6, 
     if noise_deg is not None:
         s = np.full(J, np.radians(noise_deg) / 2.0)
     accel_q = np.radians(accel_deg) / 2.0
+    if accel_grid_deg is not None:  # per joint, the likeliest of these (pooled over its 4 components)
+        accel_q = fit_accel(z, np.repeat(np.maximum(s, 1e-9), 4), np.radians(np.asarray(accel_grid_deg)) / 2.0,
+                            pool=4)
     sm, _ = rts_smooth(z, okz, np.repeat(np.maximum(s, 1e-9), 4), accel_q)
     sm = sm.reshape(T, J, 4)
     keep = s == 0.0

@@ -70,6 +70,7 @@ class Pose:
     fit_cm: float = float("nan")  # mean distance of the synthesized control joints to the targets
     tracked: int = 0
     used_global: bool = False
+    prior_trust: float = 1.0  # the local model prior's weight this frame (see SynthesisParams.coverage_cm)
 
 
 @dataclass
@@ -77,15 +78,19 @@ class SynthesisParams:
     k: int = 24  # neighbours for LWR and the local model
     kernel_scale: float = 0.2  # local model kernel bandwidth: this x the median squared feature distance of the k
     lwr_kernel_scale: float = 1.0  # the LWR baseline's (its best setting, measured)
-    sigma_control_cm: float = 1.5  # control term: expected target noise
+    sigma_control_cm: float = 1.0  # control term: expected target noise (1.5 before: 1.0 is better clean and noisy, measured)
     robust_cm: float = 12.0  # residuals beyond this are down-weighted (outliers)
     smooth_rot_deg: float = 6.0  # smoothness: expected deviation per frame from the prediction ...
     smooth_pos_cm: float = 1.5
     predict_velocity: float = 0.5  # ... around the previous pose + this x its last change (1: constant velocity;
     # less damps the DOFs the signal does not hold, e.g. forearm twist, which otherwise swing; measured)
-    prior_scale: float = 1.0  # weight of the local model prior
+    prior_scale: float = 1.0  # weight of the local model prior ...
+    coverage_cm: float = 8.0  # ... times (this / the nearest examples' fit)^2, between 1 and coverage_max: where the
+    coverage_max: float = 3.0  # database holds poses close to the performer's (its fit running over coverage_frames),
+    coverage_frames: float = 60.0  # its local model is trusted more; a thinly covered performer keeps 1 (0: off)
     prior_floor_scale: float = 0.3  # soft prior floor: this x each joint's database-wide spread ...
     prior_floor_deg: float = 0.1  # ... plus this isotropic floor (small: DOFs a joint never uses stay put)
+    floor_per_origin: bool = True  # ... the spread within the neighbours' library when they all come from one
     pca_energy: float = 0.97  # local PCA: variance kept (hard solve)
     yaw_sigma_deg: float = 90.0  # the prior does not pin heading
     iterations: int = 2  # Gauss-Newton steps (a third changes nothing measurable)
@@ -105,7 +110,9 @@ class SynthesisParams:
     smooth_signal_accel_cm: float = 0.5  # the targets' expected change of velocity per frame
     smooth_pose_deg: float = 2.0  # the poses: per-frame wobble removed (measured: 1-3 all help) ...
     smooth_pose_cm: float = 0.7  # ... and of the root
-    smooth_pose_accel_deg: float = 0.6  # the poses' expected change of angular velocity per frame
+    smooth_pose_accel_deg: float = 0.6  # the poses' expected change of angular velocity per frame ...
+    smooth_pose_accel_fit: tuple = (0.3, 0.6, 1.2, 2.4, 4.8, 9.6)  # ... or, per joint, the likeliest of these
+    # given the take (a run's knees change faster than a walk's; empty: the fixed figure)
     smooth_refit_deg: float = 6.0  # then a step back onto the (smoothed) targets, each DOF held this close (0: off)
     smooth_refit_cm: float = 1.0  # ... and the root
     smooth_refit_again: float = 0.5  # then smooth again, this x as strongly (0: not)
@@ -163,23 +170,57 @@ class Synthesizer:
 
     def _prior_floor(self) -> np.ndarray:
         """Inverse of the soft prior's floor covariance: per joint, a share of the joint's 3x3
-        covariance over the database, plus a small isotropic part; loose on the root's ground position."""
+        covariance over the database, plus a small isotropic part; loose on the root's ground position.
+
+        Also per library (clip origin), in ``self._origin_floor_inv``: a library whose skeleton
+        lacks a joint (Bandai's one spine joint is spread over our three; it has no neck
+        rotations) never moves that DOF on its own, so near its poses the floor holds it too."""
         p = self.params
-        X = self._db_poses
-        if len(X) > 50000:
-            X = X[np.random.default_rng(0).choice(len(X), 50000, replace=False)]
-        X = X.astype(np.float64).reshape(len(X), N_JOINTS, 3)
-        Xc = X - X.mean(axis=0)
-        cov = np.einsum("nja,njb->jab", Xc, Xc) / max(len(X) - 1, 1)
-        iso = np.radians(p.prior_floor_deg) ** 2
-        blocks = p.prior_floor_scale ** 2 * cov + iso * np.eye(3)
+        db = self.db
+        n_frames = (db.clip_stops - db.clip_starts) if len(db.clip_starts) else np.array([len(db)])
+        origins = list(db.clip_origins) if len(db.clip_origins) == len(db.clip_starts) else []
+        names = sorted(set(origins))
+        frame_origin = np.repeat(np.array([names.index(o) for o in origins], dtype=np.int64), n_frames) \
+            if len(names) > 1 and p.floor_per_origin else np.zeros(len(db), dtype=np.int64)
+        self._frame_origin = frame_origin
+        rng = np.random.default_rng(0)
+
+        def blocks_of(rows):
+            if len(rows) > 50000:
+                rows = rng.choice(rows, 50000, replace=False)
+            X = self._db_poses[np.sort(rows)].astype(np.float64).reshape(len(rows), N_JOINTS, 3)
+            Xc = X - X.mean(axis=0)
+            cov = np.einsum("nja,njb->jab", Xc, Xc) / max(len(X) - 1, 1)
+            return p.prior_floor_scale ** 2 * cov + np.radians(p.prior_floor_deg) ** 2 * np.eye(3)
+
+        everything = blocks_of(np.arange(len(db)))
+        n_o = int(frame_origin.max()) + 1 if len(frame_origin) else 1
+        self._origin_blocks = np.array([blocks_of(np.flatnonzero(frame_origin == o)) for o in range(n_o)]) \
+            if n_o > 1 else everything[None]
+        self._origin_floor_inv = [self._floor_matrix(np.linalg.inv(b)) for b in self._origin_blocks]
+        return self._floor_matrix(np.linalg.inv(everything))
+
+    @staticmethod
+    def _floor_matrix(inv_blocks) -> np.ndarray:
         inv = np.zeros((3 + 3 * N_JOINTS, 3 + 3 * N_JOINTS))
         inv[0, 0] = inv[1, 1] = 1.0 / 0.10 ** 2  # root ground position: the rigid fit placed it
         inv[2, 2] = 1.0 / 0.04 ** 2
         for j in range(N_JOINTS):
             a = 3 + 3 * j
-            inv[a:a + 3, a:a + 3] = np.linalg.inv(blocks[j])
+            inv[a:a + 3, a:a + 3] = inv_blocks[j]
         return inv
+
+    def _floor_for(self, idx, w) -> np.ndarray:
+        """The floor precision for a neighbour set: its library's, or, when the neighbours come
+        from several libraries, that of their covariances mixed by the neighbours' weights."""
+        if len(self._origin_floor_inv) == 1:
+            return self._floor_inv
+        o = self._frame_origin[idx]
+        if np.all(o == o[0]):
+            return self._origin_floor_inv[int(o[0])]
+        mass = np.bincount(o, weights=w, minlength=len(self._origin_blocks))
+        mix = np.tensordot(mass / mass.sum(), self._origin_blocks, axes=1)
+        return self._floor_matrix(np.linalg.inv(mix))
 
     def ensure_graph(self, progress=None):
         if self.graph is None and self.params.use_graph:
@@ -194,6 +235,8 @@ class Synthesizer:
         self._prev_fit = None
         self._ref_fit = None
         self._frame_no = 0
+        self._trust = 1.0
+        self._coverage = None  # running (log) nearest-example fit, cm: how well the database covers the performer
         self._filter = TargetFilter(self.params.filter_accel_cm) if self.params.filter_targets else None
 
     def _prepare_jacobian_pairs(self):
@@ -377,6 +420,10 @@ class Synthesizer:
         elif self.method == "lwr":
             rv, root = self._weighted_mean(idx, w)
         else:
+            nn_cm = 100.0 * np.sqrt(d2[0] / max(conf.astype(bool).sum(), 1))
+            lg = np.log(max(nn_cm, 0.1))
+            a = 1.0 / max(p.coverage_frames, 1.0)
+            self._coverage = lg if self._coverage is None else (1 - a) * self._coverage + a * lg
             rv, root, C = self._solve(idx, w, target, conf, h)
         if self._limits is not None:
             rv, changed = self._limits.clamp(rv)  # what reaches the rig stays within the limits
@@ -397,7 +444,8 @@ class Synthesizer:
         self._prev_matches = (self._prev_matches + [seeds])[-2:]
         self._prev_fit = np.sqrt(d2[0] / max(conf.astype(bool).sum(), 1))
         self._frame_no += 1
-        return Pose(root_w, out_rv, float(frame.timestamp), idx, fit * 100.0, int(ok.sum()), used_global)
+        return Pose(root_w, out_rv, float(frame.timestamp), idx, fit * 100.0, int(ok.sum()), used_global,
+                    self._trust if self.method == "local" else 1.0)
 
     def _columns(self, names):
         key = tuple(names)
@@ -481,6 +529,9 @@ class Synthesizer:
         S = np.empty(n)
         S[:3] = 1.0 / (p.smooth_pos_cm / 100.0) ** 2
         S[3:] = 1.0 / np.radians(p.smooth_rot_deg) ** 2
+        self._trust = 1.0
+        if self.solve == "soft" and p.coverage_cm > 0 and self._coverage is not None:
+            self._trust = float(np.clip((p.coverage_cm / np.exp(self._coverage)) ** 2, 1.0, p.coverage_max))
         pred = None
         if len(hist) == 2:
             h0 = _same_branch(hist[0], hist[1])
@@ -493,7 +544,7 @@ class Synthesizer:
             # joint's spread over the whole database (so DOFs a joint never uses stay locked)
             m = int(np.sum(var > 1e-10))
             U = Vt[:m].T
-            Finv = self._floor_inv  # (90, 90) block diagonal
+            Finv = self._floor_for(idx, w)  # (90, 90) block diagonal
             FU = Finv @ U
             core = np.diag(1.0 / var[:m]) + U.T @ FU
             Lam = Finv - FU @ np.linalg.solve(core, FU.T)
@@ -501,6 +552,7 @@ class Synthesizer:
             Lu = Lam @ u
             Lam = Lam - np.outer(Lu, Lu) / (1.0 / yaw_var + u @ Lu)
             Lam *= p.prior_scale
+            Lam *= self._trust
             x = (pred if pred is not None else mu).copy()
             if pred is not None:
                 x[3:] = 0.5 * (pred[3:] + mu[3:])
@@ -615,6 +667,7 @@ class Synthesizer:
         root = np.zeros((T, 3))
         rvs = np.zeros((T, N_JOINTS, 3))
         fits = np.full(T, np.nan)
+        trust = np.ones(T)
         t0 = time.perf_counter()
         live = LiveSmoother(self.step, lag, p, self._limits) if lag > 0 and not smooth else None
         step = live.step if live else self.step
@@ -624,24 +677,28 @@ class Synthesizer:
                 raise KinectSynthError(f"synthesis cancelled at frame {i}")
             for pose in [step(seq.frame(i))] + (live.flush() if live and i == T - 1 else []):
                 if pose is not None:
-                    root[n], rvs[n], fits[n] = pose.root_pos, pose.rotvecs, pose.fit_cm
+                    root[n], rvs[n], fits[n], trust[n] = pose.root_pos, pose.rotvecs, pose.fit_cm, pose.prior_trust
                     n += 1
             if progress and (i % 100 == 0 or i == T - 1):
                 progress((i + 1) / T, f"synthesized {i + 1}/{T}")
         if smooth:
+            # a noisy signal was smoothed before the solve: what it leaves in the poses is not white,
+            # and a fit of the motion's pace would take it for motion (measured on Kinect takes)
+            fit = None if seq.meta.get("smoothed_noise_cm") else (p.smooth_pose_accel_fit or None)
             root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg, noise_deg=p.smooth_pose_deg,
-                                     noise_cm=p.smooth_pose_cm)
+                                     noise_cm=p.smooth_pose_cm, accel_grid_deg=fit)
             if p.smooth_refit_deg > 0 and self.method == "local":  # part of the local model's fit
                 self._refit(seq, root, rvs)
                 if p.smooth_refit_again > 0:  # smooth what the step put back, lighter
                     a = p.smooth_refit_again
                     root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg,
-                                             noise_deg=a * p.smooth_pose_deg, noise_cm=a * p.smooth_pose_cm)
+                                             noise_deg=a * p.smooth_pose_deg, noise_cm=a * p.smooth_pose_cm,
+                                             accel_grid_deg=fit)
             if self._limits is not None:
                 for i in range(T):  # an average of poses within the limits is all but always within them
                     rvs[i] = self._limits.clamp(rvs[i])[0]
         m = Motion(self.performer, seq.fps, root, rvs, f"{self.method}:{seq.source}", seq.source,
-                   {"fit_cm": fits, "seconds": time.perf_counter() - t0, "smoothed": smooth})
+                   {"fit_cm": fits, "prior_trust": trust, "seconds": time.perf_counter() - t0, "smoothed": smooth})
         return m
 
 

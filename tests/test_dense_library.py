@@ -1,0 +1,97 @@
+"""The engine on a library that covers the performer well: the Bandai Namco set holds the same
+actors in other styles, so a held-out style has close neighbours (unlike a held-out HDM05 actor).
+
+Real data: Bandai dataset-2 walks and runs (the "normal" style held out) plus a few HDM05 clips
+through the CMU map, so the database has two libraries."""
+
+import numpy as np
+import pytest
+
+from kinect_synth_addon.core.control import control_signal_from_motion
+from kinect_synth_addon.core.database import MotionDatabase
+from kinect_synth_addon.core.metrics import euler_error
+from kinect_synth_addon.core.motion import load_motion
+from kinect_synth_addon.core.naming import JOINT_INDEX
+from kinect_synth_addon.core.rotations import continuous_quats, rotvec_to_quat
+from kinect_synth_addon.core.smoothing import fit_accel, smooth_poses
+from kinect_synth_addon.core.synthesis import Synthesizer
+
+from conftest import require_data
+from engine_data import held_out_clips, hdm05_files
+
+
+def _bandai():
+    return sorted(require_data("mocap", "bandai", "dataset-2", "data").glob("*.bvh"))
+
+
+@pytest.fixture(scope="module")
+def db(tmp_path_factory):
+    files = [f for f in _bandai() if ("walk_" in f.name or "run_" in f.name) and "normal" not in f.name][::2]
+    files += hdm05_files(("bd", "dg"), per_pattern=2)
+    return MotionDatabase.load_or_build(files, cache=tmp_path_factory.mktemp("dense"))
+
+
+@pytest.fixture(scope="module")
+def held_out():
+    """The held-out style: the first normal walk and run."""
+    names = ("dataset-2_walk_normal_001.bvh", "dataset-2_run_normal_001.bvh")
+    return [load_motion(f) for f in _bandai() if f.name in names]
+
+
+def test_a_run_is_smoothed_as_fast_as_it_moves():
+    """Bake smoothing fits, per joint, how fast the motion's velocity changes: a run's knees
+    change faster than a walk's, and a fixed figure tuned on walks flattens them."""
+    run = next(load_motion(f) for f in _bandai() if f.name == "dataset-2_run_normal_001.bvh")
+    walk = next(load_motion(f) for f in _bandai() if f.name == "dataset-2_walk_normal_001.bvh")
+    knee = JOINT_INDEX["ltibia"]
+
+    def knee_accel(m):
+        q = continuous_quats(rotvec_to_quat(m.rotvecs[:, knee])[:, None], axis=0)[:, 0]
+        return fit_accel(q, np.radians(2.0) / 2, np.radians([0.3, 0.6, 1.2, 2.4, 4.8, 9.6]) / 2, pool=4)[0]
+
+    assert knee_accel(run) > knee_accel(walk)
+    rng = np.random.default_rng(0)
+    sk = run.skeleton
+    P = sk.fk(run.root_pos, run.rotvecs)
+    wob = run.rotvecs + rng.normal(0, np.radians(2.0), run.rotvecs.shape)
+
+    def err(**kw):
+        r, v = smooth_poses(run.root_pos, wob, noise_deg=2.0, noise_cm=0.7, **kw)
+        return np.linalg.norm(sk.fk(r, v) - P, axis=2).mean() * 100
+
+    fixed, fitted = err(accel_deg=0.6), err(accel_grid_deg=(0.3, 0.6, 1.2, 2.4, 4.8, 9.6))
+    assert fitted < 0.8 * fixed, (fitted, fixed)
+
+
+def _synth(db, m, **kw):
+    syn = Synthesizer(db, performer=m.skeleton, **kw)
+    return syn.run(control_signal_from_motion(m, fps=None), smooth=True)
+
+
+def test_a_library_without_a_joint_keeps_it_still(db, held_out):
+    """Bandai's skeleton has no lower-back joint (its one spine joint is spread over our three):
+    near Bandai poses the prior's floor is Bandai's own spread, so the solve does not invent a
+    lower-back rotation that the database-wide spread (CMU's) would allow."""
+    lb = JOINT_INDEX["lowerback"]
+    m = held_out[0]
+    err = {}
+    for per in (True, False):
+        out = _synth(db, m, floor_per_origin=per)
+        err[per] = float(euler_error(m.rotvecs, out.rotvecs)[:, lb].mean())
+    assert err[True] < 0.5 * err[False], err
+
+
+def test_the_prior_is_trusted_where_the_library_covers_the_performer(db, held_out):
+    """Where the database's nearest examples explain the signal closely, the local model is
+    trusted more (up to coverage_max); a performer the database covers thinly keeps weight 1."""
+    for m in held_out:
+        on, off = _synth(db, m), _synth(db, m, coverage_cm=0.0)
+        assert np.median(on.meta["prior_trust"]) > 1.2
+        assert np.all(off.meta["prior_trust"] == 1.0)
+        e_on = euler_error(m.rotvecs, on.rotvecs).mean()
+        e_off = euler_error(m.rotvecs, off.rotvecs).mean()
+        assert e_on < e_off, (m.name, e_on, e_off)
+    bk = load_motion(held_out_clips()[0]).resampled(30)  # an HDM05 actor the database does not hold
+    syn = Synthesizer(db, performer=bk.skeleton)
+    thin = syn.run(control_signal_from_motion(bk, fps=None))
+    assert np.median(thin.meta["prior_trust"]) < 1.2
