@@ -14,7 +14,7 @@ from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.naming import JOINT_INDEX
 from kinect_synth_addon.core.rotations import continuous_quats, rotvec_to_quat
 from kinect_synth_addon.core.smoothing import fit_accel, smooth_poses
-from kinect_synth_addon.core.synthesis import Synthesizer
+from kinect_synth_addon.core.synthesis import SynthesisParams, Synthesizer
 
 from conftest import require_data
 from engine_data import held_out_clips, hdm05_files
@@ -44,6 +44,7 @@ def test_a_run_is_smoothed_as_fast_as_it_moves():
     run = next(load_motion(f) for f in _bandai() if f.name == "dataset-2_run_normal_001.bvh")
     walk = next(load_motion(f) for f in _bandai() if f.name == "dataset-2_walk_normal_001.bvh")
     knee = JOINT_INDEX["ltibia"]
+    GRID = SynthesisParams().smooth_pose_accel_fit  # the bake's
 
     def knee_accel(m):
         q = continuous_quats(rotvec_to_quat(m.rotvecs[:, knee])[:, None], axis=0)[:, 0]
@@ -59,7 +60,7 @@ def test_a_run_is_smoothed_as_fast_as_it_moves():
         r, v = smooth_poses(run.root_pos, wob, noise_deg=2.0, noise_cm=0.7, **kw)
         return np.linalg.norm(sk.fk(r, v) - P, axis=2).mean() * 100
 
-    fixed, fitted = err(accel_deg=0.6), err(accel_grid_deg=(0.3, 0.6, 1.2, 2.4, 4.8, 9.6))
+    fixed, fitted = err(accel_deg=0.6), err(accel_grid_deg=GRID)
     assert fitted < 0.8 * fixed, (fitted, fixed)
 
 

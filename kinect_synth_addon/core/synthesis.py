@@ -111,7 +111,7 @@ class SynthesisParams:
     smooth_pose_deg: float = 2.0  # the poses: per-frame wobble removed (measured: 1-3 all help) ...
     smooth_pose_cm: float = 0.7  # ... and of the root
     smooth_pose_accel_deg: float = 0.6  # the poses' expected change of angular velocity per frame ...
-    smooth_pose_accel_fit: tuple = (0.3, 0.6, 1.2, 2.4, 4.8, 9.6)  # ... or, per joint, the likeliest of these
+    smooth_pose_accel_fit: tuple = (0.6, 1.2, 2.4)  # ... or, per joint, the likeliest of these
     # given the take (a run's knees change faster than a walk's; empty: the fixed figure)
     smooth_refit_deg: float = 6.0  # then a step back onto the (smoothed) targets, each DOF held this close (0: off)
     smooth_refit_cm: float = 1.0  # ... and the root
