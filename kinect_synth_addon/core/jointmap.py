@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import KinectSynthError, MotionFileError
-from .naming import JOINT_INDEX, JOINTS, PARENTS, canonical_bone_name, strip_namespace
+from .naming import JOINT_INDEX, JOINTS, PARENTS, canonical_bone_name
 from .rotations import matrix_to_rotvec, rotvec_to_matrix
 
 PRESET_DIR = Path(__file__).resolve().parent / "presets"

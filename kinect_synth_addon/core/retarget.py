@@ -44,7 +44,6 @@ Per mapped bone ``b`` driven by engine joint ``j``:
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
