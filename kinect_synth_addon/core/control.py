@@ -176,7 +176,7 @@ def fit_segment_lengths(skel: Skeleton, seq: SkeletonSequence, joints, bounds=(0
 
 
 def calibrate_performer(seq: SkeletonSequence, db, joints=PAPER_SIX, reference: Skeleton | None = None,
-                        frames: int = 90, schedule=("nn", "nn", "local", "local"), ridge: float = 0.05,
+                        frames: int = 90, schedule=("nn", "nn", "local", "local"), ridge: float = 0.2,
                         bounds=(0.75, 1.33), marker_rounds: int = 0, max_marker_cm: float = 8.0,
                         lengths: bool = False, pelvis: bool = True, templates: bool = True) -> Skeleton:
     """Estimate the performer's proportions from their signal.
