@@ -270,7 +270,6 @@ def _calibration_fit(seq, db, joints, skel, frames) -> float:
     """Mean distance (cm) of the local model's control joints from the signal on the calibration
     frames, each synthesized on its own: what the calibration minimises, so comparing it across
     starting skeletons makes the calibration a multi-start fit."""
-
     _, _, pick = _calibration_frames(seq, tuple(joints), frames)
     syn = _frame_solver(db, joints, "local", skel)
     fits = []
@@ -282,7 +281,6 @@ def _calibration_fit(seq, db, joints, skel, frames) -> float:
 
 def _calibrate(seq, db, joints, reference, frames, schedule, ridge, bounds, marker_rounds, max_marker_cm,
                lengths, pelvis):
-
     joints = tuple(joints)
     if "HipCenter" not in joints:
         raise KinectSynthError("calibration needs HipCenter (the pelvis) in the joint set; "
@@ -342,7 +340,6 @@ def _fit_pelvis(seq, db, joints, skel, pick, P, C, min_frames: int = 5):
     becomes the median, in the pelvis' frame of the synthesized calibration poses, of the
     sensor's vector between the two joints (a Kinect's hips sit higher and wider than a mocap
     skeleton's hip joints; the thighs then start there, with the sensor's thigh length)."""
-
     todo = [r for r in RIGID_OFFSETS if r[1] in joints and r[2] in joints]
     if not todo:
         return skel
