@@ -80,6 +80,25 @@ def test_a_library_without_a_joint_keeps_it_still(db, held_out):
         out = _synth(db, m, floor_per_origin=per)
         err[per] = float(euler_error(m.rotvecs, out.rotvecs)[:, lb].mean())
     assert err[True] < 0.5 * err[False], err
+    # the bake's step back onto the targets holds each frame by its own neighbours' floor too
+    assert err[True] < 0.02, err
+
+
+def test_a_clean_take_keeps_its_quick_turns(db, held_out):
+    """A clean signal reaches the bake unsmoothed, so less is smoothed off its poses
+    (smooth_pose_clean_deg): the toes' and feet's quick turns in a run survive. A noisy take
+    (smoothed before the solve) keeps the stronger smoothing."""
+    m = held_out[1]  # the run
+    feet = [JOINT_INDEX[n] for n in ("lfoot", "rfoot", "ltoes", "rtoes")]
+    light = _synth(db, m)
+    strong = _synth(db, m, smooth_pose_clean_deg=SynthesisParams().smooth_pose_deg)
+    e_light = float(euler_error(m.rotvecs, light.rotvecs)[:, feet].mean())
+    e_strong = float(euler_error(m.rotvecs, strong.rotvecs)[:, feet].mean())
+    assert e_light < 0.98 * e_strong, (e_light, e_strong)
+    noisy = control_signal_from_motion(m, fps=None, noise_cm=2.0, seed=1)
+    a = Synthesizer(db, performer=m.skeleton).run(noisy, smooth=True)
+    b = Synthesizer(db, performer=m.skeleton, smooth_pose_clean_deg=0.1).run(noisy, smooth=True)
+    np.testing.assert_array_equal(a.rotvecs, b.rotvecs)
 
 
 def test_the_prior_is_trusted_where_the_library_covers_the_performer(db, held_out):

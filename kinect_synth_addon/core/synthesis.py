@@ -109,6 +109,8 @@ class SynthesisParams:
     # offline (baking) only: zero-phase smoothing of the whole take, see core/smoothing.py
     smooth_signal_accel_cm: float = 0.5  # the targets' expected change of velocity per frame
     smooth_pose_deg: float = 2.0  # the poses: per-frame wobble removed (measured: 1-3 all help) ...
+    smooth_pose_clean_deg: float = 1.0  # ... or this from a clean signal (one not smoothed first): less is
+    # removed where less came in (held-out Bandai: the toes' and feet's quick turns are kept; bk the same)
     smooth_pose_cm: float = 0.7  # ... and of the root
     smooth_pose_accel_deg: float = 0.6  # the poses' expected change of angular velocity per frame ...
     smooth_pose_accel_fit: tuple = (0.6, 1.2, 2.4)  # ... or, per joint, the likeliest of these
@@ -236,6 +238,7 @@ class Synthesizer:
         self._ref_fit = None
         self._frame_no = 0
         self._trust = 1.0
+        self._floor_diag = None  # the last solve's prior floor (its diagonal), for the bake's refit
         self._coverage = None  # running (log) nearest-example fit, cm: how well the database covers the performer
         self._filter = TargetFilter(self.params.filter_accel_cm) if self.params.filter_targets else None
 
@@ -545,6 +548,7 @@ class Synthesizer:
             m = int(np.sum(var > 1e-10))
             U = Vt[:m].T
             Finv = self._floor_for(idx, w)  # (90, 90) block diagonal
+            self._floor_diag = Finv.diagonal()
             FU = Finv @ U
             core = np.diag(1.0 / var[:m]) + U.T @ FU
             Lam = Finv - FU @ np.linalg.solve(core, FU.T)
@@ -600,7 +604,7 @@ class Synthesizer:
         # the control points after the last step, to first order (saves a forward kinematics pass)
         return x[3:].reshape(N_JOINTS, 3).copy(), x[:3].copy(), C_lin
 
-    def _refit(self, seq: SkeletonSequence, root, rvs):
+    def _refit(self, seq: SkeletonSequence, root, rvs, floors=None):
         """In place: one Gauss-Newton step per frame from the smoothed pose back towards the
         (smoothed) targets, every DOF held near the smoothed pose, so smoothing does not pull
         the body off the sensor joints."""
@@ -613,7 +617,8 @@ class Synthesizer:
         lam = np.empty(3 + 3 * N_JOINTS)
         lam[:3] = 1.0 / (p.smooth_refit_cm / 100.0) ** 2
         lam[3:] = 1.0 / np.radians(p.smooth_refit_deg) ** 2
-        lam = np.maximum(lam, np.diag(self._floor_inv))  # DOFs a joint never uses stay put
+        # DOFs a joint never uses stay put: each frame's prior floor (its neighbours' library's)
+        floors = np.broadcast_to(np.diag(self._floor_inv), (len(W), len(lam))) if floors is None else floors
         for t in range(len(W)):
             if not conf[t].any():
                 continue
@@ -621,7 +626,7 @@ class Synthesizer:
             r = (C - W[t]).reshape(-1)
             Wr = np.repeat(conf[t] / (p.sigma_control_cm / 100.0) ** 2, 3) * self._robust(r)
             H = Jc.T @ (Wr[:, None] * Jc)
-            H[np.diag_indices_from(H)] += lam
+            H[np.diag_indices_from(H)] += np.maximum(lam, floors[t])
             dx = np.linalg.solve(H, Jc.T @ (Wr * r))
             root[t] -= dx[:3]
             rvs[t] -= dx[3:].reshape(N_JOINTS, 3)
@@ -668,6 +673,7 @@ class Synthesizer:
         rvs = np.zeros((T, N_JOINTS, 3))
         fits = np.full(T, np.nan)
         trust = np.ones(T)
+        floors = np.tile(np.diag(self._floor_inv), (T, 1))  # the refit's hold: each frame's prior floor
         t0 = time.perf_counter()
         live = LiveSmoother(self.step, lag, p, self._limits) if lag > 0 and not smooth else None
         step = live.step if live else self.step
@@ -678,21 +684,25 @@ class Synthesizer:
             for pose in [step(seq.frame(i))] + (live.flush() if live and i == T - 1 else []):
                 if pose is not None:
                     root[n], rvs[n], fits[n], trust[n] = pose.root_pos, pose.rotvecs, pose.fit_cm, pose.prior_trust
+                    if smooth and self._floor_diag is not None:
+                        floors[n] = self._floor_diag
                     n += 1
             if progress and (i % 100 == 0 or i == T - 1):
                 progress((i + 1) / T, f"synthesized {i + 1}/{T}")
         if smooth:
             # a noisy signal was smoothed before the solve: what it leaves in the poses is not white,
             # and a fit of the motion's pace would take it for motion (measured on Kinect takes)
-            fit = None if seq.meta.get("smoothed_noise_cm") else (p.smooth_pose_accel_fit or None)
-            root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg, noise_deg=p.smooth_pose_deg,
+            noisy = bool(seq.meta.get("smoothed_noise_cm"))
+            fit = None if noisy else (p.smooth_pose_accel_fit or None)
+            noise_deg = p.smooth_pose_deg if noisy else p.smooth_pose_clean_deg
+            root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg, noise_deg=noise_deg,
                                      noise_cm=p.smooth_pose_cm, accel_grid_deg=fit)
             if p.smooth_refit_deg > 0 and self.method == "local":  # part of the local model's fit
-                self._refit(seq, root, rvs)
+                self._refit(seq, root, rvs, floors)
                 if p.smooth_refit_again > 0:  # smooth what the step put back, lighter
                     a = p.smooth_refit_again
                     root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg,
-                                             noise_deg=a * p.smooth_pose_deg, noise_cm=a * p.smooth_pose_cm,
+                                             noise_deg=a * noise_deg, noise_cm=a * p.smooth_pose_cm,
                                              accel_grid_deg=fit)
             if self._limits is not None:
                 for i in range(T):  # an average of poses within the limits is all but always within them
