@@ -604,10 +604,10 @@ class Synthesizer:
         # the control points after the last step, to first order (saves a forward kinematics pass)
         return x[3:].reshape(N_JOINTS, 3).copy(), x[:3].copy(), C_lin
 
-    def _refit(self, seq: SkeletonSequence, root, rvs, floors=None):
+    def _refit(self, seq: SkeletonSequence, root, rvs, floors):
         """In place: one Gauss-Newton step per frame from the smoothed pose back towards the
         (smoothed) targets, every DOF held near the smoothed pose, so smoothing does not pull
-        the body off the sensor joints."""
+        the body off the sensor joints.  ``floors`` (T, 90): each frame's prior floor (diagonal)."""
         p = self.params
         cols = self._columns(seq.joint_names)
         W = np.asarray(seq.positions, dtype=np.float64)[:, cols]
@@ -617,8 +617,6 @@ class Synthesizer:
         lam = np.empty(3 + 3 * N_JOINTS)
         lam[:3] = 1.0 / (p.smooth_refit_cm / 100.0) ** 2
         lam[3:] = 1.0 / np.radians(p.smooth_refit_deg) ** 2
-        # DOFs a joint never uses stay put: each frame's prior floor (its neighbours' library's)
-        floors = np.broadcast_to(np.diag(self._floor_inv), (len(W), len(lam))) if floors is None else floors
         for t in range(len(W)):
             if not conf[t].any():
                 continue
@@ -626,7 +624,7 @@ class Synthesizer:
             r = (C - W[t]).reshape(-1)
             Wr = np.repeat(conf[t] / (p.sigma_control_cm / 100.0) ** 2, 3) * self._robust(r)
             H = Jc.T @ (Wr[:, None] * Jc)
-            H[np.diag_indices_from(H)] += np.maximum(lam, floors[t])
+            H[np.diag_indices_from(H)] += np.maximum(lam, floors[t])  # a DOF its library never moves stays
             dx = np.linalg.solve(H, Jc.T @ (Wr * r))
             root[t] -= dx[:3]
             rvs[t] -= dx[3:].reshape(N_JOINTS, 3)
@@ -673,7 +671,7 @@ class Synthesizer:
         rvs = np.zeros((T, N_JOINTS, 3))
         fits = np.full(T, np.nan)
         trust = np.ones(T)
-        floors = np.tile(np.diag(self._floor_inv), (T, 1))  # the refit's hold: each frame's prior floor
+        floors = np.tile(np.diag(self._floor_inv), (T, 1)) if smooth else None  # each frame's prior floor
         t0 = time.perf_counter()
         live = LiveSmoother(self.step, lag, p, self._limits) if lag > 0 and not smooth else None
         step = live.step if live else self.step
@@ -684,7 +682,7 @@ class Synthesizer:
             for pose in [step(seq.frame(i))] + (live.flush() if live and i == T - 1 else []):
                 if pose is not None:
                     root[n], rvs[n], fits[n], trust[n] = pose.root_pos, pose.rotvecs, pose.fit_cm, pose.prior_trust
-                    if smooth and self._floor_diag is not None:
+                    if floors is not None and self._floor_diag is not None:
                         floors[n] = self._floor_diag
                     n += 1
             if progress and (i % 100 == 0 or i == T - 1):
