@@ -4,6 +4,8 @@ actors in other styles, so a held-out style has close neighbours (unlike a held-
 Real data: Bandai dataset-2 walks and runs (the "normal" style held out) plus a few HDM05 clips
 through the CMU map, so the database has two libraries."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -84,21 +86,24 @@ def test_a_library_without_a_joint_keeps_it_still(db, held_out):
     assert err[True] < 0.02, err
 
 
-def test_a_clean_take_keeps_its_quick_turns(db, held_out):
-    """A clean signal reaches the bake unsmoothed, so less is smoothed off its poses
-    (smooth_pose_clean_deg): the toes' and feet's quick turns in a run survive. A noisy take
-    (smoothed before the solve) keeps the stronger smoothing."""
+def test_an_exact_signal_keeps_its_quick_turns(db, held_out):
+    """A mocap clip played as the signal is exact, so less is smoothed off its poses
+    (smooth_pose_exact_deg): the toes' and feet's quick turns in a run survive. A noisy take
+    (smoothed before the solve) and a sensor's take (its noise unknown) keep the stronger smoothing."""
     m = held_out[1]  # the run
     feet = [JOINT_INDEX[n] for n in ("lfoot", "rfoot", "ltoes", "rtoes")]
     light = _synth(db, m)
-    strong = _synth(db, m, smooth_pose_clean_deg=SynthesisParams().smooth_pose_deg)
+    strong = _synth(db, m, smooth_pose_exact_deg=SynthesisParams().smooth_pose_deg)
     e_light = float(euler_error(m.rotvecs, light.rotvecs)[:, feet].mean())
     e_strong = float(euler_error(m.rotvecs, strong.rotvecs)[:, feet].mean())
     assert e_light < 0.98 * e_strong, (e_light, e_strong)
     noisy = control_signal_from_motion(m, fps=None, noise_cm=2.0, seed=1)
     a = Synthesizer(db, performer=m.skeleton).run(noisy, smooth=True)
-    b = Synthesizer(db, performer=m.skeleton, smooth_pose_clean_deg=0.1).run(noisy, smooth=True)
+    b = Synthesizer(db, performer=m.skeleton, smooth_pose_exact_deg=0.1).run(noisy, smooth=True)
     np.testing.assert_array_equal(a.rotvecs, b.rotvecs)
+    sensor = replace(control_signal_from_motion(m, fps=None), meta={})  # as a recording reads: no noise figure
+    c = Synthesizer(db, performer=m.skeleton).run(sensor, smooth=True)
+    np.testing.assert_allclose(c.rotvecs, strong.rotvecs, atol=1e-9)
 
 
 def test_the_prior_is_trusted_where_the_library_covers_the_performer(db, held_out):

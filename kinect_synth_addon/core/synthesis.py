@@ -109,8 +109,9 @@ class SynthesisParams:
     # offline (baking) only: zero-phase smoothing of the whole take, see core/smoothing.py
     smooth_signal_accel_cm: float = 0.5  # the targets' expected change of velocity per frame
     smooth_pose_deg: float = 2.0  # the poses: per-frame wobble removed (measured: 1-3 all help) ...
-    smooth_pose_clean_deg: float = 1.0  # ... or this from a clean signal (one not smoothed first): less is
-    # removed where less came in (held-out Bandai: the toes' and feet's quick turns are kept; bk the same)
+    smooth_pose_exact_deg: float = 1.0  # ... or this from a signal known to be exact (a mocap clip played as the
+    # signal: meta noise_cm 0): less is removed where less came in (held-out Bandai: the toes' and feet's quick
+    # turns are kept; bk the same). A sensor's take is never taken for exact, even one too quiet to smooth first
     smooth_pose_cm: float = 0.7  # ... and of the root
     smooth_pose_accel_deg: float = 0.6  # the poses' expected change of angular velocity per frame ...
     smooth_pose_accel_fit: tuple = (0.6, 1.2, 2.4)  # ... or, per joint, the likeliest of these
@@ -692,7 +693,8 @@ class Synthesizer:
             # and a fit of the motion's pace would take it for motion (measured on Kinect takes)
             noisy = bool(seq.meta.get("smoothed_noise_cm"))
             fit = None if noisy else (p.smooth_pose_accel_fit or None)
-            noise_deg = p.smooth_pose_deg if noisy else p.smooth_pose_clean_deg
+            exact = not noisy and seq.meta.get("noise_cm") == 0.0  # see control.control_signal_from_motion
+            noise_deg = p.smooth_pose_exact_deg if exact else p.smooth_pose_deg
             root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg, noise_deg=noise_deg,
                                      noise_cm=p.smooth_pose_cm, accel_grid_deg=fit)
             if p.smooth_refit_deg > 0 and self.method == "local":  # part of the local model's fit
