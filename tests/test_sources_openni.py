@@ -157,9 +157,13 @@ RECORD_HELPER = textwrap.dedent("""
 
 def _openni_record(native, src, out, n):
     lib_dir, lib_name = native
-    proc = subprocess.run([sys.executable, "-c", RECORD_HELPER, lib_dir, lib_name, str(src), str(out), str(n)],
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    for attempt in range(2):  # OpenNI2's recorder thread segfaults now and then under load (seen once in
+        # ~20 runs, with the other core busy): a crash by signal gets one more run; any other failure does not
+        proc = subprocess.run([sys.executable, "-c", RECORD_HELPER, lib_dir, lib_name, str(src), str(out), str(n)],
+                              capture_output=True, text=True, timeout=60)
+        if proc.returncode >= 0:
+            break
+    assert proc.returncode == 0, (proc.returncode, proc.stderr[-2000:])
     return np.load(str(out) + ".npy")
 
 
