@@ -146,3 +146,82 @@ def test_bad_poses_are_refused(addon):
         bake_poses(obj, np.zeros((5, 3)), rv, "bad")
     with pytest.raises(KinectSynthError, match="no frames"):
         bake_poses(obj, np.zeros((0, 3)), np.zeros((0, 29, 3)), "empty")
+
+
+def _action_keys(bpy, obj, name):
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    fcs = action_fcurves(bpy.data.actions[name], obj)
+    return {(fc.data_path, fc.array_index): _keys(fc) for fc in fcs}
+
+
+def test_the_panels_bake_synthesizes_in_a_worker_thread(addon, default_db):
+    """What Bake does from the panel (a window: invoke): the scene is read on the main thread, the
+    synthesis runs in BAKE_JOB's worker thread while the main thread keeps working in Blender, and the
+    keys written at the end equal a synchronous bake's. A cancelled job keys nothing; a target removed
+    meanwhile is named in the error."""
+    import threading
+    import time
+
+    from kinect_synth_addon.blender import operators, pipeline, prefs
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    bpy = addon
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    bpy.ops.ksynth.add_rig()
+    s = scene.kinect_synth
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "49_18.amc"))  # a mocap stand-in performer
+    s.clip_mode = "synth"
+    pipeline.keep_database(default_db, prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context))  # the loaded database, as after Build
+    s.action_name = "sync"
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    obj = s.target
+    sync = _action_keys(bpy, obj, "sync")
+
+    s.action_name = "worker"
+    req = operators.bake_request(bpy.context)
+    job = operators.BAKE_JOB
+    workers = set()
+
+    def work(cb, cancelled):
+        def progress(f, msg=""):
+            workers.add(threading.get_ident())
+            cb(f, msg)
+
+        return operators.bake_motion(req, progress=progress, cancel=cancelled)
+
+    job.start(work, done_message=lambda m: f"{len(m)} frames")
+    assert job.running and bpy.ops.ksynth.bake.poll() is False  # one bake at a time
+    main_steps, seen = 0, set()
+    while job.running:  # the main thread is free: it changes frames and reads the job's progress
+        scene.frame_set(main_steps % 40 + 1)
+        seen.add(round(job.progress, 1))
+        main_steps += 1
+        time.sleep(0.002)
+    assert job.error is None, job.error
+    assert workers and threading.get_ident() not in workers
+    assert main_steps > 10 and len(seen) > 2 and job.progress == 1.0
+    assert bpy.ops.ksynth.bake.poll() is True
+    operators.bake_finish(req, job.result)
+    worker = _action_keys(bpy, obj, "worker")
+    assert worker.keys() == sync.keys()
+    for key, k in sync.items():
+        np.testing.assert_array_equal(worker[key], k)
+
+    # cancelled: an error that says so, no result, nothing keyed
+    n_actions = len(bpy.data.actions)
+    s.action_name = "cancelled"
+    req = operators.bake_request(bpy.context)
+    job.start(lambda cb, cancelled: operators.bake_motion(req, progress=cb, cancel=cancelled))
+    job.cancel.set()
+    assert job.wait(120)
+    assert job.result is None and "cancelled" in job.error
+    assert len(bpy.data.actions) == n_actions
+
+    # the target removed while the worker ran
+    motion = operators.bake_motion(req)
+    name = obj.name
+    bpy.data.objects.remove(obj)
+    with pytest.raises(KinectSynthError, match=f"{name}.*removed"):
+        operators.bake_finish(req, motion)

@@ -213,8 +213,7 @@ def test_stop_operator_and_esc_path_leave_the_scene_consistent(bpy, engine):
         s.action_name = "op_take"
         from kinect_synth_addon.blender import pipeline, prefs
 
-        pipeline._DB_CACHE[(tuple(str(p.resolve()) for p in prefs.db_sources(bpy.context, s)),
-                            str(prefs.cache_path(bpy.context)))] = db  # the loaded database, as after Build
+        pipeline.keep_database(db, prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context))  # the loaded database, as after Build
         assert bpy.ops.ksynth.live_start() == {"FINISHED"}
         session = live.current()
         assert session is not None and bpy.app.timers.is_registered(session.timer_function)

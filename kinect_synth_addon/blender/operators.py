@@ -68,56 +68,133 @@ class KSYNTH_OT_add_rig(bpy.types.Operator):
         return {"FINISHED"}
 
 
-# ---------------------------------------------------------------------- database
-class DatabaseJob:
-    """A database build in a worker thread; the modal operator and the panel read its progress."""
+# ---------------------------------------------------------------------- worker jobs
+class WorkerJob:
+    """Long work in a worker thread, so Blender's UI never blocks; modal operators and panels read
+    its progress.  The work is pure engine code: everything from bpy is read on the main thread
+    before it starts, and its result is applied there after it ends."""
 
-    def __init__(self):
+    def __init__(self, name: str):
+        self.name = name
         self.thread = None
         self.cancel = threading.Event()
         self.progress = 0.0
         self.message = ""
         self.error = None
-        self.db = None
+        self.result = None
 
     @property
     def running(self):
         return self.thread is not None and self.thread.is_alive()
 
-    def start(self, sources, cache, rebuild):
+    def start(self, work, done_message=None):
+        """Run ``work(progress, cancelled)`` in a thread; ``progress(fraction, message)`` may be called
+        from it, ``cancelled()`` is true once the user cancels."""
+        if self.running:
+            raise KinectSynthError(f"the {self.name} is already running")
         self.cancel.clear()
-        self.progress, self.message, self.error, self.db = 0.0, "starting", None, None
+        self.progress, self.message, self.error, self.result = 0.0, "starting", None, None
 
         def cb(frac, msg=""):
             self.progress, self.message = float(frac), str(msg)
 
-        def work():
+        def run():
             try:
-                self.db = pipeline.load_database(sources, cache, progress=cb, cancel=self.cancel.is_set,
-                                                 rebuild=rebuild)
-                self.message = self.db.summary()
+                self.result = work(cb, self.cancel.is_set)
                 self.progress = 1.0
+                self.message = done_message(self.result) if done_message else "done"
             except KinectSynthError as e:
                 self.error = str(e)
-            except Exception as e:
+            except Exception as e:  # reported in the UI, never a traceback at the user
                 self.error = f"{type(e).__name__}: {e}"
 
-        self.thread = threading.Thread(target=work, name="kinect-synth-db", daemon=True)
+        self.thread = threading.Thread(target=run, name=f"kinect-synth-{self.name}", daemon=True)
         self.thread.start()
+
+    def wait(self, timeout=None) -> bool:
+        """Block until the work ends (scripts and tests); true if it has."""
+        if self.thread is not None:
+            self.thread.join(timeout)
+        return not self.running
+
+
+class DatabaseJob(WorkerJob):
+    """A database build in a worker thread."""
+
+    def __init__(self):
+        super().__init__("database build")
+
+    @property
+    def db(self):
+        return self.result
+
+    @db.setter
+    def db(self, value):
+        self.result = value
+
+    def start(self, sources, cache, rebuild):
+        super().start(lambda cb, cancelled: pipeline.load_database(sources, cache, progress=cb, cancel=cancelled,
+                                                                   rebuild=rebuild),
+                      done_message=lambda db: db.summary())
 
 
 DB_JOB = DatabaseJob()
+BAKE_JOB = WorkerJob("bake")
 
 
-class KSYNTH_OT_build_database(bpy.types.Operator):
+def _redraw(context):
+    for area in context.screen.areas if context.screen else ():
+        if area.type == "VIEW_3D":
+            area.tag_redraw()
+
+
+class _JobOperator:
+    """Shared modal loop: poll the job on a timer, Esc cancels it, finish on the main thread."""
+
+    _timer = None
+    job = None  # the WorkerJob
+
+    def _begin_modal(self, context):
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self.job.cancel.set()
+        if event.type == "TIMER":
+            _redraw(context)
+            if not self.job.running:
+                context.window_manager.event_timer_remove(self._timer)
+                if self.job.error:
+                    self.report({"WARNING"} if self.job.cancel.is_set() else {"ERROR"}, self.job.error)
+                    return {"CANCELLED"}
+                return self.finish(context)
+        return {"PASS_THROUGH"}
+
+
+class _CancelJob:
+    job = None  # the WorkerJob
+
+    @classmethod
+    def poll(cls, context):
+        return cls.job.running
+
+    def execute(self, context):
+        self.job.cancel.set()
+        return {"FINISHED"}
+
+
+# ---------------------------------------------------------------------- database
+class KSYNTH_OT_build_database(_JobOperator, bpy.types.Operator):
     """Load the motion database from its cache, or build it from the sources (Esc cancels)"""
 
     bl_idname = "ksynth.build_database"
     bl_label = "Build Database"
 
     rebuild: BoolProperty(name="Rebuild", default=False, description="Ignore the cache and build again")
-
-    _timer = None
+    job = DB_JOB
 
     def _args(self, context):
         return db_sources(context, _settings(context)), cache_path(context)
@@ -143,41 +220,19 @@ class KSYNTH_OT_build_database(bpy.types.Operator):
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         DB_JOB.start(srcs, cache, self.rebuild)
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.1, window=context.window)
-        wm.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
+        return self._begin_modal(context)
 
-    def modal(self, context, event):
-        if event.type == "ESC":
-            DB_JOB.cancel.set()
-        if event.type == "TIMER":
-            for area in context.screen.areas if context.screen else ():
-                if area.type == "VIEW_3D":
-                    area.tag_redraw()
-            if not DB_JOB.running:
-                context.window_manager.event_timer_remove(self._timer)
-                if DB_JOB.error:
-                    self.report({"WARNING"} if DB_JOB.cancel.is_set() else {"ERROR"}, DB_JOB.error)
-                    return {"CANCELLED"}
-                self.report({"INFO"}, f"database: {DB_JOB.message}")
-                return {"FINISHED"}
-        return {"PASS_THROUGH"}
+    def finish(self, context):
+        self.report({"INFO"}, f"database: {DB_JOB.message}")
+        return {"FINISHED"}
 
 
-class KSYNTH_OT_cancel_database(bpy.types.Operator):
+class KSYNTH_OT_cancel_database(_CancelJob, bpy.types.Operator):
     """Cancel the database build"""
 
     bl_idname = "ksynth.cancel_database"
     bl_label = "Cancel"
-
-    @classmethod
-    def poll(cls, context):
-        return DB_JOB.running
-
-    def execute(self, context):
-        DB_JOB.cancel.set()
-        return {"FINISHED"}
+    job = DB_JOB
 
 
 def _database(context, settings, progress=None):
@@ -185,52 +240,118 @@ def _database(context, settings, progress=None):
 
 
 # ---------------------------------------------------------------------- bake
-class KSYNTH_OT_bake(bpy.types.Operator):
-    """Synthesize the source file (or take a mocap clip's poses) and bake every DOF on every frame into a new Action"""
+def bake_request(context) -> dict:
+    """Everything a bake needs from the scene, read on the main thread (the worker never touches bpy)."""
+    s = _settings(context)
+    obj = _target(context, s)
+    path = _source_file(s)
+    mode = s.clip_mode if pipeline.is_mocap(path) else "synth"
+    if s.frame_end and s.frame_end < s.frame_start:
+        raise KinectSynthError(f"end frame {s.frame_end} is before start frame {s.frame_start}")
+    return {"target": obj.as_pointer(), "target_name": obj.name, "path": path, "mode": mode,
+            "db_sources": db_sources(context, s) if mode != "clip" else None, "cache": cache_path(context),
+            "joints": s.joint_set, "method": s.method, "noise_cm": s.noise_cm, "smooth": s.smooth,
+            "frame_start": s.frame_start, "frame_end": s.frame_end,
+            "fps": _scene_fps(context.scene) if s.match_scene_fps else None,
+            "action_name": s.action_name.replace("{name}", path.stem) if s.action_name.strip() else path.stem,
+            "world_space": s.world_space, "bone_map": s.bone_map, "foot_lock": s.foot_lock,
+            "root_motion": s.root_motion, "onto": s.bake_onto}
+
+
+def bake_motion(req: dict, progress=None, cancel=None):
+    """The take of a bake request (pure engine work: runs in the bake's worker thread)."""
+    def phase(lo, hi):
+        return None if progress is None else (lambda f, msg="": progress(lo + (hi - lo) * f, msg))
+
+    db = None
+    if req["mode"] != "clip":
+        db = pipeline.load_database(req["db_sources"], req["cache"], progress=phase(0.0, 0.2), cancel=cancel)
+    motion = pipeline.take_from_file(req["path"], mode=req["mode"], db=db, joints=req["joints"],
+                                     method=req["method"], noise_cm=req["noise_cm"], progress=phase(0.2, 1.0),
+                                     cancel=cancel, smooth=req["smooth"])
+    if req["frame_end"]:
+        n = req["frame_end"] - req["frame_start"] + 1
+        motion = motion.resampled(req["fps"] or motion.fps).slice(0, n)
+    return motion
+
+
+def bake_finish(req: dict, motion):
+    """Key the take onto the request's armature (main thread); returns the bake results."""
+    from .retarget_bake import bake_take
+
+    obj = next((o for o in bpy.data.objects if o.as_pointer() == req["target"]), None)
+    if obj is None:
+        raise KinectSynthError(f"the target armature {req['target_name']!r} was removed during the bake")
+    return bake_take(obj, motion, req["action_name"], req["frame_start"], fps=req["fps"],
+                     world_space=req["world_space"], bone_map=req["bone_map"], foot_lock=req["foot_lock"],
+                     root_motion=req["root_motion"], onto=req["onto"])
+
+
+class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
+    """Synthesize the source file (or take a mocap clip's poses) and bake every DOF on every frame into a new
+    Action; synthesis runs in the background (Esc cancels)"""
 
     bl_idname = "ksynth.bake"
     bl_label = "Bake to Action"
     bl_options = {"REGISTER", "UNDO"}
+    job = BAKE_JOB
+    _req = None
 
-    def execute(self, context):
-        from .retarget_bake import bake_take
+    @classmethod
+    def poll(cls, context):
+        return not BAKE_JOB.running
 
-        s = _settings(context)
+    def _report_done(self, results):
+        res = results[-1]
+        names = " and ".join(repr(r.action.name) for r in results)
+        self.report({"INFO"}, f"baked {names}: frames {res.frame_start}-{res.frame_end}, {res.n_curves} curves")
+        return {"FINISHED"}
+
+    def execute(self, context):  # synchronous (scripts, background)
         wm = context.window_manager
         wm.progress_begin(0, 100)
         try:
-            obj = _target(context, s)
-            path = _source_file(s)
-            mode = s.clip_mode if pipeline.is_mocap(path) else "synth"
-            db = None
-            if mode != "clip":
-                db = _database(context, s)
-
-            def progress(frac, msg=""):
-                wm.progress_update(int(100 * frac))
-
-            motion = pipeline.take_from_file(path, mode=mode, db=db, joints=s.joint_set, method=s.method,
-                                             noise_cm=s.noise_cm, progress=progress, smooth=s.smooth)
-            if s.frame_end:
-                n = s.frame_end - s.frame_start + 1
-                if n < 1:
-                    raise KinectSynthError(f"end frame {s.frame_end} is before start frame {s.frame_start}")
-                fps = _scene_fps(context.scene) if s.match_scene_fps else motion.fps
-                motion = motion.resampled(fps).slice(0, n)
-            name = s.action_name.replace("{name}", path.stem) if s.action_name.strip() else path.stem
-            results = bake_take(obj, motion, name, s.frame_start,
-                                fps=_scene_fps(context.scene) if s.match_scene_fps else None,
-                                world_space=s.world_space, bone_map=s.bone_map, foot_lock=s.foot_lock,
-                                root_motion=s.root_motion, onto=s.bake_onto)
+            req = bake_request(context)
+            motion = bake_motion(req, progress=lambda f, msg="": wm.progress_update(int(100 * f)))
+            results = bake_finish(req, motion)
         except KinectSynthError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         finally:
             wm.progress_end()
-        res = results[-1]
-        names = " and ".join(repr(r.action.name) for r in results)
-        self.report({"INFO"}, f"baked {names}: frames {res.frame_start}-{res.frame_end}, {res.n_curves} curves")
-        return {"FINISHED"}
+        return self._report_done(results)
+
+    def invoke(self, context, event):
+        if context.window is None or bpy.app.background:
+            return self.execute(context)
+        if DB_JOB.running:
+            self.report({"WARNING"}, "the database is still being built: bake when it is ready")
+            return {"CANCELLED"}
+        try:
+            self._req = bake_request(context)
+            req = self._req
+            BAKE_JOB.start(lambda cb, cancelled: bake_motion(req, progress=cb, cancel=cancelled),
+                           done_message=lambda m: f"{len(m)} frames synthesized")
+        except KinectSynthError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        return self._begin_modal(context)
+
+    def finish(self, context):
+        try:
+            results = bake_finish(self._req, BAKE_JOB.result)
+        except KinectSynthError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        return self._report_done(results)
+
+
+class KSYNTH_OT_cancel_bake(_CancelJob, bpy.types.Operator):
+    """Cancel the bake (nothing is keyed)"""
+
+    bl_idname = "ksynth.cancel_bake"
+    bl_label = "Cancel"
+    job = BAKE_JOB
 
 
 # ---------------------------------------------------------------------- live
@@ -337,6 +458,7 @@ classes = (
     KSYNTH_OT_build_database,
     KSYNTH_OT_cancel_database,
     KSYNTH_OT_bake,
+    KSYNTH_OT_cancel_bake,
     KSYNTH_OT_live_start,
     KSYNTH_OT_live_stop,
 )

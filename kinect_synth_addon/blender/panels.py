@@ -5,7 +5,17 @@ from __future__ import annotations
 import bpy
 
 from . import live, pipeline
-from .operators import DB_JOB
+from .operators import BAKE_JOB, DB_JOB
+
+
+def _job_progress(layout, job, cancel_op):
+    """A worker job's progress bar and its cancel button."""
+    row = layout.row(align=True)
+    if hasattr(row, "progress"):
+        row.progress(factor=job.progress, type="BAR", text=job.message or job.name)
+    else:  # pragma: no cover - Blender < 4.0
+        row.label(text=f"{100 * job.progress:.0f}% {job.message}")
+    row.operator(cancel_op, text="", icon="CANCEL")
 
 
 class _Base:
@@ -60,12 +70,7 @@ class KSYNTH_PT_database(_Base, bpy.types.Panel):
         except Exception:
             pass
         if DB_JOB.running:
-            row = layout.row(align=True)
-            if hasattr(row, "progress"):
-                row.progress(factor=DB_JOB.progress, type="BAR", text=DB_JOB.message or "building")
-            else:  # pragma: no cover - Blender < 4.0
-                row.label(text=f"{100 * DB_JOB.progress:.0f}% {DB_JOB.message}")
-            row.operator("ksynth.cancel_database", text="", icon="CANCEL")
+            _job_progress(layout, DB_JOB, "ksynth.cancel_database")
         else:
             row = layout.row(align=True)
             row.operator("ksynth.build_database", text="Build").rebuild = False
@@ -124,7 +129,12 @@ class KSYNTH_PT_bake(_Base, bpy.types.Panel):
         layout.prop(s, "match_scene_fps")
         layout.prop(s, "smooth")
         layout.prop(s, "foot_lock")
-        layout.operator("ksynth.bake", icon="ACTION")
+        if BAKE_JOB.running:
+            _job_progress(layout, BAKE_JOB, "ksynth.cancel_bake")
+        else:
+            layout.operator("ksynth.bake", icon="ACTION")
+            if BAKE_JOB.error:
+                layout.label(text=BAKE_JOB.error, icon="ERROR")
 
 
 classes = (KSYNTH_PT_main, KSYNTH_PT_source, KSYNTH_PT_database, KSYNTH_PT_target, KSYNTH_PT_live, KSYNTH_PT_bake)

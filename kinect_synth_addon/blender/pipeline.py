@@ -29,36 +29,46 @@ def is_mocap(path) -> bool:
     return Path(path).suffix.lower() in MOCAP_SUFFIXES
 
 
-def load_database(sources=None, cache=None, progress=None, cancel=None, rebuild: bool = False):
-    """The motion database of ``sources`` (default: the data folder's CMU + HDM05 clips), kept in memory."""
-    from ..core.database import MotionDatabase, default_sources
+def _db_key(sources, cache):
+    from ..core.database import default_sources
 
     srcs = [Path(s) for s in sources] if sources else default_sources()
+    return srcs, (tuple(str(s.resolve()) for s in srcs), str(cache))
+
+
+def load_database(sources=None, cache=None, progress=None, cancel=None, rebuild: bool = False):
+    """The motion database of ``sources`` (default: the data folder's CMU + HDM05 clips), kept in memory."""
+    from ..core.database import MotionDatabase
+
+    srcs, key = _db_key(sources, cache)
     for s in srcs:
         if not s.exists():
             raise KinectSynthError(f"database source {s} does not exist")
-    key = (tuple(str(s.resolve()) for s in srcs), str(cache))
     with _DB_LOCK:
         db = None if rebuild else _DB_CACHE.get(key)
     if db is None:
         db = MotionDatabase.load_or_build(srcs, cache=cache, progress=progress, cancel=cancel, rebuild=rebuild)
-        with _DB_LOCK:
-            _DB_CACHE[key] = db
+        keep_database(db, sources, cache)
     elif progress:
         progress(1.0, "database already loaded")
     return db
 
 
+def keep_database(db, sources=None, cache=None) -> None:
+    """Keep ``db`` in memory as the database of ``sources`` and ``cache`` (what Build leaves behind)."""
+    _, key = _db_key(sources, cache)
+    with _DB_LOCK:
+        _DB_CACHE[key] = db
+
+
 def loaded_database(sources=None, cache=None):
     """The database if it is in memory already, else None (for status lines)."""
-    from ..core.database import default_sources
-
     try:
-        srcs = [Path(s) for s in sources] if sources else default_sources()
+        _, key = _db_key(sources, cache)
     except KinectSynthError:
         return None
     with _DB_LOCK:
-        return _DB_CACHE.get((tuple(str(s.resolve()) for s in srcs), str(cache)))
+        return _DB_CACHE.get(key)
 
 
 def joint_set(name, sensor: bool = True):
