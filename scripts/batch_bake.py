@@ -36,6 +36,17 @@ def script_args():
     return argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
 
 
+def smooth_strength(text):
+    """argparse type: a smoothing strength (0 < s <= 10)."""
+    from kinect_synth_addon.core.errors import KinectSynthError
+    from kinect_synth_addon.core.synthesis import check_smooth_strength
+
+    try:
+        return check_smooth_strength(text)
+    except KinectSynthError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def parse(argv):
     from kinect_synth_addon.blender.pipeline import MODES
 
@@ -60,6 +71,9 @@ def parse(argv):
     ap.add_argument("--frame-start", type=int, default=1)
     ap.add_argument("--no-smooth", action="store_true",
                     help="no zero-phase smoothing of the take (exactly the poses the live view would show)")
+    ap.add_argument("--smooth-strength", type=smooth_strength, default=1.0, metavar="S",
+                    help="how much per-frame wobble the smoothing removes: 1 the measured default, 2 smoother, "
+                         "0.5 crisper")
     ap.add_argument("--foot-lock", action="store_true",
                     help="also bake each take with planted feet pinned (<name>_footlock; the raw take is kept)")
     ap.add_argument("--target-rig", type=Path, default=None,
@@ -196,7 +210,8 @@ def run(argv=None) -> int:
                 db = pipeline.load_database(args.db, args.db_cache)
                 log(f"database: {db.summary()}")
             motion = pipeline.take_from_file(f, mode=args.mode, db=db, joints=args.joints, method=args.method,
-                                             noise_cm=args.noise_cm, smooth=not args.no_smooth)
+                                             noise_cm=args.noise_cm, smooth=not args.no_smooth,
+                                             smooth_strength=args.smooth_strength)
             name = action_name_for(args.action_name, f, len(files))
             takes = [(name, motion)]
             if args.foot_lock:  # a cleaned take beside the raw one

@@ -159,7 +159,7 @@ def test_the_panels_bake_synthesizes_in_a_worker_thread(addon, default_db):
     """What Bake does from the panel (a window: invoke): the scene is read on the main thread, the
     synthesis runs in BAKE_JOB's worker thread while the main thread keeps working in Blender, and the
     keys written at the end equal a synchronous bake's. A cancelled job keys nothing; a target removed
-    meanwhile is named in the error."""
+    meanwhile is named in the error. The panel's smoothing Strength reaches the bake."""
     import threading
     import time
 
@@ -178,6 +178,16 @@ def test_the_panels_bake_synthesizes_in_a_worker_thread(addon, default_db):
     assert bpy.ops.ksynth.bake() == {"FINISHED"}
     obj = s.target
     sync = _action_keys(bpy, obj, "sync")
+    # the panel's smoothing Strength reaches the bake: 3x gives steadier keys
+    s.action_name, s.smooth_strength = "smoother", 3.0
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    smoother = _action_keys(bpy, obj, "smoother")
+    s.smooth_strength = 1.0
+
+    def wobble(keys):
+        return sum(np.abs(np.diff(k[:, 1], n=3)).sum() for (path, _), k in keys.items() if "rotation" in path)
+
+    assert wobble(smoother) < 0.9 * wobble(sync)
 
     s.action_name = "worker"
     req = operators.bake_request(bpy.context)

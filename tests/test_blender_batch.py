@@ -93,3 +93,7 @@ def test_batch_bake_usage_error(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--output", str(tmp_path / "x.blend")],
                        capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=120)
     assert r.returncode == 2 and "--input" in r.stderr
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(tmp_path),
+                        "--output", str(tmp_path / "x.blend"), "--smooth-strength", "0"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=120)
+    assert r.returncode == 2 and "--smooth-strength" in r.stderr and "smoothing strength '0'" in r.stderr

@@ -130,6 +130,26 @@ def test_bad_options(db):
         Synthesizer(db, solve="maybe")
     with pytest.raises(KinectSynthError, match="option"):
         Synthesizer(db, kk=3)
+    for bad in (0, -1.0, float("nan"), "strong", 11):
+        with pytest.raises(KinectSynthError, match="smoothing strength"):
+            Synthesizer(db, smooth_strength=bad)
+
+
+def test_smoothing_strength_trades_jitter_for_detail(db, graph, clip):
+    """The bake's Strength: a noisy stand-in take (2 cm) baked at 0.5, 1 and 2 gets steadily less
+    jittery for a little more distance from the (clean) control joints; 1 is the default."""
+    from kinect_synth_addon.core.metrics import jitter
+
+    seq = control_signal_from_motion(clip, fps=None, noise_cm=2.0, seed=4)
+    out = {}
+    for st in (0.5, 1.0, 2.0):
+        m = Synthesizer(db, performer=clip.skeleton, graph=graph, smooth_strength=st).run(seq, smooth=True)
+        out[st] = (jitter(clip.skeleton.fk(m.root_pos, m.rotvecs)), control_cm(clip.skeleton, m, clip), mpjpe(clip, m))
+    # measured: jitter 0.32 / 0.28 / 0.25; control 2.7 / 2.9 / 3.5 cm; MPJPE 3.7 / 3.8 / 4.1 cm
+    assert out[2.0][0] < 0.95 * out[1.0][0] and out[1.0][0] < 0.95 * out[0.5][0]
+    assert max(v[1] for v in out.values()) < 4.0  # the noise is 2 cm a joint
+    assert out[2.0][1] < 1.3 * out[1.0][1] and out[2.0][2] < 1.2 * out[1.0][2]
+    assert Synthesizer(db).params.smooth_strength == 1.0
 
 
 def test_live_calibration_switches_to_the_performer(db, clip):

@@ -127,7 +127,11 @@ class KSYNTH_PT_bake(_Base, bpy.types.Panel):
         col.prop(s, "frame_start")
         col.prop(s, "frame_end")
         layout.prop(s, "match_scene_fps")
-        layout.prop(s, "smooth")
+        row = layout.row(align=True)
+        row.prop(s, "smooth")
+        sub = row.row(align=True)
+        sub.active = s.smooth
+        sub.prop(s, "smooth_strength")
         layout.prop(s, "foot_lock")
         if BAKE_JOB.running:
             _job_progress(layout, BAKE_JOB, "ksynth.cancel_bake")

@@ -108,10 +108,11 @@ def load_signal(path, noise_cm: float = 0.0, dropout: float = 0.0, seed: int = 0
     return resample_signal(load_recording(path), 30.0)
 
 
-def make_synthesizer(db, joints="auto", method: str = "local", performer=None):
+def make_synthesizer(db, joints="auto", method: str = "local", performer=None, **options):
+    """A Synthesizer; ``options``: SynthesisParams fields (e.g. ``smooth_strength``)."""
     from ..core.synthesis import Synthesizer
 
-    return Synthesizer(db, joints=joint_set(joints), method=method, performer=performer)
+    return Synthesizer(db, joints=joint_set(joints), method=method, performer=performer, **options)
 
 
 def make_live_step(db, joints="auto", method: str = "local", calibrate_frames: int = 90, lag: int = 3,
@@ -141,15 +142,19 @@ def calibrate(seq, db, joints="auto", markers: bool = False):
 
 def take_from_file(path, mode: str = "auto", db=None, joints="auto", method: str = "local", noise_cm: float = 0.0,
                    dropout: float = 0.0, seed: int = 0, progress=None, cancel=None, db_sources=None, db_cache=None,
-                   smooth: bool = True):
+                   smooth: bool = True, smooth_strength: float = 1.0):
     """The take for one input file as a Motion.
 
     ``mode``: "clip" bakes a mocap clip's own poses; "synth" synthesizes from
     the input's control points; "auto" is "synth" for everything.
     ``smooth``: zero-phase smoothing of the whole take (see core/smoothing.py);
-    off gives exactly what the live path would have shown.
+    off gives exactly what the live path would have shown; ``smooth_strength`` scales how much
+    per-frame wobble the pose smoothing removes (1: the measured default, 2: smoother, 0.5: crisper).
     """
+    from ..core.synthesis import check_smooth_strength
+
     path = Path(path)
+    smooth_strength = check_smooth_strength(smooth_strength)
     if mode not in MODES:
         raise KinectSynthError(f"unknown mode {mode!r}; choose from {', '.join(MODES)}")
     if not path.is_file():
@@ -172,7 +177,8 @@ def take_from_file(path, mode: str = "auto", db=None, joints="auto", method: str
         from ..core.control import level_to_floor
 
         seq = level_to_floor(seq, db)
-    synth = make_synthesizer(db, joints, method, performer=calibrate(seq, db, joints, markers=not is_mocap(path)))
+    synth = make_synthesizer(db, joints, method, performer=calibrate(seq, db, joints, markers=not is_mocap(path)),
+                             smooth_strength=smooth_strength)
     m = synth.run(seq, progress=progress, cancel=cancel, smooth=smooth)
     m.name = path.stem
     m.source = str(path)

@@ -101,6 +101,9 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
     smooth: BoolProperty(name="Smooth Take", default=True,
                          description="Smooth the whole take without lag before and after synthesis (off: exactly "
                                      "the poses the live view would show)")
+    smooth_strength: FloatProperty(name="Strength", default=1.0, min=0.1, max=10.0, soft_min=0.25, soft_max=4.0,
+                                   description="How much per-frame wobble the take's smoothing removes (1: the "
+                                               "measured default; 2: smoother, 0.5: crisper)")
     foot_lock: BoolProperty(name="Foot Lock", default=False,
                             description="Also bake a take with planted feet pinned (the raw take is kept beside it)")
     match_scene_fps: BoolProperty(name="Scene Frame Rate", default=True,

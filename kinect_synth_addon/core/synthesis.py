@@ -113,12 +113,25 @@ class SynthesisParams:
     # signal: meta noise_cm 0): less is removed where less came in (held-out Bandai: the toes' and feet's quick
     # turns are kept; bk the same). A sensor's take is never taken for exact, even one too quiet to smooth first
     smooth_pose_cm: float = 0.7  # ... and of the root
+    smooth_strength: float = 1.0  # the animator's control: the poses' wobble removed is this x the figures above
+    # (2: smoother, 0.5: crisper; the measured defaults are 1)
     smooth_pose_accel_deg: float = 0.6  # the poses' expected change of angular velocity per frame ...
     smooth_pose_accel_fit: tuple = (0.6, 1.2, 2.4)  # ... or, per joint, the likeliest of these
     # given the take (a run's knees change faster than a walk's; empty: the fixed figure)
     smooth_refit_deg: float = 6.0  # then a step back onto the (smoothed) targets, each DOF held this close (0: off)
     smooth_refit_cm: float = 1.0  # ... and the root
     smooth_refit_again: float = 0.5  # then smooth again, this x as strongly (0: not)
+
+
+def check_smooth_strength(value) -> float:
+    """``value`` as a smoothing strength, or a KinectSynthError that says what is wrong with it."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not (np.isfinite(v) and 0.0 < v <= 10.0):
+        raise KinectSynthError(f"smoothing strength {value!r}: give a number above 0 and at most 10 (1: the default)")
+    return v
 
 
 class Synthesizer:
@@ -140,6 +153,7 @@ class Synthesizer:
             if not hasattr(self.params, k_):
                 raise KinectSynthError(f"unknown synthesis option {k_!r}")
             setattr(self.params, k_, v)
+        check_smooth_strength(self.params.smooth_strength)
         self.graph = graph
         self.specs = sensor_specs(self.joints)
         self.J = len(self.joints)
@@ -694,15 +708,16 @@ class Synthesizer:
             noisy = bool(seq.meta.get("smoothed_noise_cm"))
             fit = None if noisy else (p.smooth_pose_accel_fit or None)
             exact = not noisy and seq.meta.get("noise_cm") == 0.0  # see control.control_signal_from_motion
-            noise_deg = p.smooth_pose_exact_deg if exact else p.smooth_pose_deg
+            noise_deg = (p.smooth_pose_exact_deg if exact else p.smooth_pose_deg) * p.smooth_strength
+            noise_cm = p.smooth_pose_cm * p.smooth_strength
             root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg, noise_deg=noise_deg,
-                                     noise_cm=p.smooth_pose_cm, accel_grid_deg=fit)
+                                     noise_cm=noise_cm, accel_grid_deg=fit)
             if p.smooth_refit_deg > 0 and self.method == "local":  # part of the local model's fit
                 self._refit(seq, root, rvs, floors)
                 if p.smooth_refit_again > 0:  # smooth what the step put back, lighter
                     a = p.smooth_refit_again
                     root, rvs = smooth_poses(root, rvs, accel_deg=p.smooth_pose_accel_deg,
-                                             noise_deg=a * noise_deg, noise_cm=a * p.smooth_pose_cm,
+                                             noise_deg=a * noise_deg, noise_cm=a * noise_cm,
                                              accel_grid_deg=fit)
             if self._limits is not None:
                 for i in range(T):  # an average of poses within the limits is all but always within them
