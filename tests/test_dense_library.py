@@ -120,3 +120,32 @@ def test_the_prior_is_trusted_where_the_library_covers_the_performer(db, held_ou
     syn = Synthesizer(db, performer=bk.skeleton)
     thin = syn.run(control_signal_from_motion(bk, fps=None))
     assert np.median(thin.meta["prior_trust"]) < 1.2
+
+
+def test_the_bake_carries_the_performers_posture(tmp_path_factory):
+    """A held-out style whose posture the database holds only nearby (Bandai's masculine walks,
+    the style left out): the bake's first pass measures how far the solve pulls each DOF from the
+    local model's mean, averaged over a 3-second window; the second pass adds that pull to every
+    frame's mean, so the posture carries through the DOFs tied to it. The Euler error falls, the
+    root gets no offset, and posture_adapt 0 is the one-pass bake."""
+    files = [f for f in _bandai() if ("walk_" in f.name or "run_" in f.name) and "masculine" not in f.name][::3]
+    db = MotionDatabase.load_or_build(files + hdm05_files(("bd",), per_pattern=1),
+                                      cache=tmp_path_factory.mktemp("posture"))
+    names = tuple(f"dataset-2_walk_masculine_{i:03d}.bvh" for i in range(1, 5))  # its first four walks
+    errs = {}
+    for m in [load_motion(f) for f in _bandai() if f.name in names]:
+        seq = control_signal_from_motion(m, fps=None)
+        syn = Synthesizer(db, performer=m.skeleton)
+        offsets = syn._measure_posture(seq)
+        assert offsets.shape == (len(seq), 90) and np.all(offsets[:, :6] == 0.0)
+        assert np.degrees(np.abs(offsets[:, 6:]).max()) > 1.0  # a posture was found
+        for a in (1.0, 0.0):
+            out = Synthesizer(db, performer=m.skeleton, posture_adapt=a).run(seq, smooth=True)
+            errs.setdefault(a, []).append(float(euler_error(m.rotvecs, out.rotvecs).mean()))
+    # measured (the actors' own skeleton): 3.87 -> 3.80 degrees, three of the four clips lower, the
+    # fourth +0.6%; over the whole style with a calibrated performer, 3.22 -> 3.04 (README)
+    on, off = np.mean(errs[1.0]), np.mean(errs[0.0])
+    assert on < 0.99 * off, errs
+    assert all(a < 1.01 * b for a, b in zip(errs[1.0], errs[0.0])), errs
+    assert sum(a < b for a, b in zip(errs[1.0], errs[0.0])) >= 3, errs
+    assert SynthesisParams().posture_adapt == 1.0

@@ -121,6 +121,12 @@ class SynthesisParams:
     smooth_refit_deg: float = 6.0  # then a step back onto the (smoothed) targets, each DOF held this close (0: off)
     smooth_refit_cm: float = 1.0  # ... and the root
     smooth_refit_again: float = 0.5  # then smooth again, this x as strongly (0: not)
+    # offline (baking) only: the performer's posture.  A first pass measures how far the solve pulls each
+    # DOF from its local model's mean, averaged over a window of the take; the second pass adds that to
+    # every frame's mean, so a posture the database holds only nearby (a stoop, arms held in) carries
+    # through the DOFs tied to it (held-out Bandai masculine: Euler 3.22 -> 3.04, bk 7.05 -> 7.01)
+    posture_adapt: float = 1.0  # this x the average pull (0: off; one pass, as before)
+    posture_window_s: float = 3.0  # the average's window (Gaussian sigma, seconds; 0: the whole take)
 
 
 def check_smooth_strength(value) -> float:
@@ -163,6 +169,9 @@ class Synthesizer:
         self._floor_inv = self._prior_floor()
         self._prepare_jacobian_pairs()
         self.set_performer(performer if performer is not None else db.reference_skeleton())
+        self._posture = None  # (T, 90) per-frame offsets of the local model's mean (second bake pass)
+        self._pulls = None  # {frame: pull} while the first bake pass measures them
+        self._frame_t = 0
         self.reset()
 
     @property
@@ -533,6 +542,9 @@ class Synthesizer:
         wn = w / w.sum()
         mu = (wn[:, None] * X).sum(0)
         D = (X - mu) * np.sqrt(wn)[:, None]
+        mu0 = mu
+        if self._posture is not None and self._frame_t < len(self._posture):
+            mu = mu + self._posture[self._frame_t]
         # local PCA
         _, s, Vt = np.linalg.svd(D, full_matrices=False)
         var = s ** 2
@@ -588,6 +600,8 @@ class Synthesizer:
                 dx = np.linalg.solve(H, g)
                 x = x - dx
             C_lin = C - (Jc @ dx).reshape(-1, 3)
+            if self._pulls is not None:
+                self._pulls[self._frame_t] = x - mu0
         else:
             # the paper's hard constraint: x = mu + B w within the local model
             keep = max(1, int(np.searchsorted(np.cumsum(var) / max(var.sum(), 1e-12), p.pca_energy) + 1))
@@ -644,6 +658,47 @@ class Synthesizer:
             root[t] -= dx[:3]
             rvs[t] -= dx[3:].reshape(N_JOINTS, 3)
 
+    def _measure_posture(self, seq: SkeletonSequence, progress=None, cancel=None) -> np.ndarray:
+        """The bake's first pass: (T, 90) offsets of the local model's mean, this take's average
+        pull of the solve over a window (:attr:`SynthesisParams.posture_window_s`), times
+        ``posture_adapt``.  The root's place and orientation get none: heading is free in the prior,
+        and where the body is is not posture."""
+        from scipy.ndimage import gaussian_filter1d
+
+        p = self.params
+        T = len(seq)
+        self.reset()
+        self._filter = None  # the targets are already smoothed
+        self._pulls = {}
+        try:
+            for i in range(T):
+                if cancel is not None and cancel():
+                    raise KinectSynthError(f"synthesis cancelled at frame {i}")
+                self._frame_t = i
+                self.step(seq.frame(i))
+                if progress and (i % 100 == 0 or i == T - 1):
+                    progress((i + 1) / (2 * T), f"measuring the posture {i + 1}/{T}")
+            pulls = self._pulls
+        finally:
+            self._pulls = None
+        out = np.zeros((T, 3 + 3 * N_JOINTS))
+        if not pulls:
+            return out
+        have = np.zeros(T)
+        X = np.zeros_like(out)
+        for t, v in pulls.items():
+            X[t], have[t] = v, 1.0
+        sigma = p.posture_window_s * float(seq.fps or 30.0)
+        if sigma > 0 and T > 1:
+            num = gaussian_filter1d(X, sigma, axis=0, mode="constant", truncate=3.0)
+            den = gaussian_filter1d(have, sigma, mode="constant", truncate=3.0)
+            mean = num / np.maximum(den, 1e-9)[:, None]
+        else:
+            mean = np.broadcast_to(X.sum(0) / have.sum(), out.shape)
+        out[:] = p.posture_adapt * mean
+        out[:, :6] = 0.0
+        return out
+
     def _robust(self, r):
         tau = self.params.robust_cm / 100.0
         rr = (r.reshape(-1, 3) ** 2).sum(1)
@@ -678,6 +733,10 @@ class Synthesizer:
         p = self.params
         if smooth:
             seq = smooth_signal(seq, accel_cm=p.smooth_signal_accel_cm)
+        self._posture = None
+        two = smooth and p.posture_adapt > 0 and self.method == "local" and self.solve == "soft"
+        if two:
+            self._posture = self._measure_posture(seq, progress, cancel)
         self.reset()
         if smooth:
             self._filter = None  # the targets are already smoothed, without lag
@@ -694,6 +753,7 @@ class Synthesizer:
         for i in range(T):
             if cancel is not None and cancel():
                 raise KinectSynthError(f"synthesis cancelled at frame {i}")
+            self._frame_t = i
             for pose in [step(seq.frame(i))] + (live.flush() if live and i == T - 1 else []):
                 if pose is not None:
                     root[n], rvs[n], fits[n], trust[n] = pose.root_pos, pose.rotvecs, pose.fit_cm, pose.prior_trust
@@ -701,7 +761,8 @@ class Synthesizer:
                         floors[n] = self._floor_diag
                     n += 1
             if progress and (i % 100 == 0 or i == T - 1):
-                progress((i + 1) / T, f"synthesized {i + 1}/{T}")
+                progress((T + i + 1) / (2 * T) if two else (i + 1) / T, f"synthesized {i + 1}/{T}")
+        self._posture = None
         if smooth:
             # a noisy signal was smoothed before the solve: what it leaves in the poses is not white,
             # and a fit of the motion's pace would take it for motion (measured on Kinect takes)
