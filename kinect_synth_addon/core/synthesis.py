@@ -752,6 +752,7 @@ class Synthesizer:
         n = 0
         for i in range(T):
             if cancel is not None and cancel():
+                self._posture = None  # this take's offsets do not outlive it
                 raise KinectSynthError(f"synthesis cancelled at frame {i}")
             self._frame_t = i
             for pose in [step(seq.frame(i))] + (live.flush() if live and i == T - 1 else []):
