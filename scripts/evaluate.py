@@ -6,6 +6,7 @@ Example (the README's protocol: leave HDM05 actor bk out)::
     python scripts/evaluate.py --holdout-actor bk --json out/eval_bk_clean.json
     python scripts/evaluate.py --holdout-actor bk --noise-cm 2 --dropout 0.1 --json out/eval_bk_noisy.json
     python scripts/evaluate.py --holdout-actor bk --noise-cm 2 --dropout 0.1 --bake --json out/eval_bk_noisy_bake.json
+    python scripts/evaluate.py --pool docs/results/eval_bandai_*_bake.json   # folds pooled into one report
 
 Without --bake every frame is synthesized as live does (one frame in, one
 pose out, smoothed with --lag frames of delay); with --bake as a bake does
@@ -15,12 +16,13 @@ pose out, smoothed with --lag frames of delay); with --bake as a bake does
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from _common import script_args, write_json  # noqa: F401  (sets the import path)
 
 from kinect_synth_addon.core.control import parse_joint_set
 from kinect_synth_addon.core.errors import KinectSynthError
-from kinect_synth_addon.core.evaluation import evaluate, format_table, split_holdout
+from kinect_synth_addon.core.evaluation import evaluate, format_table, pool_reports, split_holdout
 from kinect_synth_addon.core.paths import data_dir
 
 
@@ -48,7 +50,19 @@ def main(argv=None):
     ap.add_argument("--max-frames", type=int, help="stop after this many test frames")
     ap.add_argument("--cache", help="database cache file or folder")
     ap.add_argument("--json", help="write the report here")
+    ap.add_argument("--pool", nargs="+", metavar="REPORT.json",
+                    help="evaluate nothing: pool saved reports (cross-validation folds, e.g. each Bandai style "
+                         "held out in turn) into one, frame-weighted, with each fold's ratios and the worst")
     a = ap.parse_args(script_args(argv))
+    if a.pool:
+        try:
+            report = pool_reports([_read_report(f) for f in a.pool], list(a.pool))
+        except KinectSynthError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+        print(format_table(report))
+        write_json(a.json, report)
+        return 0
     try:
         mocap = data_dir(required=True) / "mocap"
         db = a.db or [str(mocap / "cmu" / "asfamc"), str(mocap / "hdm05")]
@@ -77,6 +91,15 @@ def main(argv=None):
     print(format_table(report))
     write_json(a.json, report)
     return 0
+
+
+def _read_report(path):
+    try:
+        return json.loads(Path(path).read_text())
+    except OSError as e:
+        raise KinectSynthError(f"{path}: cannot read it ({e.strerror or e})") from None
+    except ValueError as e:
+        raise KinectSynthError(f"{path}: not JSON ({e})") from None
 
 
 if __name__ == "__main__":

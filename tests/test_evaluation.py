@@ -77,3 +77,48 @@ def test_evaluate_script(tmp_path):
     bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), "--db", str(tmp_path / "none"),
                           "--test", str(test)], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 1 and "none" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_pool_reports_weighs_folds_by_frames(tmp_path):
+    """Two real evaluations (two held-out clips, cut to different lengths) pooled: each metric is
+    the frame-weighted mean, as one evaluation over both clips' frames would give; each fold keeps
+    its own ratios and ``worst`` the highest; the script pools saved reports the same way."""
+    from kinect_synth_addon.core.evaluation import pool_reports
+
+    db = small_db(tmp_path)
+    clips = held_out_clips()[:2]
+    reps = [evaluate([], [c], db=db, log=lambda s: None, max_frames=n) for c, n in zip(clips, (60, 150))]
+    frames = [r["frames"] for r in reps]
+    assert frames[0] != frames[1]
+    pooled = pool_reports(reps, ["a", "b"])
+    assert pooled["frames"] == sum(frames)
+    for m in ("nn", "lwr", "local"):
+        for k in ("euler_deg", "mpjpe_cm", "control_cm"):
+            want = sum(r["methods"][m][k] * n for r, n in zip(reps, frames)) / sum(frames)
+            assert pooled["methods"][m][k] == pytest.approx(want)
+        assert pooled["methods"][m]["frames"] == sum(frames)
+    assert pooled["ratios"]["local/nn"]["euler_deg"] == pytest.approx(
+        pooled["methods"]["local"]["euler_deg"] / pooled["methods"]["nn"]["euler_deg"])
+    assert pooled["folds"]["b"]["ratios"] == reps[1]["ratios"]
+    assert pooled["worst"]["local/nn"]["mpjpe_cm"] == max(r["ratios"]["local/nn"]["mpjpe_cm"] for r in reps)
+    # through the script, from saved reports
+    paths = []
+    for name, r in zip(("fold_a", "fold_b"), reps):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps(r))
+    out = tmp_path / "pooled.json"
+    cmd = [sys.executable, str(ROOT / "scripts" / "evaluate.py"), "--pool", *map(str, paths), "--json", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "fold_a" in r.stdout and "worst fold" in r.stdout
+    saved = json.loads(out.read_text())
+    assert saved["methods"]["local"]["euler_deg"] == pytest.approx(pooled["methods"]["local"]["euler_deg"])
+    # a file that is not a report is named, without a traceback
+    (tmp_path / "notes.json").write_text('{"methods": {}}')
+    (tmp_path / "broken.json").write_text("{")
+    for bad, what in (("notes.json", "not an evaluation report"), ("broken.json", "not JSON")):
+        r = subprocess.run(cmd[:3] + [str(paths[0]), str(tmp_path / bad)], capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == 1 and bad in r.stderr and what in r.stderr and "Traceback" not in r.stderr
+    with pytest.raises(KinectSynthError, match="no reports"):
+        pool_reports([])

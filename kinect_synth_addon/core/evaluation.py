@@ -195,9 +195,41 @@ def _ratios(methods):
     return out
 
 
+def pool_reports(reports, names=None) -> dict:
+    """One report for several evaluations (cross-validation folds: each Bandai style held out in
+    turn, say): each method's metrics as the frame-weighted mean over the reports, as if their test
+    frames had been one test set, and the ratios of those; ``folds`` keeps each report's frames and
+    ratios, and ``worst`` the highest ratio of each over the folds.  Methods missing from a report
+    are pooled over the reports that have them."""
+    reports = list(reports)
+    if not reports:
+        raise KinectSynthError("no reports to pool")
+    names = list(names) if names is not None else [f"report {i + 1}" for i in range(len(reports))]
+    methods = {}
+    for name, rep in zip(names, reports):
+        if not isinstance(rep, dict) or not isinstance(rep.get("methods"), dict) or not rep["methods"]:
+            raise KinectSynthError(f"{name}: not an evaluation report (no methods)")
+        for m, r in rep["methods"].items():
+            missing = [k for k in METRIC_KEYS + ("frames",) if k not in r]
+            if missing:
+                raise KinectSynthError(f"{name}: method {m!r} lacks {', '.join(missing)}")
+            methods.setdefault(m, []).append(r)
+    pooled = {m: _aggregate(rows) for m, rows in methods.items()}
+    folds = {name: {"frames": int(max(r["frames"] for r in rep["methods"].values())),
+                    "ratios": _ratios(rep["methods"])} for name, rep in zip(names, reports)}
+    worst = {}
+    for f in folds.values():
+        for pair, ratios in f["ratios"].items():
+            for k, v in ratios.items():
+                worst.setdefault(pair, {})[k] = max(v, worst.get(pair, {}).get(k, v))
+    return {"methods": pooled, "frames": int(sum(f["frames"] for f in folds.values())), "pooled": names,
+            "folds": folds, "ratios": _ratios(pooled), "worst": worst}
+
+
 def format_table(report) -> str:
     keys = ("euler_deg", "euler_deg_major", "geodesic_deg", "mpjpe_cm", "control_cm", "jitter", "jitter_gt",
             "fps", "latency_ms_p50", "latency_ms_p99")
+    keys = tuple(k for k in keys if any(k in r for r in report["methods"].values()))  # a pooled report has no speed
     head = f"{'method':8s}" + "".join(f"{k:>16s}" for k in keys)
     lines = [head]
     for m, r in report["methods"].items():
@@ -206,8 +238,13 @@ def format_table(report) -> str:
         lines.append(f"-- {cls} ({c['frames']} frames)")
         for m, r in c["methods"].items():
             lines.append(f"{m:8s}" + "".join(f"{r.get(k, float('nan')):16.2f}" for k in keys[:7]))
+    for name, f in report.get("folds", {}).items():
+        lines.append(f"-- {name} ({f['frames']} frames): " + "; ".join(
+            f"{pair} " + ", ".join(f"{a} {b:.2f}x" for a, b in v.items()) for pair, v in f["ratios"].items()))
     for k, v in report.get("ratios", {}).items():
         lines.append(f"{k}: " + ", ".join(f"{a} {b:.2f}x" for a, b in v.items()))
+    for k, v in report.get("worst", {}).items():
+        lines.append(f"{k}, worst fold: " + ", ".join(f"{a} {b:.2f}x" for a, b in v.items()))
     return "\n".join(lines)
 
 
