@@ -296,19 +296,18 @@ def _calibrate(seq, db, joints, reference, frames, schedule, ridge, bounds, mark
         skel, seg_factors = fit_segment_lengths(ref, seq, joints)
     for method in (schedule if len(seg_factors) < len(KINECT_SEGMENTS) else ()):
         syn = _frame_solver(db, joints, method, skel)
-        rows_A, rows_b = [], []
+        used, poses = [], []
         for i in pick:
             syn.reset()  # each calibration frame on its own: global search, heading from the data
             pose = syn.step(seq.frame(int(i)))
-            if not len(pose.matches):
-                continue
-            V, groups = group_design(ref, np.zeros(3), pose.rotvecs, joints)  # (J, 3, G), world frame
-            rows_A.append((V - V[ip][None]).reshape(-1, V.shape[-1]))
-            rows_b.append((P[i] - P[i, ip]).reshape(-1))
-        if not rows_A:
+            if len(pose.matches):
+                used.append(int(i))
+                poses.append(pose.rotvecs)
+        if not used:
             return ref
-        A = np.concatenate(rows_A)
-        b = np.concatenate(rows_b)
+        V, groups = group_design(ref, np.zeros((len(used), 3)), np.array(poses), joints)  # (F, J, 3, G), world
+        A = (V - V[:, ip:ip + 1]).reshape(-1, V.shape[-1])
+        b = (P[used] - P[used, ip:ip + 1]).reshape(-1)
         G = A.shape[1]
         lam = ridge * np.trace(A.T @ A) / G
         a1 = A.sum(axis=1)  # the ridge keeps the reference's proportions, not its size
