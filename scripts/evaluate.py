@@ -45,7 +45,10 @@ def main(argv=None):
                     help="live smoothing delay in frames, as the Live panel's default (0: none); ignored with --bake")
     ap.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
                     help="a synthesis setting (a SynthesisParams field, value as JSON), repeatable")
-    ap.add_argument("--no-graph", action="store_true", help="search the whole database every frame")
+    ap.add_argument("--graph", action="store_true",
+                    help="search the neighbour graph of the last matches, the k-d tree only as fallback "
+                         "(default: the whole tree every frame, as the bake and live do)")
+    ap.add_argument("--no-graph", action="store_true", help=argparse.SUPPRESS)  # the default; kept for old commands
     ap.add_argument("--oracle-skeleton", action="store_true", help="give the engine the test actor's true skeleton")
     ap.add_argument("--max-frames", type=int, help="stop after this many test frames")
     ap.add_argument("--cache", help="database cache file or folder")
@@ -82,7 +85,7 @@ def main(argv=None):
                 ap.error(f"--option {o!r}: the value must be JSON (a number, true/false, a quoted string)")
         report = evaluate(db, test, joints=parse_joint_set(a.joints), methods=a.methods.split(","),
                           noise_cm=a.noise_cm, dropout=a.dropout, outliers=a.outliers, seed=a.seed, asf=a.asf,
-                          solve=a.solve, calibrate=not a.oracle_skeleton, use_graph=not a.no_graph, cache=a.cache,
+                          solve=a.solve, calibrate=not a.oracle_skeleton, use_graph=a.graph and not a.no_graph, cache=a.cache,
                           max_frames=a.max_frames, offline=a.bake, lag=0 if a.bake else a.lag,
                           log=lambda s: print(s, flush=True), **options)
     except KinectSynthError as e:

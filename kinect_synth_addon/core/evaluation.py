@@ -40,7 +40,7 @@ def split_holdout(sources, actor: str):
 
 def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_cm: float = 0.0,
              dropout: float = 0.0, outliers: float = 0.0, seed: int = 0, fps: float = 30.0, asf=None,
-             solve: str = "soft", calibrate: bool = True, use_graph: bool = True, cache=None,
+             solve: str = "soft", calibrate: bool = True, use_graph: bool = False, cache=None,
              max_frames: int | None = None, log=print, db: MotionDatabase | None = None, offline: bool = False,
              lag: int = 0, **options) -> dict:
     """Run every method on the same held-out frames; returns the report dict.
@@ -97,7 +97,7 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
         else:
             perf_skel[a] = items[0][0].skeleton
     graph = None
-    if use_graph and "local" in methods or use_graph:
+    if use_graph:  # off by default: the product searches the whole tree every frame (see README)
         from .graph import NeighbourGraph
 
         t0 = time.perf_counter()
