@@ -122,3 +122,19 @@ def test_pool_reports_weighs_folds_by_frames(tmp_path):
         assert r.returncode == 1 and bad in r.stderr and what in r.stderr and "Traceback" not in r.stderr
     with pytest.raises(KinectSynthError, match="no reports"):
         pool_reports([])
+
+
+def test_evaluation_searches_as_the_product_does(tmp_path):
+    """The bake and live build no neighbour graph (a full k-d search every frame), so by
+    default neither does the evaluation; ``use_graph=True`` measures the graph search."""
+    from kinect_synth_addon.blender.pipeline import make_synthesizer
+
+    db = small_db(tmp_path)
+    clip = held_out_clips()[:1]
+    assert make_synthesizer(db).graph is None
+    full = evaluate([], clip, db=db, methods=("local",), log=lambda s: None, max_frames=90)
+    graph = evaluate([], clip, db=db, methods=("local",), log=lambda s: None, max_frames=90, use_graph=True)
+    assert full["settings"]["use_graph"] is False and graph["settings"]["use_graph"] is True
+    assert full["frames"] == graph["frames"]
+    # the two searches are different engines: they do not give the same poses
+    assert full["methods"]["local"]["euler_deg"] != graph["methods"]["local"]["euler_deg"]
