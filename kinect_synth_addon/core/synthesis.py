@@ -94,7 +94,7 @@ class SynthesisParams:
     pca_energy: float = 0.97  # local PCA: variance kept (hard solve)
     yaw_sigma_deg: float = 90.0  # the prior does not pin heading
     iterations: int = 2  # Gauss-Newton steps (a third changes nothing measurable)
-    use_graph: bool = True
+    use_graph: bool = True  # search a neighbour graph when one is given (graph=...); the bake and live give none
     fallback_ratio: float = 1.25  # neighbourhood fits worse than this x the last global fit -> global search
     fallback_cm: float = 1.0  # ... plus this (per joint)
     k_search: int = 16  # matches kept per frame to seed the next frame's neighbourhood
@@ -247,13 +247,6 @@ class Synthesizer:
         mass = np.bincount(o, weights=w, minlength=len(self._origin_blocks))
         mix = np.tensordot(mass / mass.sum(), self._origin_blocks, axes=1)
         return self._floor_matrix(np.linalg.inv(mix))
-
-    def ensure_graph(self, progress=None):
-        if self.graph is None and self.params.use_graph:
-            from .graph import NeighbourGraph
-
-            self.graph = NeighbourGraph.build(self._db_poses, self.db.clip_stops, progress=progress)
-        return self.graph
 
     def reset(self) -> None:
         self._hist = []  # previous frames: (root_pos world, root R world, rotvecs local, heading)
