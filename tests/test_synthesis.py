@@ -227,3 +227,25 @@ def test_what_the_sensor_does_not_hold_does_not_swing(db, graph):
     assert swings[0.5] < 1.5  # degrees per frame (measured 0.9 here; 2.6 with constant velocity)
     assert swings[0.5] < 0.5 * swings[1.0]
     assert Synthesizer(db).params.predict_velocity == 0.5
+
+
+def test_many_joints_are_searched_by_an_exact_scan(db, clip):
+    """Twenty sensor joints (60-D) are searched by one pass over the features in place of the
+    k-d tree: the neighbours an exhaustive float64 search finds, with joints dropped or half
+    trusted, and the same bake as an exact tree search; six points keep the tree."""
+    scan = Synthesizer(db, joints=KINECT_V1_JOINTS, performer=clip.skeleton)
+    tree = Synthesizer(db, joints=KINECT_V1_JOINTS, performer=clip.skeleton, scan_max_values=0, kd_eps=0.0)
+    assert scan._scan and not tree._scan and not Synthesizer(db, performer=clip.skeleton)._scan
+    F = scan._feats.reshape(len(db), 20, 3).astype(np.float64)
+    rng = np.random.default_rng(0)
+    for i in rng.choice(len(db), 12, replace=False):
+        target = F[i] + rng.normal(scale=0.03, size=(20, 3))
+        mask = rng.choice([0.0, 0.5, 1.0], size=20, p=[0.2, 0.2, 0.6])
+        idx, d2 = scan._global_search(target, mask, 24)
+        exact = ((F - target) ** 2).sum(axis=2) @ mask
+        best = np.argsort(exact)[:24]
+        assert np.array_equal(np.sort(idx), np.sort(best))
+        assert np.allclose(d2, exact[idx]) and np.all(np.diff(d2) >= 0)
+    seq = control_signal_from_motion(clip.slice(0, 90), fps=None, joints=KINECT_V1_JOINTS)
+    a, b = scan.run(seq, smooth=True), tree.run(seq, smooth=True)
+    assert np.allclose(a.rotvecs, b.rotvecs, atol=1e-9) and np.allclose(a.root_pos, b.root_pos, atol=1e-9)

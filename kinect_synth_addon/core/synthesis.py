@@ -106,6 +106,10 @@ class SynthesisParams:
     joint_limits: bool = True  # clamp the solve's joints to the database's range of each DOF ...
     limit_margin_deg: float = 10.0  # ... widened by this (measured on the protocol)
     kd_eps: float = 0.5  # approximate k-d search: neighbours within (1 + eps) of the true distance
+    scan_min_dims: int = 30  # many sensor joints (a Kinect's 20 = 60-D) over a database of at most ...
+    scan_max_values: int = 3_000_000  # ... this many feature values: an exact scan in place of the k-d tree,
+    # which visits most of its leaves in 60-D (measured on UTKinect queries, 15k frames: 2 ms a query against
+    # 0.2-0.6 ms for the scan, the same neighbours); six points (18-D) keep the tree, as fast there
     # offline (baking) only: zero-phase smoothing of the whole take, see core/smoothing.py
     smooth_signal_accel_cm: float = 0.5  # the targets' expected change of velocity per frame
     smooth_pose_deg: float = 2.0  # the poses: per-frame wobble removed (measured: 1-3 all help) ...
@@ -186,7 +190,14 @@ class Synthesizer:
         feats = self.db.features_for(skeleton, self.joints)
         self._feats = feats.reshape(len(self.db), -1).astype(np.float32)
         self._heights = self.db.scaled_root_height(skeleton)
-        self._tree = cKDTree(self._feats)
+        n, d = self._feats.shape
+        self._scan = d >= self.params.scan_min_dims and n * d <= self.params.scan_max_values
+        if self._scan:  # squared distance = |f|^2 - 2 f.q + |q|^2, per joint so a mask can drop joints
+            self._feats_m2 = -2.0 * self._feats
+            self._feats_sq = (self._feats.reshape(n, self.J, 3) ** 2).sum(axis=2)  # (N, J)
+            self._tree = None
+        else:
+            self._tree = cKDTree(self._feats)
         self._feat_mean = self._feats.mean(axis=0).reshape(self.J, 3).astype(np.float64)
         self._offsets = skeleton.offsets
         self._offsets_col = np.ascontiguousarray(skeleton.offsets[:, :, None])
@@ -337,12 +348,27 @@ class Synthesizer:
         return (d * mask[None]).sum(axis=1)
 
     def _global_search(self, target, mask, k, approx=None):
+        if self._scan:
+            return self._scan_search(target, mask, k)
         q = np.where(mask[:, None] > 0, target, self._fill(target, mask)).reshape(-1)
         kk = min(len(self.db), k if mask.all() else 3 * k)
         _, idx = self._tree.query(q, k=kk, eps=self.params.kd_eps if approx is None else approx)
         idx = np.atleast_1d(idx)
         d2 = self._masked_dist2(idx, target, mask)
         o = np.argsort(d2)[:k]
+        return idx[o], d2[o]
+
+    def _scan_search(self, target, mask, k):
+        """Exact masked nearest neighbours by one pass over the features (float32), the
+        best few re-measured in float64 and sorted."""
+        w = np.asarray(mask, dtype=np.float32)  # confidences weigh joints as _masked_dist2 does
+        q = (target * w[:, None]).reshape(-1).astype(np.float32)
+        d = self._feats_m2 @ q
+        d += self._feats_sq @ w
+        kk = min(len(d), k + 8)  # a margin for float32 rounding at the k-th place
+        idx = np.argpartition(d, kk - 1)[:kk] if kk < len(d) else np.arange(len(d))
+        d2 = self._masked_dist2(idx, target, mask)
+        o = np.argsort(d2, kind="stable")[:k]
         return idx[o], d2[o]
 
     def _fill(self, target, mask):
