@@ -108,8 +108,8 @@ class SynthesisParams:
     kd_eps: float = 0.5  # approximate k-d search: neighbours within (1 + eps) of the true distance
     scan_min_dims: int = 30  # many sensor joints (a Kinect's 20 = 60-D) over a database of at most ...
     scan_max_values: int = 3_000_000  # ... this many feature values: an exact scan in place of the k-d tree,
-    # which visits most of its leaves in 60-D (measured on UTKinect queries, 15k frames: 2 ms a query against
-    # 0.2-0.6 ms for the scan, the same neighbours); six points (18-D) keep the tree, as fast there
+    # which visits most of its leaves in 60-D (the UTKinect bake's searches, 15k frames: 0.89 ms median against
+    # 0.58 ms for the scan, the same neighbours); six points (18-D) keep the tree, as fast there
     # offline (baking) only: zero-phase smoothing of the whole take, see core/smoothing.py
     smooth_signal_accel_cm: float = 0.5  # the targets' expected change of velocity per frame
     smooth_pose_deg: float = 2.0  # the poses: per-frame wobble removed (measured: 1-3 all help) ...
@@ -193,7 +193,6 @@ class Synthesizer:
         n, d = self._feats.shape
         self._scan = d >= self.params.scan_min_dims and n * d <= self.params.scan_max_values
         if self._scan:  # squared distance = |f|^2 - 2 f.q + |q|^2, per joint so a mask can drop joints
-            self._feats_m2 = -2.0 * self._feats
             self._feats_sq = (self._feats.reshape(n, self.J, 3) ** 2).sum(axis=2)  # (N, J)
             self._tree = None
         else:
@@ -363,7 +362,8 @@ class Synthesizer:
         best few re-measured in float64 and sorted."""
         w = np.asarray(mask, dtype=np.float32)  # confidences weigh joints as _masked_dist2 does
         q = (target * w[:, None]).reshape(-1).astype(np.float32)
-        d = self._feats_m2 @ q
+        d = self._feats @ q
+        d *= -2.0
         d += self._feats_sq @ w
         kk = min(len(d), k + 8)  # a margin for float32 rounding at the k-th place
         idx = np.argpartition(d, kk - 1)[:kk] if kk < len(d) else np.arange(len(d))
