@@ -49,6 +49,7 @@ def smooth_strength(text):
 
 def parse(argv):
     from kinect_synth_addon.blender.pipeline import MODES
+    from kinect_synth_addon.core.synthesis import BAKE_QUALITIES
 
     ap = argparse.ArgumentParser(prog="batch_bake.py", description="Bake recordings to Actions in a .blend.")
     ap.add_argument("--input", "-i", nargs="+", required=True, type=Path, help="recordings or folders of them")
@@ -71,6 +72,9 @@ def parse(argv):
     ap.add_argument("--frame-start", type=int, default=1)
     ap.add_argument("--no-smooth", action="store_true",
                     help="no zero-phase smoothing of the take (exactly the poses the live view would show)")
+    ap.add_argument("--quality", choices=tuple(BAKE_QUALITIES), default="final",
+                    help="final: the engine as measured (a posture pass, then the take); draft: one pass, the "
+                         "bake in about 0.7x the time, a little less accurate (previews)")
     ap.add_argument("--smooth-strength", type=smooth_strength, default=1.0, metavar="S",
                     help="how much per-frame wobble the smoothing removes: 1 the measured default, 2 smoother, "
                          "0.5 crisper")
@@ -211,7 +215,7 @@ def run(argv=None) -> int:
                 log(f"database: {db.summary()}")
             motion = pipeline.take_from_file(f, mode=args.mode, db=db, joints=args.joints, method=args.method,
                                              noise_cm=args.noise_cm, smooth=not args.no_smooth,
-                                             smooth_strength=args.smooth_strength)
+                                             smooth_strength=args.smooth_strength, quality=args.quality)
             name = action_name_for(args.action_name, f, len(files))
             takes = [(name, motion)]
             if args.foot_lock:  # a cleaned take beside the raw one

@@ -9,7 +9,8 @@ Prints:
    same run (up to ``--insert-max`` frames: it is slow), and the speed-up;
 2. main-thread milliseconds per applied live frame (``LiveSession.tick``: take the newest
    pose, convert it, set the armature's pose);
-3. batch bake of a recording end to end (load, synthesis, bake) against its duration;
+3. batch bake of a recording end to end (load, synthesis, bake) against its duration, at
+   ``--quality final`` and ``draft``;
 4. frames per second baking a take onto a generated Rigify rig's FK controls (bpy's Rigify add-on, the human
    metarig generated), median of ``--rigify-runs`` runs: solved on the stripped copy of the rig (the default)
    and on the real rig (``proxy=False``, the approach before the copy), with the solve's error for each and
@@ -137,18 +138,22 @@ def bench_batch(args, bpy, bake, pipeline, build_rig, data):
     t_db = time.perf_counter() - t0
     bpy.ops.wm.read_factory_settings(use_empty=True)
     obj = build_rig(bpy.context, with_body=False)
-    t0 = time.perf_counter()
-    motion = pipeline.take_from_file(rec, db=db, method=args.method)
-    t_syn = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    bake.bake_motion(obj, motion, "batch", 1, fps=30.0)
-    t_bake = time.perf_counter() - t0
-    dur = motion.duration
-    total = t_syn + t_bake
-    print(f"   {rec.name}: {len(motion)} frames = {dur:.1f} s of motion at {motion.fps:g} fps; database "
-          f"({db.summary()}) ready in {t_db:.1f} s")
-    print(f"   load+synthesis ({args.method}) {t_syn:.2f} s + bake {t_bake:.3f} s = {total:.2f} s: "
-          f"{dur / total:.1f}x faster than real time")
+    totals = {}
+    for quality in ("final", "draft"):  # the batch bake's --quality, in the same process
+        t0 = time.perf_counter()
+        motion = pipeline.take_from_file(rec, db=db, method=args.method, quality=quality)
+        t_syn = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        bake.bake_motion(obj, motion, f"batch_{quality}", 1, fps=30.0)
+        t_bake = time.perf_counter() - t0
+        dur = motion.duration
+        total = totals[quality] = t_syn + t_bake
+        if quality == "final":
+            print(f"   {rec.name}: {len(motion)} frames = {dur:.1f} s of motion at {motion.fps:g} fps; database "
+                  f"({db.summary()}) ready in {t_db:.1f} s")
+        print(f"   {quality}: load+synthesis ({args.method}) {t_syn:.2f} s + bake {t_bake:.3f} s = {total:.2f} s: "
+              f"{dur / total:.1f}x faster than real time")
+    print(f"   draft / final time: {totals['draft'] / totals['final']:.2f}")
 
 
 def bench_rigify(args, bpy, clip):

@@ -159,7 +159,7 @@ def test_the_panels_bake_synthesizes_in_a_worker_thread(addon, default_db):
     """What Bake does from the panel (a window: invoke): the scene is read on the main thread, the
     synthesis runs in BAKE_JOB's worker thread while the main thread keeps working in Blender, and the
     keys written at the end equal a synchronous bake's. A cancelled job keys nothing; a target removed
-    meanwhile is named in the error. The panel's smoothing Strength reaches the bake."""
+    meanwhile is named in the error. The panel's smoothing Strength and Quality reach the bake."""
     import threading
     import time
 
@@ -188,6 +188,15 @@ def test_the_panels_bake_synthesizes_in_a_worker_thread(addon, default_db):
         return sum(np.abs(np.diff(k[:, 1], n=3)).sum() for (path, _), k in keys.items() if "rotation" in path)
 
     assert wobble(smoother) < 0.9 * wobble(sync)
+    # and its Quality: Draft solves the take once (no posture pass), so its keys differ from Final's
+    assert operators.bake_request(bpy.context)["quality"] == "final"
+    s.action_name, s.bake_quality = "draft", "DRAFT"
+    assert operators.bake_request(bpy.context)["quality"] == "draft"
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    draft = _action_keys(bpy, obj, "draft")
+    s.bake_quality = "FINAL"
+    assert draft.keys() == sync.keys()
+    assert max(np.abs(draft[c][:, 1] - sync[c][:, 1]).max() for c in sync if "rotation" in c[0]) > 1e-3
 
     s.action_name = "worker"
     req = operators.bake_request(bpy.context)

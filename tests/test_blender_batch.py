@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from conftest import require_data
 from kinect_synth_addon.core.naming import JOINTS
@@ -97,3 +98,47 @@ def test_batch_bake_usage_error(tmp_path):
                         "--output", str(tmp_path / "x.blend"), "--smooth-strength", "0"],
                        capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=120)
     assert r.returncode == 2 and "--smooth-strength" in r.stderr and "smoothing strength '0'" in r.stderr
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(tmp_path),
+                        "--output", str(tmp_path / "x.blend"), "--quality", "best"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=120)
+    assert r.returncode == 2 and "--quality" in r.stderr and "'best'" in r.stderr and "draft" in r.stderr
+
+
+def test_a_draft_bake_solves_the_take_once(tmp_path):
+    """Quality "draft" bakes without the posture pass: one pass over the take (its progress never
+    measures the posture, and takes half the steps), keys that differ from the final bake's; an
+    unknown quality is refused by name before any work."""
+    from kinect_synth_addon.blender import pipeline
+    from kinect_synth_addon.core.errors import KinectSynthError
+    from kinect_synth_addon.core.synthesis import Synthesizer
+
+    from engine_data import held_out_clips, small_db
+
+    db = small_db(tmp_path / "db")
+    src = held_out_clips()[0]  # a real mocap clip as stand-in performer
+    steps, current = {}, [None]
+    orig = Synthesizer.step
+
+    def counting(self, frame):
+        steps[current[0]] = steps.get(current[0], 0) + 1
+        return orig(self, frame)
+
+    runs = {}
+    Synthesizer.step = counting
+    try:
+        for q in ("final", "draft"):
+            current[0] = q
+            msgs = []
+            m = pipeline.take_from_file(src, db=db, quality=q, progress=lambda f, msg="": msgs.append(msg))
+            runs[q] = (m, msgs)
+    finally:
+        Synthesizer.step = orig
+    final, draft = runs["final"][0], runs["draft"][0]
+    assert len(final) == len(draft) and np.isfinite(draft.rotvecs).all()
+    assert any("posture" in msg for msg in runs["final"][1])
+    assert not any("posture" in msg for msg in runs["draft"][1])
+    # calibration steps the same frames for both; the take itself is solved twice, or once
+    assert steps["final"] - steps["draft"] == len(final)
+    assert not np.allclose(final.rotvecs, draft.rotvecs, atol=1e-3)
+    with pytest.raises(KinectSynthError, match="bake quality 'best': choose from final, draft"):
+        pipeline.take_from_file(src, db=db, quality="best")

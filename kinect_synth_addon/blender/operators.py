@@ -251,7 +251,7 @@ def bake_request(context) -> dict:
     return {"target": obj.as_pointer(), "target_name": obj.name, "path": path, "mode": mode,
             "db_sources": db_sources(context, s) if mode != "clip" else None, "cache": cache_path(context),
             "joints": s.joint_set, "method": s.method, "noise_cm": s.noise_cm, "smooth": s.smooth,
-            "smooth_strength": s.smooth_strength,
+            "smooth_strength": s.smooth_strength, "quality": s.bake_quality.lower(),
             "frame_start": s.frame_start, "frame_end": s.frame_end,
             "fps": _scene_fps(context.scene) if s.match_scene_fps else None,
             "action_name": s.action_name.replace("{name}", path.stem) if s.action_name.strip() else path.stem,
@@ -269,7 +269,8 @@ def bake_motion(req: dict, progress=None, cancel=None):
         db = pipeline.load_database(req["db_sources"], req["cache"], progress=phase(0.0, 0.2), cancel=cancel)
     motion = pipeline.take_from_file(req["path"], mode=req["mode"], db=db, joints=req["joints"],
                                      method=req["method"], noise_cm=req["noise_cm"], progress=phase(0.2, 1.0),
-                                     cancel=cancel, smooth=req["smooth"], smooth_strength=req["smooth_strength"])
+                                     cancel=cancel, smooth=req["smooth"], smooth_strength=req["smooth_strength"],
+                                     quality=req["quality"])
     if req["frame_end"]:
         n = req["frame_end"] - req["frame_start"] + 1
         motion = motion.resampled(req["fps"] or motion.fps).slice(0, n)

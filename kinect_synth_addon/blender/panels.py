@@ -132,6 +132,7 @@ class KSYNTH_PT_bake(_Base, bpy.types.Panel):
         sub = row.row(align=True)
         sub.active = s.smooth
         sub.prop(s, "smooth_strength")
+        layout.row().prop(s, "bake_quality", expand=True)
         layout.prop(s, "foot_lock")
         if BAKE_JOB.running:
             _job_progress(layout, BAKE_JOB, "ksynth.cancel_bake")

@@ -142,7 +142,7 @@ def calibrate(seq, db, joints="auto", markers: bool = False):
 
 def take_from_file(path, mode: str = "auto", db=None, joints="auto", method: str = "local", noise_cm: float = 0.0,
                    dropout: float = 0.0, seed: int = 0, progress=None, cancel=None, db_sources=None, db_cache=None,
-                   smooth: bool = True, smooth_strength: float = 1.0):
+                   smooth: bool = True, smooth_strength: float = 1.0, quality: str = "final"):
     """The take for one input file as a Motion.
 
     ``mode``: "clip" bakes a mocap clip's own poses; "synth" synthesizes from
@@ -150,11 +150,14 @@ def take_from_file(path, mode: str = "auto", db=None, joints="auto", method: str
     ``smooth``: zero-phase smoothing of the whole take (see core/smoothing.py);
     off gives exactly what the live path would have shown; ``smooth_strength`` scales how much
     per-frame wobble the pose smoothing removes (1: the measured default, 2: smoother, 0.5: crisper).
+    ``quality``: "final" (the bake's two passes) or "draft" (one: the bake in about 0.7x the time; see
+    :data:`core.synthesis.BAKE_QUALITIES`).
     """
-    from ..core.synthesis import check_smooth_strength
+    from ..core.synthesis import bake_quality_options, check_smooth_strength
 
     path = Path(path)
     smooth_strength = check_smooth_strength(smooth_strength)
+    options = bake_quality_options(quality)
     if mode not in MODES:
         raise KinectSynthError(f"unknown mode {mode!r}; choose from {', '.join(MODES)}")
     if not path.is_file():
@@ -178,7 +181,7 @@ def take_from_file(path, mode: str = "auto", db=None, joints="auto", method: str
 
         seq = level_to_floor(seq, db)
     synth = make_synthesizer(db, joints, method, performer=calibrate(seq, db, joints, markers=not is_mocap(path)),
-                             smooth_strength=smooth_strength)
+                             smooth_strength=smooth_strength, **options)
     m = synth.run(seq, progress=progress, cancel=cancel, smooth=smooth)
     m.name = path.stem
     m.source = str(path)

@@ -104,6 +104,12 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
     smooth_strength: FloatProperty(name="Strength", default=1.0, min=0.1, max=10.0, soft_min=0.25, soft_max=4.0,
                                    description="How much per-frame wobble the take's smoothing removes (1: the "
                                                "measured default; 2: smoother, 0.5: crisper)")
+    bake_quality: EnumProperty(
+        name="Quality", default="FINAL",
+        items=[("FINAL", "Final", "The engine as measured: a first pass measures the performer's posture, the "
+                                  "second solves the take with it"),
+               ("DRAFT", "Draft", "One pass: a bake in about 0.7x the time, a little less accurate: for previews")],
+        description="How the take is solved (Draft for quick previews, Final for the keys you keep)")
     foot_lock: BoolProperty(name="Foot Lock", default=False,
                             description="Also bake a take with planted feet pinned (the raw take is kept beside it)")
     match_scene_fps: BoolProperty(name="Scene Frame Rate", default=True,

@@ -133,6 +133,18 @@ class SynthesisParams:
     posture_window_s: float = 3.0  # the average's window (Gaussian sigma, seconds; 0: the whole take)
 
 
+# A bake's quality: "final" is the engine as measured (two passes: the performer's posture, then the take);
+# "draft" solves the take once, without the posture pass: a bake in about 0.7x the time (README "Baking").
+BAKE_QUALITIES = {"final": {}, "draft": {"posture_adapt": 0.0}}
+
+
+def bake_quality_options(quality) -> dict:
+    """The :class:`SynthesisParams` a bake quality sets, or a KinectSynthError naming the choices."""
+    if quality not in BAKE_QUALITIES:
+        raise KinectSynthError(f"bake quality {quality!r}: choose from {', '.join(BAKE_QUALITIES)}")
+    return dict(BAKE_QUALITIES[quality])
+
+
 def check_smooth_strength(value) -> float:
     """``value`` as a smoothing strength, or a KinectSynthError that says what is wrong with it."""
     try:
