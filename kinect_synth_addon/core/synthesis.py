@@ -134,7 +134,7 @@ class SynthesisParams:
 
 
 # A bake's quality: "final" is the engine as measured (two passes: the performer's posture, then the take);
-# "draft" solves the take once, without the posture pass: a bake in about 0.7x the time (README "Baking").
+# "draft" solves the take once, without the posture pass: a bake in about 0.7x the time (README, "Using it": Bake).
 BAKE_QUALITIES = {"final": {}, "draft": {"posture_adapt": 0.0}}
 
 
