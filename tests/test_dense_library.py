@@ -107,15 +107,19 @@ def test_an_exact_signal_keeps_its_quick_turns(db, held_out):
 
 
 def test_the_prior_is_trusted_where_the_library_covers_the_performer(db, held_out):
-    """Where the database's nearest examples explain the signal closely, the local model is
-    trusted more (up to coverage_max); a performer the database covers thinly keeps weight 1."""
+    """Where the database's nearest examples explain the signal closely, a one-way solve (live,
+    a Draft bake) trusts the local model more (up to coverage_max); a performer the database
+    covers thinly keeps weight 1. The two-way bake uses no trust: there it no longer helps."""
     for m in held_out:
-        on, off = _synth(db, m), _synth(db, m, coverage_cm=0.0)
+        on, off = _synth(db, m, two_sided=False), _synth(db, m, coverage_cm=0.0, two_sided=False)
         assert np.median(on.meta["prior_trust"]) > 1.2
         assert np.all(off.meta["prior_trust"] == 1.0)
         e_on = euler_error(m.rotvecs, on.rotvecs).mean()
         e_off = euler_error(m.rotvecs, off.rotvecs).mean()
-        assert e_on < e_off, (m.name, e_on, e_off)
+        assert e_on < e_off, (m.name, e_on, e_off)  # measured: 2.40 against 2.43, 2.03 against 2.05
+        two_way, two_way_off = _synth(db, m), _synth(db, m, coverage_cm=0.0)
+        assert np.all(two_way.meta["prior_trust"] == 1.0)
+        np.testing.assert_array_equal(two_way.rotvecs, two_way_off.rotvecs)
     bk = load_motion(held_out_clips()[0]).resampled(30)  # an HDM05 actor the database does not hold
     syn = Synthesizer(db, performer=bk.skeleton)
     thin = syn.run(control_signal_from_motion(bk, fps=None))

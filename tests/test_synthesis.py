@@ -249,3 +249,57 @@ def test_many_joints_are_searched_by_an_exact_scan(db, clip):
     seq = control_signal_from_motion(clip.slice(0, 90), fps=None, joints=KINECT_V1_JOINTS)
     a, b = scan.run(seq, smooth=True), tree.run(seq, smooth=True)
     assert np.allclose(a.rotvecs, b.rotvecs, atol=1e-9) and np.allclose(a.root_pos, b.root_pos, atol=1e-9)
+
+
+def test_the_bake_solves_the_take_both_ways(db):
+    """A bake solves the take forwards and then backwards (after the posture pass) and averages
+    each frame's two poses; on held-out takes (bk, an actor the database does not hold) that
+    is closer to the truth than the forward solve alone. two_sided=False is the one-way bake."""
+    from kinect_synth_addon.core.metrics import euler_error
+
+    class Spy(Synthesizer):
+        def step(self, frame):
+            self.seen.append(frame.frame_index)
+            return super().step(frame)
+
+    errs = {True: [], False: []}
+    for f in held_out_clips():
+        m = load_motion(f).resampled(30)
+        seq = control_signal_from_motion(m, fps=None)
+        T = len(seq)
+        for both in (True, False):
+            syn = Spy(db, performer=m.skeleton, two_sided=both)
+            syn.seen = []
+            msgs = []
+            out = syn.run(seq, smooth=True, progress=lambda f, msg="": msgs.append((f, msg)))
+            fwd = list(range(T))
+            assert syn.seen == fwd + fwd + (fwd[::-1] if both else [])  # posture, forwards, backwards
+            assert any("backwards" in msg for _, msg in msgs) == both
+            assert msgs[-1][0] == 1.0 and all(a[0] <= b[0] for a, b in zip(msgs, msgs[1:]))
+            assert syn._posture is None and np.isfinite(out.rotvecs).all()
+            errs[both].append((mpjpe(m, out), float(euler_error(m.rotvecs, out.rotvecs).mean())))
+    two, one = np.mean(errs[True], axis=0), np.mean(errs[False], axis=0)
+    # measured: MPJPE 2.76 -> 2.50, 2.71 -> 2.42, 2.21 -> 2.14 cm; Euler 4.59 -> 4.46, 8.24 -> 7.97, 4.74 -> 4.69
+    assert all(a[0] < b[0] and a[1] < b[1] for a, b in zip(errs[True], errs[False])), errs
+    assert two[0] < 0.96 * one[0], errs
+    assert Synthesizer(db).params.two_sided
+
+
+def test_two_poses_average_as_rotations():
+    """The two passes' poses are averaged per joint as rotations: a rotation with itself (or its
+    other rotation vector) is itself, two turns about one axis give the half-way turn, and the
+    roots meet in the middle."""
+    from kinect_synth_addon.core.synthesis import _mean_poses
+
+    rng = np.random.default_rng(3)
+    rv = rng.normal(scale=0.8, size=(5, 29, 3))
+    root = rng.normal(size=(5, 3))
+    r, v = _mean_poses(root, rv, root, rv)
+    assert np.allclose(r, root) and np.allclose(v, rv)
+    ang = np.linalg.norm(rv, axis=2, keepdims=True)
+    other = rv - 2 * np.pi * rv / ang  # the same rotations, the long way round
+    assert np.allclose(_mean_poses(root, rv, root, other)[1], rv)
+    axis = rv / ang
+    a, b = 0.3 * axis, 1.1 * axis
+    r, v = _mean_poses(root, a, root + 2.0, b)
+    assert np.allclose(v, 0.7 * axis) and np.allclose(r, root + 1.0)

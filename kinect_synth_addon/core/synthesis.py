@@ -30,8 +30,8 @@ from .database import MotionDatabase, body_heading
 from .errors import KinectSynthError
 from .motion import Motion
 from .naming import PAPER_SIX, PARENTS
-from .rotations import (left_jacobian, matrix_to_rotvec, rotvec_to_matrix, rotvec_to_matrix_and_jacobian, skew,
-                        wrap_rad, yaw_matrix)
+from .rotations import (left_jacobian, matrix_to_rotvec, quat_to_rotvec, rotvec_to_matrix,
+                        rotvec_to_matrix_and_jacobian, rotvec_to_quat, skew, wrap_rad, yaw_matrix)
 from .signal import SkeletonFrame, SkeletonSequence
 from .smoothing import FixedLagPoseSmoother, smooth_poses, smooth_signal
 from .skeleton import LEVEL_PARENTS, LEVELS, N_JOINTS, Skeleton, sensor_specs
@@ -88,6 +88,8 @@ class SynthesisParams:
     coverage_cm: float = 8.0  # ... times (this / the nearest examples' fit)^2, between 1 and coverage_max: where the
     coverage_max: float = 3.0  # database holds poses close to the performer's (its fit running over coverage_frames),
     coverage_frames: float = 60.0  # its local model is trusted more; a thinly covered performer keeps 1 (0: off)
+    # -- not in a two-way bake (two_sided below), where it no longer helps: held-out Bandai, every second clip,
+    # MPJPE and control lower without it in every style tried, Euler within 0.6% (masculine 2.86 -> 2.76)
     prior_floor_scale: float = 0.3  # soft prior floor: this x each joint's database-wide spread ...
     prior_floor_deg: float = 0.1  # ... plus this isotropic floor (small: DOFs a joint never uses stay put)
     floor_per_origin: bool = True  # ... the spread within the neighbours' library when they all come from one
@@ -126,16 +128,23 @@ class SynthesisParams:
     smooth_refit_cm: float = 1.0  # ... and the root
     smooth_refit_again: float = 0.5  # then smooth again, this x as strongly (0: not)
     # offline (baking) only: the performer's posture.  A first pass measures how far the solve pulls each
-    # DOF from its local model's mean, averaged over a window of the take; the second pass adds that to
+    # DOF from its local model's mean, averaged over a window of the take; the passes after it add that to
     # every frame's mean, so a posture the database holds only nearby (a stoop, arms held in) carries
     # through the DOFs tied to it (held-out Bandai masculine: Euler 3.22 -> 3.04, bk 7.05 -> 7.01)
-    posture_adapt: float = 1.0  # this x the average pull (0: off; one pass, as before)
+    posture_adapt: float = 1.0  # this x the average pull (0: off, no first pass)
     posture_window_s: float = 3.0  # the average's window (Gaussian sigma, seconds; 0: the whole take)
+    # offline (baking) only: the take is solved forwards and then backwards in time (each frame's smoothness
+    # prior then leans on its successor), and each frame's two poses are averaged before the smoothing. A
+    # one-way solve lags behind quick changes, the two lags are opposite, and their errors are partly
+    # independent (held-out Bandai feminine, every second clip: MPJPE 3.40 -> 3.08 cm; masculine Euler
+    # 2.92 -> 2.76 deg; README "How the bake solves the take both ways"); a third pass over the take
+    two_sided: bool = True
 
 
-# A bake's quality: "final" is the engine as measured (two passes: the performer's posture, then the take);
-# "draft" solves the take once, without the posture pass: a bake in about 0.7x the time (README, "Using it": Bake).
-BAKE_QUALITIES = {"final": {}, "draft": {"posture_adapt": 0.0}}
+# A bake's quality: "final" is the engine as measured (three passes: the performer's posture, then the take
+# forwards and backwards); "draft" solves the take once, forwards, without the posture pass (README, "Using
+# it": Bake).
+BAKE_QUALITIES = {"final": {}, "draft": {"posture_adapt": 0.0, "two_sided": False}}
 
 
 def bake_quality_options(quality) -> dict:
@@ -188,6 +197,7 @@ class Synthesizer:
         self._posture = None  # (T, 90) per-frame offsets of the local model's mean (second bake pass)
         self._pulls = None  # {frame: pull} while the first bake pass measures them
         self._frame_t = 0
+        self._two_way = False  # run() sets it for a two-way bake's passes: no coverage trust in them
         self.reset()
 
     @property
@@ -591,7 +601,7 @@ class Synthesizer:
         S[:3] = 1.0 / (p.smooth_pos_cm / 100.0) ** 2
         S[3:] = 1.0 / np.radians(p.smooth_rot_deg) ** 2
         self._trust = 1.0
-        if self.solve == "soft" and p.coverage_cm > 0 and self._coverage is not None:
+        if self.solve == "soft" and p.coverage_cm > 0 and self._coverage is not None and not self._two_way:
             self._trust = float(np.clip((p.coverage_cm / np.exp(self._coverage)) ** 2, 1.0, p.coverage_max))
         pred = None
         if len(hist) == 2:
@@ -689,11 +699,11 @@ class Synthesizer:
             root[t] -= dx[:3]
             rvs[t] -= dx[3:].reshape(N_JOINTS, 3)
 
-    def _measure_posture(self, seq: SkeletonSequence, progress=None, cancel=None) -> np.ndarray:
+    def _measure_posture(self, seq: SkeletonSequence, progress=None, cancel=None, passes: int = 2) -> np.ndarray:
         """The bake's first pass: (T, 90) offsets of the local model's mean, this take's average
         pull of the solve over a window (:attr:`SynthesisParams.posture_window_s`), times
         ``posture_adapt``.  The root's place and orientation get none: heading is free in the prior,
-        and where the body is is not posture."""
+        and where the body is is not posture.  ``passes``: the bake's passes in all (for progress)."""
         from scipy.ndimage import gaussian_filter1d
 
         p = self.params
@@ -708,7 +718,7 @@ class Synthesizer:
                 self._frame_t = i
                 self.step(seq.frame(i))
                 if progress and (i % 100 == 0 or i == T - 1):
-                    progress((i + 1) / (2 * T), f"measuring the posture {i + 1}/{T}")
+                    progress((i + 1) / (passes * T), f"measuring the posture {i + 1}/{T}")
             pulls = self._pulls
         finally:
             self._pulls = None
@@ -752,6 +762,39 @@ class Synthesizer:
         return out
 
     # ------------------------------------------------------------------ batch
+    def _solve_take(self, seq, order, smooth, live, progress, cancel, at, label):
+        """One pass over the take's frames in ``order`` (forwards or backwards) from a fresh state:
+        (root, rotvecs, fits, prior trust, each frame's prior floor), indexed by frame.  ``live``: a
+        :class:`LiveSmoother` whose late poses fill the frames in order; ``at``: (steps done before
+        this pass, steps in all) for progress."""
+        p = self.params
+        self.reset()
+        if smooth:
+            self._filter = None  # the targets are already smoothed, without lag
+        order = list(order)
+        T = len(seq)
+        root = np.zeros((T, 3))
+        rvs = np.zeros((T, N_JOINTS, 3))
+        fits = np.full(T, np.nan)
+        trust = np.ones(T)
+        floors = np.tile(np.diag(self._floor_inv), (T, 1))  # each frame's prior floor (the bake's refit)
+        step = live.step if live else self.step
+        n = 0
+        for c, i in enumerate(order):
+            if cancel is not None and cancel():
+                raise KinectSynthError(f"synthesis cancelled at frame {i}")
+            self._frame_t = i
+            for pose in [step(seq.frame(i))] + (live.flush() if live and c == len(order) - 1 else []):
+                if pose is not None:
+                    j = order[n]
+                    root[j], rvs[j], fits[j], trust[j] = pose.root_pos, pose.rotvecs, pose.fit_cm, pose.prior_trust
+                    if self._floor_diag is not None:
+                        floors[j] = self._floor_diag
+                    n += 1
+            if progress and (c % 100 == 0 or c == len(order) - 1):
+                progress((at[0] + c + 1) / at[1], f"{label} {c + 1}/{T}")
+        return root, rvs, fits, trust, floors
+
     def run(self, seq: SkeletonSequence, progress=None, cancel=None, smooth: bool = False, lag: int = 0) -> Motion:
         """Synthesize a whole recording.
 
@@ -760,41 +803,34 @@ class Synthesizer:
         ``smooth=True`` (baking): the take is known in full, so the
         targets are smoothed zero-phase before the solve (short dropouts
         bridged) and the poses after it (:mod:`.smoothing`): no lag, less
-        jitter and lower error than the causal filter."""
+        jitter and lower error than the causal filter.  The local model's
+        bake first measures the performer's posture (:meth:`_measure_posture`),
+        then solves the take forwards and backwards and averages the two
+        (:attr:`SynthesisParams.two_sided`)."""
         p = self.params
         if smooth:
             seq = smooth_signal(seq, accel_cm=p.smooth_signal_accel_cm)
         self._posture = None
         two = smooth and p.posture_adapt > 0 and self.method == "local" and self.solve == "soft"
-        if two:
-            self._posture = self._measure_posture(seq, progress, cancel)
-        self.reset()
-        if smooth:
-            self._filter = None  # the targets are already smoothed, without lag
+        both = smooth and p.two_sided and self.method == "local" and self.solve == "soft"
         T = len(seq)
-        root = np.zeros((T, 3))
-        rvs = np.zeros((T, N_JOINTS, 3))
-        fits = np.full(T, np.nan)
-        trust = np.ones(T)
-        floors = np.tile(np.diag(self._floor_inv), (T, 1)) if smooth else None  # each frame's prior floor
-        t0 = time.perf_counter()
-        live = LiveSmoother(self.step, lag, p, self._limits) if lag > 0 and not smooth else None
-        step = live.step if live else self.step
-        n = 0
-        for i in range(T):
-            if cancel is not None and cancel():
-                self._posture = None  # this take's offsets do not outlive it
-                raise KinectSynthError(f"synthesis cancelled at frame {i}")
-            self._frame_t = i
-            for pose in [step(seq.frame(i))] + (live.flush() if live and i == T - 1 else []):
-                if pose is not None:
-                    root[n], rvs[n], fits[n], trust[n] = pose.root_pos, pose.rotvecs, pose.fit_cm, pose.prior_trust
-                    if floors is not None and self._floor_diag is not None:
-                        floors[n] = self._floor_diag
-                    n += 1
-            if progress and (i % 100 == 0 or i == T - 1):
-                progress((T + i + 1) / (2 * T) if two else (i + 1) / T, f"synthesized {i + 1}/{T}")
-        self._posture = None
+        passes = 1 + two + both
+        self._two_way = both  # no coverage trust in any of its passes (SynthesisParams.coverage_cm)
+        try:
+            if two:
+                self._posture = self._measure_posture(seq, progress, cancel, passes)
+            t0 = time.perf_counter()
+            live = LiveSmoother(self.step, lag, p, self._limits) if lag > 0 and not smooth else None
+            root, rvs, fits, trust, floors = self._solve_take(seq, range(T), smooth, live, progress, cancel,
+                                                              (T * two, T * passes), "synthesized")
+            if both:
+                rb, vb, fb, tb, flb = self._solve_take(seq, range(T - 1, -1, -1), smooth, None, progress, cancel,
+                                                       (T * (1 + two), T * passes), "solved backwards")
+                root, rvs = _mean_poses(root, rvs, rb, vb)
+                fits, trust, floors = (fits + fb) / 2.0, (trust + tb) / 2.0, (floors + flb) / 2.0
+        finally:
+            self._posture = None  # this take's offsets do not outlive it
+            self._two_way = False
         if smooth:
             # a noisy signal was smoothed before the solve: what it leaves in the poses is not white,
             # and a fit of the motion's pace would take it for motion (measured on Kinect takes)
@@ -823,6 +859,17 @@ class Synthesizer:
 _LR_PAIRS = (("HandLeft", "HandRight"), ("FootLeft", "FootRight"), ("ShoulderLeft", "ShoulderRight"),
              ("HipLeft", "HipRight"), ("ElbowLeft", "ElbowRight"), ("KneeLeft", "KneeRight"),
              ("AnkleLeft", "AnkleRight"), ("WristLeft", "WristRight"))
+
+
+def _mean_poses(root_a, rv_a, root_b, rv_b):
+    """Two estimates of each frame's pose, averaged: the roots' mean and each joint's mean
+    rotation (its two quaternions, sign-aligned, summed and normalised)."""
+    qa = rotvec_to_quat(rv_a.reshape(-1, 3))
+    qb = rotvec_to_quat(rv_b.reshape(-1, 3))
+    qb *= np.where((qa * qb).sum(axis=1) < 0, -1.0, 1.0)[:, None]
+    q = qa + qb
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return (root_a + root_b) / 2.0, quat_to_rotvec(q).reshape(rv_a.shape)
 
 
 def _same_branch(x, ref):
