@@ -73,8 +73,8 @@ def parse(argv):
     ap.add_argument("--no-smooth", action="store_true",
                     help="no zero-phase smoothing of the take (exactly the poses the live view would show)")
     ap.add_argument("--quality", choices=tuple(BAKE_QUALITIES), default="final",
-                    help="final: the engine as measured (a posture pass, then the take); draft: one pass, the "
-                         "bake in about 0.7x the time, a little less accurate (previews)")
+                    help="final: the engine as measured (a posture pass, then the take forwards and backwards); "
+                         "draft: one pass, forwards, the bake in about half the time, less accurate (previews)")
     ap.add_argument("--smooth-strength", type=smooth_strength, default=1.0, metavar="S",
                     help="how much per-frame wobble the smoothing removes: 1 the measured default, 2 smoother, "
                          "0.5 crisper")

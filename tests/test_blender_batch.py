@@ -105,9 +105,9 @@ def test_batch_bake_usage_error(tmp_path):
 
 
 def test_a_draft_bake_solves_the_take_once(tmp_path):
-    """Quality "draft" bakes without the posture pass: one pass over the take (its progress never
-    measures the posture, and takes half the steps), keys that differ from the final bake's; an
-    unknown quality is refused by name before any work."""
+    """Quality "draft" bakes in one forward pass: no posture pass (its progress never measures the
+    posture) and no backward pass (the final bake solves the take three times), keys that differ
+    from the final bake's; an unknown quality is refused by name before any work."""
     from kinect_synth_addon.blender import pipeline
     from kinect_synth_addon.core.errors import KinectSynthError
     from kinect_synth_addon.core.synthesis import Synthesizer
@@ -137,8 +137,10 @@ def test_a_draft_bake_solves_the_take_once(tmp_path):
     assert len(final) == len(draft) and np.isfinite(draft.rotvecs).all()
     assert any("posture" in msg for msg in runs["final"][1])
     assert not any("posture" in msg for msg in runs["draft"][1])
-    # calibration steps the same frames for both; the take itself is solved twice, or once
-    assert steps["final"] - steps["draft"] == len(final)
+    assert any("backwards" in msg for msg in runs["final"][1])
+    assert not any("backwards" in msg for msg in runs["draft"][1])
+    # calibration steps the same frames for both; the take itself is solved three times, or once
+    assert steps["final"] - steps["draft"] == 2 * len(final)
     assert not np.allclose(final.rotvecs, draft.rotvecs, atol=1e-3)
     with pytest.raises(KinectSynthError, match="bake quality 'best': choose from final, draft"):
         pipeline.take_from_file(src, db=db, quality="best")

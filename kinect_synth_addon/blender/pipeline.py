@@ -150,8 +150,8 @@ def take_from_file(path, mode: str = "auto", db=None, joints="auto", method: str
     ``smooth``: zero-phase smoothing of the whole take (see core/smoothing.py);
     off gives exactly what the live path would have shown; ``smooth_strength`` scales how much
     per-frame wobble the pose smoothing removes (1: the measured default, 2: smoother, 0.5: crisper).
-    ``quality``: "final" (the bake's two passes) or "draft" (one: the bake in about 0.7x the time; see
-    :data:`core.synthesis.BAKE_QUALITIES`).
+    ``quality``: "final" (the bake's three passes: posture, forwards, backwards) or "draft" (one, forwards;
+    see :data:`core.synthesis.BAKE_QUALITIES`).
     """
     from ..core.synthesis import bake_quality_options, check_smooth_strength
 

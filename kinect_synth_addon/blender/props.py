@@ -106,9 +106,9 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
                                                "measured default; 2: smoother, 0.5: crisper)")
     bake_quality: EnumProperty(
         name="Quality", default="FINAL",
-        items=[("FINAL", "Final", "The engine as measured: a first pass measures the performer's posture, the "
-                                  "second solves the take with it"),
-               ("DRAFT", "Draft", "One pass: a bake in about 0.7x the time, a little less accurate: for previews")],
+        items=[("FINAL", "Final", "The engine as measured: a first pass measures the performer's posture, then "
+                                  "the take is solved with it forwards and backwards and the two averaged"),
+               ("DRAFT", "Draft", "One pass, forwards: a bake in about half the time, less accurate: for previews")],
         description="How the take is solved (Draft for quick previews, Final for the keys you keep)")
     foot_lock: BoolProperty(name="Foot Lock", default=False,
                             description="Also bake a take with planted feet pinned (the raw take is kept beside it)")
