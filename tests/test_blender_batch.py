@@ -124,6 +124,10 @@ def test_a_draft_bake_solves_the_take_once(tmp_path):
         return orig(self, frame)
 
     runs = {}
+    from kinect_synth_addon.core import synthesis
+
+    fork = synthesis._fork_context
+    synthesis._fork_context = lambda: None  # every step in this process, where they are counted
     Synthesizer.step = counting
     try:
         for q in ("final", "draft"):
@@ -133,6 +137,7 @@ def test_a_draft_bake_solves_the_take_once(tmp_path):
             runs[q] = (m, msgs)
     finally:
         Synthesizer.step = orig
+        synthesis._fork_context = fork
     final, draft = runs["final"][0], runs["draft"][0]
     assert len(final) == len(draft) and np.isfinite(draft.rotvecs).all()
     assert any("posture" in msg for msg in runs["final"][1])

@@ -1,3 +1,6 @@
+import os
+import time
+
 import numpy as np
 import pytest
 
@@ -268,7 +271,7 @@ def test_the_bake_solves_the_take_both_ways(db):
         seq = control_signal_from_motion(m, fps=None)
         T = len(seq)
         for both in (True, False):
-            syn = Spy(db, performer=m.skeleton, two_sided=both)
+            syn = Spy(db, performer=m.skeleton, two_sided=both, parallel=False)  # every step in this process
             syn.seen = []
             msgs = []
             out = syn.run(seq, smooth=True, progress=lambda f, msg="": msgs.append((f, msg)))
@@ -283,6 +286,55 @@ def test_the_bake_solves_the_take_both_ways(db):
     assert all(a[0] < b[0] and a[1] < b[1] for a, b in zip(errs[True], errs[False])), errs
     assert two[0] < 0.96 * one[0], errs
     assert Synthesizer(db).params.two_sided
+
+
+def test_the_backward_pass_runs_beside_the_forward_one(db, monkeypatch):
+    """On Linux with two cores the backward pass runs in a forked child beside the forward pass:
+    the same poses as the passes one after the other, progress that counts both and ends at 1;
+    a child that dies without its result is replaced by the pass run in this process, and a
+    cancel stops the child and says so."""
+    import multiprocessing
+
+    from kinect_synth_addon.core import synthesis
+
+    if synthesis._fork_context() is None:
+        pytest.fail("this test needs Linux and two cores (CI has both)")
+    m = load_motion(held_out_clips()[0]).resampled(30)
+    seq = control_signal_from_motion(m, fps=None)
+    serial = Synthesizer(db, performer=m.skeleton, parallel=False).run(seq, smooth=True)
+    children = []
+    real_process = multiprocessing.get_context("fork").Process
+
+    class Counted(real_process):
+        def start(self):
+            super().start()
+            children.append(self)
+
+    monkeypatch.setattr(synthesis._fork_context(), "Process", Counted)
+    msgs = []
+    par = Synthesizer(db, performer=m.skeleton).run(seq, smooth=True, progress=lambda f, msg="": msgs.append((f, msg)))
+    assert len(children) == 1 and children[0].exitcode == 0
+    assert np.allclose(par.rotvecs, serial.rotvecs, atol=1e-9) and np.allclose(par.root_pos, serial.root_pos, atol=1e-9)
+    assert msgs[-1][0] == 1.0 and all(a[0] <= b[0] for a, b in zip(msgs, msgs[1:]))
+    assert any(f"solved backwards {len(seq)}/{len(seq)}" in msg for _, msg in msgs)
+
+    # a child that dies at once: the parent solves backwards itself, to the same poses
+    monkeypatch.setattr(synthesis, "_backward_child", lambda *a: os._exit(3))
+    died = Synthesizer(db, performer=m.skeleton).run(seq, smooth=True)
+    assert children[-1].exitcode == 3
+    assert np.allclose(died.rotvecs, serial.rotvecs, atol=1e-9)
+
+    # cancelled while the child works: an error that says so, and no child left running
+    monkeypatch.setattr(synthesis, "_backward_child", lambda *a: time.sleep(60))
+    calls = []
+
+    def cancel():
+        calls.append(1)
+        return len(calls) > 2 * len(seq) + 5  # after the posture and forward passes, while waiting
+
+    with pytest.raises(KinectSynthError, match="cancelled"):
+        Synthesizer(db, performer=m.skeleton).run(seq, smooth=True, cancel=cancel)
+    assert not children[-1].is_alive()
 
 
 def test_two_poses_average_as_rotations():

@@ -52,7 +52,7 @@ class JointLimits:
         if not bad.any():
             return rv, bad
         e = np.where((x2 < x1)[:, None], e2, e1)[bad]
-        e = np.clip(e, self.lo[bad], self.hi[bad])
+        e = np.clip(e, self.lo[bad] + 1e-9, self.hi[bad] - 1e-9)  # just inside: exact again after the round trip
         M = euler_to_matrix(e[:, ::-1], "ZYX")  # M = Rz Ry Rx from (rx, ry, rz)
         T = _TO_BONE[bad]
         L = np.swapaxes(T, 1, 2) @ M @ T

@@ -17,7 +17,7 @@ import numpy as np
 
 from ._reference import REFERENCE_AXES
 from .naming import JOINT_INDEX
-from .rotations import Y_UP_TO_Z_UP, euler_to_matrix, matrix_to_euler, rotvec_to_matrix, wrap_deg
+from .rotations import Y_UP_TO_Z_UP, euler_to_matrix, rotvec_to_euler, rotvec_to_matrix, wrap_deg
 from .skeleton import Skeleton
 
 MAJOR_JOINTS = ("root", "lowerback", "upperback", "thorax", "lowerneck", "head",
@@ -31,10 +31,12 @@ _TO_BONE = np.einsum("jba,cb->jac", _AXES, Y_UP_TO_Z_UP)  # C^T A^T
 
 
 def canonical_euler(rotvecs: np.ndarray) -> np.ndarray:
-    """(T, 29, 3) rotvecs -> (T, 29, 3) Euler angles (degrees) as AMC (rx, ry, rz)."""
-    L = rotvec_to_matrix(rotvecs)
-    M = _TO_BONE[None] @ L @ np.swapaxes(_TO_BONE, 1, 2)[None]
-    zyx = matrix_to_euler(M, "ZYX")  # M = Rz Ry Rx
+    """(T, 29, 3) rotvecs -> (T, 29, 3) Euler angles (degrees) as AMC (rx, ry, rz).
+
+    The rotation in the bone frame, T L T^T (T a rotation), is the rotation about the axis T r, so
+    the rotation vectors are turned into the bone frames and decomposed as they are (no matrices)."""
+    rv = np.asarray(rotvecs, dtype=np.float64)
+    zyx = rotvec_to_euler(np.einsum("jab,...jb->...ja", _TO_BONE, rv), "ZYX")  # M = Rz Ry Rx
     return zyx[..., ::-1]
 
 

@@ -8,6 +8,8 @@ differences.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -15,31 +17,23 @@ from scipy.spatial.transform import Rotation
 Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 
+# skew(v) is linear in v: its 9 entries are v @ _SKEW
+_SKEW = np.zeros((3, 9))
+_SKEW[2, 1], _SKEW[1, 2], _SKEW[2, 3], _SKEW[0, 5], _SKEW[1, 6], _SKEW[0, 7] = -1, 1, 1, -1, -1, 1
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrices of vectors (..., 3) -> (..., 3, 3)."""
     v = np.asarray(v, dtype=np.float64)
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1] = -v[..., 2]
-    out[..., 0, 2] = v[..., 1]
-    out[..., 1, 0] = v[..., 2]
-    out[..., 1, 2] = -v[..., 0]
-    out[..., 2, 0] = -v[..., 1]
-    out[..., 2, 1] = v[..., 0]
-    return out
+    return (v @ _SKEW).reshape(v.shape[:-1] + (3, 3))
 
 
 def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula, (..., 3) -> (..., 3, 3); exact near zero."""
+    """Rodrigues' formula, (..., 3) -> (..., 3, 3); exact near zero (scipy's, several times faster than
+    numpy's small matrix products here)."""
     rv = np.asarray(rv, dtype=np.float64)
-    theta2 = np.einsum("...i,...i->...", rv, rv)
-    theta = np.sqrt(theta2)
-    small = theta2 < 1e-12
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    K = skew(rv)
-    eye = np.broadcast_to(np.eye(3), K.shape)
-    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    shape = rv.shape[:-1]
+    return Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(shape + (3, 3))
 
 
 def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
@@ -64,22 +58,33 @@ def left_jacobian(rv: np.ndarray) -> np.ndarray:
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
+def inverse_left_jacobian_z(rv) -> np.ndarray:
+    """``left_jacobian(rv)^-1 @ (0, 0, 1)`` for one rotation vector (angle below 2 pi), in closed form:
+    J^-1 = I - K/2 + (1/t^2 - cot(t/2)/(2t)) K^2, K = [rv]x, t = |rv|."""
+    x, y, z = (float(c) for c in rv)
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-8:
+        c = 1.0 / 12.0 + t2 / 720.0
+    else:
+        t = math.sqrt(t2)
+        c = 1.0 / t2 - 1.0 / (2.0 * t * math.tan(t / 2.0))
+    # K e_z = rv x e_z = (y, -x, 0); K^2 e_z = rv z - t^2 e_z
+    return np.array([-0.5 * y + c * x * z, 0.5 * x + c * y * z, 1.0 + c * (z * z - t2)])
+
+
 def rotvec_to_matrix_and_jacobian(rv: np.ndarray):
-    """Rodrigues' matrices and the left Jacobians of rotation vectors (n, 3), sharing the work."""
+    """Rodrigues' matrices and the left Jacobians of rotation vectors (n, 3).
+
+    J = I + b K + c K^2 with K^2 = r r^T - t^2 I, so J = (1 - c t^2) I + b K + c r r^T."""
     rv = np.asarray(rv, dtype=np.float64)
     theta2 = np.einsum("ji,ji->j", rv, rv)
     small = theta2 < 1e-10
     th = np.sqrt(np.where(small, 1.0, theta2))
-    sin, cos = np.sin(th), np.cos(th)
-    a = np.where(small, 1.0 - theta2 / 6.0, sin / th)
-    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - cos) / (th * th))
-    c = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (th - sin) / (th ** 3))
-    K = skew(rv)
-    KK = K @ K
-    eye = np.eye(3)
-    R = eye + a[:, None, None] * K + b[:, None, None] * KK
-    J = eye + b[:, None, None] * K + c[:, None, None] * KK
-    return R, J
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(th)) / (th * th))
+    c = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (th - np.sin(th)) / (th ** 3))
+    J = b[:, None] * (rv @ _SKEW) + c[:, None] * (rv[:, :, None] * rv[:, None, :]).reshape(-1, 9)
+    J[:, ::4] += (1.0 - c * theta2)[:, None]
+    return rotvec_to_matrix(rv), J.reshape(-1, 3, 3)
 
 
 def euler_to_matrix(angles_deg: np.ndarray, axes: str) -> np.ndarray:
@@ -109,6 +114,17 @@ def matrix_to_euler(R: np.ndarray, axes: str) -> np.ndarray:
         warnings.simplefilter("ignore")  # gimbal lock warnings: the result is still a valid decomposition
         e = Rotation.from_matrix(np.ascontiguousarray(R.reshape(-1, 3, 3))).as_euler(axes.upper(), degrees=True)
     return e.reshape(shape + (3,))
+
+
+def rotvec_to_euler(rv: np.ndarray, axes: str) -> np.ndarray:
+    """Canonical Euler angles (degrees, as :func:`matrix_to_euler`) of rotation vectors (..., 3)."""
+    rv = np.asarray(rv, dtype=np.float64)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # gimbal lock warnings: the result is still a valid decomposition
+        e = Rotation.from_rotvec(rv.reshape(-1, 3)).as_euler(axes.upper(), degrees=True)
+    return e.reshape(rv.shape)
 
 
 def wrap_deg(a: np.ndarray) -> np.ndarray:

@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.linalg.lapack import dposv
 from scipy.spatial import cKDTree
 
 from .control import TargetFilter
@@ -30,7 +31,7 @@ from .database import MotionDatabase, body_heading
 from .errors import KinectSynthError
 from .motion import Motion
 from .naming import PAPER_SIX, PARENTS
-from .rotations import (left_jacobian, matrix_to_rotvec, quat_to_rotvec, rotvec_to_matrix,
+from .rotations import (inverse_left_jacobian_z, matrix_to_rotvec, quat_to_rotvec, rotvec_to_matrix,
                         rotvec_to_matrix_and_jacobian, rotvec_to_quat, skew, wrap_rad, yaw_matrix)
 from .signal import SkeletonFrame, SkeletonSequence
 from .smoothing import FixedLagPoseSmoother, smooth_poses, smooth_signal
@@ -139,6 +140,7 @@ class SynthesisParams:
     # independent (held-out Bandai feminine, every second clip: MPJPE 3.40 -> 3.08 cm; masculine Euler
     # 2.92 -> 2.76 deg; README "How the bake solves the take both ways"); a third pass over the take
     two_sided: bool = True
+    parallel: bool = True  # ... and the backward pass runs beside the forward one on a second core (Linux)
 
 
 # A bake's quality: "final" is the engine as measured (three passes: the performer's posture, then the take
@@ -215,7 +217,8 @@ class Synthesizer:
         n, d = self._feats.shape
         self._scan = d >= self.params.scan_min_dims and n * d <= self.params.scan_max_values
         if self._scan:  # squared distance = |f|^2 - 2 f.q + |q|^2, per joint so a mask can drop joints
-            self._feats_sq = (self._feats.reshape(n, self.J, 3) ** 2).sum(axis=2)  # (N, J)
+            sq = (self._feats.reshape(n, self.J, 3) ** 2).sum(axis=2)  # (N, J)
+            self._feats_scan = np.ascontiguousarray(np.concatenate([self._feats, sq], axis=1))  # one product
             self._tree = None
         else:
             self._tree = cKDTree(self._feats)
@@ -225,6 +228,9 @@ class Synthesizer:
         self._markers = skeleton.marker_offsets(self.joints)
         self._has_markers = bool(np.any(self._markers))
         self._bones = skeleton.bone_vectors
+        # each control point's vector from its joint, in the joint's rest frame: along the bone and/or a marker
+        self._spec_along = bool(np.any(self._spec_t))
+        self._spec_vec = self._spec_t[:, None] * self._bones[self._spec_j] + self._markers
 
     def _prior_floor(self) -> np.ndarray:
         """Inverse of the soft prior's floor covariance: per joint, a share of the joint's 3x3
@@ -312,6 +318,26 @@ class Synthesizer:
         self._need_levels = [(idx[np.isin(idx, self._need)], par[np.isin(idx, self._need)])
                              for idx, par in zip(LEVELS, LEVEL_PARENTS)]
         self._need_levels = [(i, p_) for i, p_ in self._need_levels if len(i)]
+        # the positions' sum: joint j's position is the root's plus the world offset of every joint on
+        # its chain (itself included) below the root
+        child = [j for j in self._need if j > 0]
+        self._need_child = np.array(child)
+        self._need_parent = np.array([PARENTS[j] for j in child])
+        self._anc = np.zeros((N_JOINTS, len(child)))
+        for c, j in enumerate(child):
+            for a in range(N_JOINTS):
+                b = a
+                while b > 0 and b != j:
+                    b = PARENTS[b]
+                if b == j:
+                    self._anc[a, c] = 1.0
+        self._pj_at_root = self._pj == 0
+        # the Jacobian's constant part (the root position moves every point alike) and where its blocks go
+        self._J_root = np.zeros((3 * self.J, 3 + 3 * N_JOINTS))
+        self._J_root[:, :3] = np.tile(np.eye(3), (self.J, 1))
+        rows = 3 * self._pc[:, None, None] + np.arange(3)[None, :, None]
+        cols = 3 + 3 * self._pj[:, None, None] + np.arange(3)[None, None, :]
+        self._J_flat = (rows * (3 + 3 * N_JOINTS) + cols).reshape(-1)
         self._R_buf = np.broadcast_to(np.eye(3), (N_JOINTS, 3, 3)).copy()
         self._J_buf = np.broadcast_to(np.eye(3), (N_JOINTS, 3, 3)).copy()
         self._spec_j = np.array([s[0] for s in self.specs])
@@ -329,19 +355,15 @@ class Synthesizer:
         R = self._R_buf
         R[need] = Rn
         G = np.empty((N_JOINTS, 3, 3))
-        P = np.empty((N_JOINTS, 3))
         G[0] = R[0]
-        P[0] = root_pos
-        off = self._offsets_col
         for idx, par in self._need_levels:
-            Gp = G[par]
-            G[idx] = np.matmul(Gp, R[idx])
-            P[idx] = P[par] + np.matmul(Gp, off[idx])[..., 0]
+            G[idx] = np.matmul(G[par], R[idx])
+        # positions: the root plus every ancestor's offset turned into the world, summed down each chain
+        P = self._anc @ np.matmul(G[self._need_parent], self._offsets_col[self._need_child])[..., 0]
+        P += root_pos
         C = P[self._spec_j]
-        if np.any(self._spec_t):
-            C = C + self._spec_t[:, None] * np.einsum("jab,jb->ja", G[self._spec_j], self._bones[self._spec_j])
-        if self._has_markers:
-            C = C + np.einsum("jab,jb->ja", G[self._spec_j], self._markers)
+        if self._spec_along or self._has_markers:
+            C = C + np.einsum("jab,jb->ja", G[self._spec_j], self._spec_vec)
         if jac:
             Jl = self._J_buf
             Jl[need] = Jn
@@ -352,14 +374,16 @@ class Synthesizer:
         """d control points / d [root_pos, rotvecs]: (3J, 90)."""
         pj = self._pj
         Gpar = G[self._pj_parent]
-        Gpar[self._pj == 0] = np.eye(3)  # the root's parent is the reference frame
+        Gpar[self._pj_at_root] = np.eye(3)  # the root's parent is the reference frame
         A = np.matmul(Gpar, Jl[pj])  # world angular velocity per unit rotvec change
-        blocks = -skew(C[self._pc] - P[pj]) @ A
-        Jm = np.zeros((self.J, 3, N_JOINTS, 3))
-        Jm[self._pc, :, self._pj, :] = blocks
-        Jfull = np.empty((3 * self.J, 3 + 3 * N_JOINTS))
-        Jfull[:, 3:] = Jm.reshape(3 * self.J, 3 * N_JOINTS)
-        Jfull[:, :3] = np.tile(np.eye(3), (self.J, 1))
+        d = C[self._pc] - P[pj]
+        # -skew(d) @ A, row by row: the point's velocity per unit rotation of each ancestor
+        blocks = np.empty_like(A)
+        blocks[:, 0] = d[:, 2, None] * A[:, 1] - d[:, 1, None] * A[:, 2]
+        blocks[:, 1] = d[:, 0, None] * A[:, 2] - d[:, 2, None] * A[:, 0]
+        blocks[:, 2] = d[:, 1, None] * A[:, 0] - d[:, 0, None] * A[:, 1]
+        Jfull = self._J_root.copy()
+        Jfull.reshape(-1)[self._J_flat] = blocks.reshape(-1)
         return Jfull
 
     # ------------------------------------------------------------------ search
@@ -382,11 +406,9 @@ class Synthesizer:
     def _scan_search(self, target, mask, k):
         """Exact masked nearest neighbours by one pass over the features (float32), the
         best few re-measured in float64 and sorted."""
-        w = np.asarray(mask, dtype=np.float32)  # confidences weigh joints as _masked_dist2 does
-        q = (target * w[:, None]).reshape(-1).astype(np.float32)
-        d = self._feats @ q
-        d *= -2.0
-        d += self._feats_sq @ w
+        w = np.asarray(mask, dtype=np.float64)  # confidences weigh joints as _masked_dist2 does
+        q = np.concatenate([(-2.0 * target * w[:, None]).reshape(-1), w]).astype(np.float32)
+        d = self._feats_scan @ q  # [f, |f_j|^2] . [-2 w q, w]
         kk = min(len(d), k + 8)  # a margin for float32 rounding at the k-th place
         idx = np.argpartition(d, kk - 1)[:kk] if kk < len(d) else np.arange(len(d))
         d2 = self._masked_dist2(idx, target, mask)
@@ -586,13 +608,10 @@ class Synthesizer:
         mu0 = mu
         if self._posture is not None and self._frame_t < len(self._posture):
             mu = mu + self._posture[self._frame_t]
-        # local PCA
-        _, s, Vt = np.linalg.svd(D, full_matrices=False)
-        var = s ** 2
         n = X.shape[1]
         # heading is not part of the local model: free yaw direction on the root rotation
         u = np.zeros(n)
-        u[3:6] = np.linalg.solve(left_jacobian(mu[3:6]), np.array([0.0, 0.0, 1.0]))
+        u[3:6] = inverse_left_jacobian_z(mu[3:6])
         u /= np.linalg.norm(u)
         # previous frames in this reference frame
         hist = self._history_in_frame(h)
@@ -611,15 +630,16 @@ class Synthesizer:
             pred = hist[0]
             S = S * 0.25
         if self.solve == "soft":
-            # precision of the Gaussian prior: local PCA directions + a floor shaped like each
-            # joint's spread over the whole database (so DOFs a joint never uses stay locked)
-            m = int(np.sum(var > 1e-10))
-            U = Vt[:m].T
+            # precision of the Gaussian prior: the neighbours' weighted covariance (the local PCA's
+            # directions and variances, D^T D) + a floor shaped like each joint's spread over the whole
+            # database (so DOFs a joint never uses stay locked), inverted by Woodbury's identity:
+            # (F + D^T D)^-1 = F^-1 - F^-1 D^T (I + D F^-1 D^T)^-1 D F^-1
             Finv = self._floor_for(idx, w)  # (90, 90) block diagonal
             self._floor_diag = Finv.diagonal()
-            FU = Finv @ U
-            core = np.diag(1.0 / var[:m]) + U.T @ FU
-            Lam = Finv - FU @ np.linalg.solve(core, FU.T)
+            FD = Finv @ D.T
+            core = D @ FD
+            core[np.diag_indices(len(core))] += 1.0
+            Lam = Finv - FD @ _spd_solve(core, FD.T)
             yaw_var = np.radians(p.yaw_sigma_deg) ** 2
             Lu = Lam @ u
             Lam = Lam - np.outer(Lu, Lu) / (1.0 / yaw_var + u @ Lu)
@@ -638,13 +658,15 @@ class Synthesizer:
                 if pred is not None:
                     H[np.diag_indices(n)] += S
                     g += S * (x - pred)
-                dx = np.linalg.solve(H, g)
+                dx = _spd_solve(H, g)
                 x = x - dx
             C_lin = C - (Jc @ dx).reshape(-1, 3)
             if self._pulls is not None:
                 self._pulls[self._frame_t] = x - mu0
         else:
-            # the paper's hard constraint: x = mu + B w within the local model
+            # the paper's hard constraint: x = mu + B w within the local model (local PCA)
+            _, s, Vt = np.linalg.svd(D, full_matrices=False)
+            var = s ** 2
             keep = max(1, int(np.searchsorted(np.cumsum(var) / max(var.sum(), 1e-12), p.pca_energy) + 1))
             keep = min(keep, int(np.sum(var > 1e-10)) or 1)
             B = np.concatenate([Vt[:keep].T, u[:, None]], axis=1)
@@ -752,12 +774,12 @@ class Synthesizer:
             return out
         Rinv = yaw_matrix(-h)
         origin = self._frame_origin_for_history
-        for root_w, Rroot, rv, _ in self._hist:
+        roots = matrix_to_rotvec(Rinv @ np.array([e[1] for e in self._hist]))  # one call for all of them
+        for (root_w, _, rv, _), r0 in zip(self._hist, roots):
             x = np.empty(3 + 3 * N_JOINTS)
             x[:3] = Rinv @ (root_w - origin)
-            r = rv.copy()
-            r[0] = matrix_to_rotvec(Rinv @ Rroot)
-            x[3:] = r.reshape(-1)
+            x[3:] = rv.reshape(-1)
+            x[3:6] = r0
             out.append(x)
         return out
 
@@ -795,6 +817,71 @@ class Synthesizer:
                 progress((at[0] + c + 1) / at[1], f"{label} {c + 1}/{T}")
         return root, rvs, fits, trust, floors
 
+    def _solve_both_ways(self, seq, smooth, live, progress, cancel, done, total):
+        """The take solved forwards and backwards: (forward pass, backward pass) as :meth:`_solve_take`
+        gives them.  The two are independent, so where a second core and ``fork`` are there
+        (:func:`_fork_context`, :attr:`SynthesisParams.parallel`) the backward pass runs in a forked
+        child process (the same code on a copy of this state: the same poses) while this one solves
+        forwards; progress counts both.  A child that dies without its result is replaced by the
+        backward pass run here; cancelling stops it."""
+        T = len(seq)
+        back = range(T - 1, -1, -1)
+        ctx = _fork_context() if self.params.parallel else None
+        if ctx is None:
+            fwd = self._solve_take(seq, range(T), smooth, live, progress, cancel, (done, total), "synthesized")
+            return fwd, self._solve_take(seq, back, smooth, None, progress, cancel, (done + T, total),
+                                         "solved backwards")
+        recv, send = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=_backward_child, args=(self, seq, smooth, send), daemon=True)
+        state = {"fwd": 0, "bwd": 0, "result": None}
+
+        def drain(timeout=0.0):
+            try:
+                while state["result"] is None and recv.poll(timeout):
+                    msg = recv.recv()
+                    if msg[0] == "progress":
+                        state["bwd"] = msg[1]
+                    else:
+                        state["result"] = msg
+                    timeout = 0.0
+            except (EOFError, OSError):  # the child is gone
+                state["result"] = state["result"] or ("lost", None)
+
+        def report(frac=None, msg=""):
+            if frac is not None:
+                state["fwd"] = int(round(frac * T))
+            drain()
+            if progress:
+                progress((done + state["fwd"] + state["bwd"]) / total,
+                         f"synthesized {state['fwd']}/{T}, solved backwards {state['bwd']}/{T}")
+
+        proc.start()
+        send.close()
+        try:
+            fwd = self._solve_take(seq, range(T), smooth, live, report, cancel, (0, T), "synthesized")
+            while state["result"] is None:
+                if cancel is not None and cancel():
+                    raise KinectSynthError(f"synthesis cancelled at frame {T - 1 - state['bwd']} (backwards)")
+                drain(0.1)
+                if state["result"] is None and not proc.is_alive():
+                    drain()
+                    state["result"] = state["result"] or ("lost", None)
+            kind, value = state["result"]
+            if kind == "error":
+                raise KinectSynthError(value)
+            if kind == "done":
+                state["bwd"] = T
+                report()
+                return fwd, value
+            # the child died (killed, out of memory): solve backwards here
+            return fwd, self._solve_take(seq, back, smooth, None, progress, cancel, (done + T, total),
+                                         "solved backwards")
+        finally:
+            recv.close()
+            if proc.is_alive():
+                proc.terminate()
+            proc.join(5.0)
+
     def run(self, seq: SkeletonSequence, progress=None, cancel=None, smooth: bool = False, lag: int = 0) -> Motion:
         """Synthesize a whole recording.
 
@@ -821,13 +908,14 @@ class Synthesizer:
                 self._posture = self._measure_posture(seq, progress, cancel, passes)
             t0 = time.perf_counter()
             live = LiveSmoother(self.step, lag, p, self._limits) if lag > 0 and not smooth else None
-            root, rvs, fits, trust, floors = self._solve_take(seq, range(T), smooth, live, progress, cancel,
-                                                              (T * two, T * passes), "synthesized")
             if both:
-                rb, vb, fb, tb, flb = self._solve_take(seq, range(T - 1, -1, -1), smooth, None, progress, cancel,
-                                                       (T * (1 + two), T * passes), "solved backwards")
+                fwd, bwd = self._solve_both_ways(seq, smooth, live, progress, cancel, T * two, T * passes)
+                (root, rvs, fits, trust, floors), (rb, vb, fb, tb, flb) = fwd, bwd
                 root, rvs = _mean_poses(root, rvs, rb, vb)
                 fits, trust, floors = (fits + fb) / 2.0, (trust + tb) / 2.0, (floors + flb) / 2.0
+            else:
+                root, rvs, fits, trust, floors = self._solve_take(seq, range(T), smooth, live, progress, cancel,
+                                                                  (T * two, T * passes), "synthesized")
         finally:
             self._posture = None  # this take's offsets do not outlive it
             self._two_way = False
@@ -859,6 +947,50 @@ class Synthesizer:
 _LR_PAIRS = (("HandLeft", "HandRight"), ("FootLeft", "FootRight"), ("ShoulderLeft", "ShoulderRight"),
              ("HipLeft", "HipRight"), ("ElbowLeft", "ElbowRight"), ("KneeLeft", "KneeRight"),
              ("AnkleLeft", "AnkleRight"), ("WristLeft", "WristRight"))
+
+
+def _fork_context():
+    """multiprocessing's fork context where a second pass can run beside this one: Linux (fork is
+    cheap and safe there for numpy work; macOS and Windows have no safe fork) with two or more
+    cores for this process; else None (the passes run one after the other)."""
+    import os
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    if cores < 2:
+        return None
+    import multiprocessing
+
+    try:
+        return multiprocessing.get_context("fork")
+    except ValueError:
+        return None
+
+
+def _backward_child(synth, seq, smooth, conn):
+    """In the forked child: the backward pass, its progress and its result (or error) to ``conn``."""
+    T = len(seq)
+    try:
+        res = synth._solve_take(seq, range(T - 1, -1, -1), smooth, None,
+                                lambda f, msg="": conn.send(("progress", int(round(f * T)))), None, (0, T),
+                                "solved backwards")
+        conn.send(("done", res))
+    except Exception as e:  # noqa: BLE001 - reported to the parent, which raises it
+        conn.send(("error", str(e) or type(e).__name__))
+    finally:
+        conn.close()
+
+
+def _spd_solve(A, b):
+    """A^-1 b for a symmetric positive definite A (Cholesky, LAPACK's posv: half the cost of a general
+    solve at this size); a general solve where A turns out not to be positive definite."""
+    _, x, info = dposv(A, b)
+    return x if info == 0 else np.linalg.solve(A, b)
 
 
 def _mean_poses(root_a, rv_a, root_b, rv_b):
