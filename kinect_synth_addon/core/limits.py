@@ -44,17 +44,24 @@ class JointLimits:
 
     def clamp(self, rv: np.ndarray):
         """(29, 3) rotvecs -> (clamped rotvecs, mask of joints changed)."""
-        e1 = canonical_euler(rv[None])[0]
+        out, bad = self.clamp_many(rv[None])
+        return out[0], bad[0]
+
+    def clamp_many(self, rv: np.ndarray):
+        """(T, 29, 3) rotvecs -> (clamped rotvecs, (T, 29) mask of joints changed): :meth:`clamp` on
+        every frame at once."""
+        e1 = canonical_euler(rv)
         e2 = equivalent_euler(e1)
-        x1 = self.excess(e1).sum(axis=1)
-        x2 = self.excess(e2).sum(axis=1)
+        x1 = self.excess(e1).sum(axis=-1)
+        x2 = self.excess(e2).sum(axis=-1)
         bad = (x1 > 0) & (x2 > 0)
         if not bad.any():
             return rv, bad
-        e = np.where((x2 < x1)[:, None], e2, e1)[bad]
-        e = np.clip(e, self.lo[bad] + 1e-9, self.hi[bad] - 1e-9)  # just inside: exact again after the round trip
+        _, j = np.nonzero(bad)
+        e = np.where((x2 < x1)[..., None], e2, e1)[bad]
+        e = np.clip(e, self.lo[j] + 1e-9, self.hi[j] - 1e-9)  # just inside: exact again after the round trip
         M = euler_to_matrix(e[:, ::-1], "ZYX")  # M = Rz Ry Rx from (rx, ry, rz)
-        T = _TO_BONE[bad]
+        T = _TO_BONE[j]
         L = np.swapaxes(T, 1, 2) @ M @ T
         out = rv.copy()
         out[bad] = matrix_to_rotvec(L)

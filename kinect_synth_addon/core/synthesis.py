@@ -717,7 +717,7 @@ class Synthesizer:
             Wr = np.repeat(conf[t] / (p.sigma_control_cm / 100.0) ** 2, 3) * self._robust(r)
             H = Jc.T @ (Wr[:, None] * Jc)
             H[np.diag_indices_from(H)] += np.maximum(lam, floors[t])  # a DOF its library never moves stays
-            dx = np.linalg.solve(H, Jc.T @ (Wr * r))
+            dx = _spd_solve(H, Jc.T @ (Wr * r))
             root[t] -= dx[:3]
             rvs[t] -= dx[3:].reshape(N_JOINTS, 3)
 
@@ -937,8 +937,8 @@ class Synthesizer:
                                              noise_deg=a * noise_deg, noise_cm=a * noise_cm,
                                              accel_grid_deg=fit)
             if self._limits is not None:
-                for i in range(T):  # an average of poses within the limits is all but always within them
-                    rvs[i] = self._limits.clamp(rvs[i])[0]
+                # an average of poses within the limits is all but always within them
+                rvs = self._limits.clamp_many(rvs)[0]
         m = Motion(self.performer, seq.fps, root, rvs, f"{self.method}:{seq.source}", seq.source,
                    {"fit_cm": fits, "prior_trust": trust, "seconds": time.perf_counter() - t0, "smoothed": smooth})
         return m
