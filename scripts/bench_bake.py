@@ -10,8 +10,9 @@ Prints:
 2. main-thread milliseconds per applied live frame (``LiveSession.tick``: take the newest
    pose, convert it, set the armature's pose);
 3. batch bake of a recording end to end (load, synthesis, bake) against its duration, at
-   ``--quality final`` and ``draft``, and final solved one way (``two_sided`` off: the final bake
-   before it solved the take backwards too) as the baseline for what the backward pass costs;
+   ``--quality final`` and ``draft``, and final on one core (``parallel`` off: the backward pass
+   after the forward one, not beside it in a second process) as the baseline for what the second
+   core saves;
 4. frames per second baking a take onto a generated Rigify rig's FK controls (bpy's Rigify add-on, the human
    metarig generated), median of ``--rigify-runs`` runs: solved on the stripped copy of the rig (the default)
    and on the real rig (``proxy=False``, the approach before the copy), with the solve's error for each and
@@ -142,9 +143,9 @@ def bench_batch(args, bpy, bake, pipeline, build_rig, data):
     from kinect_synth_addon.core import synthesis
 
     totals = {}
-    one_way = "final, one way"
-    synthesis.BAKE_QUALITIES[one_way] = {**synthesis.BAKE_QUALITIES["final"], "two_sided": False}
-    for quality in ("final", "draft", one_way):  # the batch bake's --quality, in the same process
+    one_core = "final, one core"
+    synthesis.BAKE_QUALITIES[one_core] = {**synthesis.BAKE_QUALITIES["final"], "parallel": False}
+    for quality in ("final", "draft", one_core):  # the batch bake's --quality, in the same process
         t0 = time.perf_counter()
         motion = pipeline.take_from_file(rec, db=db, method=args.method, quality=quality)
         t_syn = time.perf_counter() - t0
@@ -158,9 +159,9 @@ def bench_batch(args, bpy, bake, pipeline, build_rig, data):
                   f"({db.summary()}) ready in {t_db:.1f} s")
         print(f"   {quality}: load+synthesis ({args.method}) {t_syn:.2f} s + bake {t_bake:.3f} s = {total:.2f} s: "
               f"{dur / total:.1f}x faster than real time")
-    del synthesis.BAKE_QUALITIES[one_way]
-    print(f"   draft / final time: {totals['draft'] / totals['final']:.2f}; final / final one way: "
-          f"{totals['final'] / totals[one_way]:.2f}")
+    del synthesis.BAKE_QUALITIES[one_core]
+    print(f"   draft / final time: {totals['draft'] / totals['final']:.2f}; final / final on one core: "
+          f"{totals['final'] / totals[one_core]:.2f}")
 
 
 def bench_rigify(args, bpy, clip):
