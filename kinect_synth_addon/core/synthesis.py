@@ -338,52 +338,53 @@ class Synthesizer:
         rows = 3 * self._pc[:, None, None] + np.arange(3)[None, :, None]
         cols = 3 + 3 * self._pj[:, None, None] + np.arange(3)[None, None, :]
         self._J_flat = (rows * (3 + 3 * N_JOINTS) + cols).reshape(-1)
-        self._R_buf = np.broadcast_to(np.eye(3), (N_JOINTS, 3, 3)).copy()
-        self._J_buf = np.broadcast_to(np.eye(3), (N_JOINTS, 3, 3)).copy()
         self._spec_j = np.array([s[0] for s in self.specs])
         self._spec_t = np.array([s[1] for s in self.specs])
 
-    # ------------------------------------------------------------------ FK (one pose)
+    # ------------------------------------------------------------------ FK (one pose or a batch)
     def _fk1(self, root_pos, rv, jac=False):
-        """Single-pose FK over the joints the control points hang from: global rotations,
-        joint positions, the control points (and, with ``jac``, their Jacobian)."""
+        """FK over the joints the control points hang from, for one pose (root (3,), rv (29, 3)) or a
+        batch (root (..., 3), rv (..., 29, 3)): global rotations, joint positions, the control
+        points (and, with ``jac``, their Jacobian (..., 3J, 90))."""
         need = self._need
+        batch = rv.shape[:-2]
+        R = np.broadcast_to(np.eye(3), batch + (N_JOINTS, 3, 3)).copy()
         if jac:
-            Rn, Jn = rotvec_to_matrix_and_jacobian(rv[need])
+            Rn, Jn = rotvec_to_matrix_and_jacobian(rv[..., need, :].reshape(-1, 3))
         else:
-            Rn = rotvec_to_matrix(rv[need])
-        R = self._R_buf
-        R[need] = Rn
-        G = np.empty((N_JOINTS, 3, 3))
-        G[0] = R[0]
+            Rn = rotvec_to_matrix(rv[..., need, :].reshape(-1, 3))
+        R[..., need, :, :] = Rn.reshape(batch + (len(need), 3, 3))
+        G = np.empty_like(R)
+        G[..., 0, :, :] = R[..., 0, :, :]
         for idx, par in self._need_levels:
-            G[idx] = np.matmul(G[par], R[idx])
+            G[..., idx, :, :] = np.matmul(G[..., par, :, :], R[..., idx, :, :])
         # positions: the root plus every ancestor's offset turned into the world, summed down each chain
-        P = self._anc @ np.matmul(G[self._need_parent], self._offsets_col[self._need_child])[..., 0]
-        P += root_pos
-        C = P[self._spec_j]
+        P = self._anc @ np.matmul(G[..., self._need_parent, :, :], self._offsets_col[self._need_child])[..., 0]
+        P += np.asarray(root_pos)[..., None, :]
+        C = P[..., self._spec_j, :]
         if self._spec_along or self._has_markers:
-            C = C + np.einsum("jab,jb->ja", G[self._spec_j], self._spec_vec)
+            C = C + np.einsum("...jab,jb->...ja", G[..., self._spec_j, :, :], self._spec_vec)
         if jac:
-            Jl = self._J_buf
-            Jl[need] = Jn
+            Jl = np.broadcast_to(np.eye(3), R.shape).copy()
+            Jl[..., need, :, :] = Jn.reshape(batch + (len(need), 3, 3))
             return G, P, C, self._jacobian(Jl, G, P, C)
         return G, P, C
 
     def _jacobian(self, Jl, G, P, C):
-        """d control points / d [root_pos, rotvecs]: (3J, 90)."""
+        """d control points / d [root_pos, rotvecs]: (..., 3J, 90)."""
         pj = self._pj
-        Gpar = G[self._pj_parent]
-        Gpar[self._pj_at_root] = np.eye(3)  # the root's parent is the reference frame
-        A = np.matmul(Gpar, Jl[pj])  # world angular velocity per unit rotvec change
-        d = C[self._pc] - P[pj]
+        Gpar = G[..., self._pj_parent, :, :]
+        Gpar[..., self._pj_at_root, :, :] = np.eye(3)  # the root's parent is the reference frame
+        A = np.matmul(Gpar, Jl[..., pj, :, :])  # world angular velocity per unit rotvec change
+        d = C[..., self._pc, :] - P[..., pj, :]
         # -skew(d) @ A, row by row: the point's velocity per unit rotation of each ancestor
         blocks = np.empty_like(A)
-        blocks[:, 0] = d[:, 2, None] * A[:, 1] - d[:, 1, None] * A[:, 2]
-        blocks[:, 1] = d[:, 0, None] * A[:, 2] - d[:, 2, None] * A[:, 0]
-        blocks[:, 2] = d[:, 1, None] * A[:, 0] - d[:, 0, None] * A[:, 1]
-        Jfull = self._J_root.copy()
-        Jfull.reshape(-1)[self._J_flat] = blocks.reshape(-1)
+        blocks[..., 0, :] = d[..., 2, None] * A[..., 1, :] - d[..., 1, None] * A[..., 2, :]
+        blocks[..., 1, :] = d[..., 0, None] * A[..., 2, :] - d[..., 2, None] * A[..., 0, :]
+        blocks[..., 2, :] = d[..., 1, None] * A[..., 0, :] - d[..., 0, None] * A[..., 1, :]
+        batch = A.shape[:-3]
+        Jfull = np.broadcast_to(self._J_root, batch + self._J_root.shape).copy()
+        Jfull.reshape(-1, self._J_root.size)[:, self._J_flat] = blocks.reshape(-1, self._J_flat.size)
         return Jfull
 
     # ------------------------------------------------------------------ search
@@ -709,17 +710,20 @@ class Synthesizer:
         lam = np.empty(3 + 3 * N_JOINTS)
         lam[:3] = 1.0 / (p.smooth_refit_cm / 100.0) ** 2
         lam[3:] = 1.0 / np.radians(p.smooth_refit_deg) ** 2
-        for t in range(len(W)):
-            if not conf[t].any():
-                continue
-            G, P, C, Jc = self._fk1(root[t], rvs[t], jac=True)
-            r = (C - W[t]).reshape(-1)
-            Wr = np.repeat(conf[t] / (p.sigma_control_cm / 100.0) ** 2, 3) * self._robust(r)
-            H = Jc.T @ (Wr[:, None] * Jc)
-            H[np.diag_indices_from(H)] += np.maximum(lam, floors[t])  # a DOF its library never moves stays
-            dx = _spd_solve(H, Jc.T @ (Wr * r))
-            root[t] -= dx[:3]
-            rvs[t] -= dx[3:].reshape(N_JOINTS, 3)
+        n = len(lam)
+        live = np.flatnonzero(conf.any(axis=1))  # frames with a target to go back to
+        for a in range(0, len(live), 256):  # the frames do not depend on each other: in batches
+            t = live[a:a + 256]
+            _, _, C, Jc = self._fk1(root[t], rvs[t], jac=True)
+            r = C - W[t]
+            rob = 1.0 / (1.0 + (r ** 2).sum(axis=2) / (p.robust_cm / 100.0) ** 2)  # as _robust
+            Wr = np.repeat(conf[t] / (p.sigma_control_cm / 100.0) ** 2 * rob, 3, axis=1)
+            Jt = np.swapaxes(Jc, 1, 2)
+            H = Jt @ (Wr[:, :, None] * Jc)
+            H[:, np.arange(n), np.arange(n)] += np.maximum(lam, floors[t])  # a DOF its library never moves stays
+            dx = np.linalg.solve(H, Jt @ (Wr * r.reshape(len(t), -1))[..., None])[..., 0]
+            root[t] -= dx[:, :3]
+            rvs[t] -= dx[:, 3:].reshape(len(t), N_JOINTS, 3)
 
     def _measure_posture(self, seq: SkeletonSequence, progress=None, cancel=None, passes: int = 2) -> np.ndarray:
         """The bake's first pass: (T, 90) offsets of the local model's mean, this take's average
@@ -878,7 +882,9 @@ class Synthesizer:
                                          "solved backwards")
         finally:
             recv.close()
-            if proc.is_alive():
+            if state["result"] is not None and state["result"][0] in ("done", "error"):
+                proc.join(5.0)  # it has said all it will and is ending on its own
+            if proc.is_alive():  # cancelled, or an error here: stop it
                 proc.terminate()
             proc.join(5.0)
 
