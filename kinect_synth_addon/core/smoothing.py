@@ -84,7 +84,16 @@ class _CV:
             self.c = np.where(first, self.BIG, self.c)
             self.seen |= first
         upd = ok & ~first
-        if upd.any():
+        if upd.all():  # every channel measured (the usual case): the same step without the masks
+            a, b, c = self.a, self.b, self.c
+            s = a + self.R
+            k0, k1 = a / s, b / s
+            r = z - self.x
+            self.loglik -= 0.5 * (np.log(s) + r * r / s)
+            self.x = self.x + k0 * r
+            self.v = self.v + k1 * r
+            self.a, self.b, self.c = (1 - k0) * a, (1 - k0) * b, c - k1 * b
+        elif upd.any():
             a, b, c = self.a, self.b, self.c
             s = a + self.R
             k0, k1 = a / s, b / s
@@ -150,10 +159,11 @@ def rts_smooth(z: np.ndarray, ok: np.ndarray, noise, accel: float) -> tuple[np.n
     ok = np.asarray(ok, dtype=bool) & np.isfinite(z)
     kf = _CV(C, noise, accel)
     filt, pred = [], [None]
+    z0 = np.nan_to_num(z)
     for t in range(T):
         if t > 0:
             pred.append(kf.predict())
-        filt.append(kf.update(np.nan_to_num(z[t]), ok[t]))
+        filt.append(kf.update(z0[t], ok[t]))
     out = np.empty((T, C))
     var = np.empty((T, C))
     sm = filt[-1]
