@@ -38,6 +38,7 @@ from .smoothing import FixedLagPoseSmoother, smooth_poses, smooth_signal
 from .skeleton import LEVEL_PARENTS, LEVELS, N_JOINTS, Skeleton, sensor_specs
 
 METHODS = ("nn", "lwr", "local")
+_EYE29 = np.broadcast_to(np.eye(3), (N_JOINTS, 3, 3))  # every joint's identity rotation
 _THREADS_LIMITED = []
 
 
@@ -348,7 +349,8 @@ class Synthesizer:
         points (and, with ``jac``, their Jacobian (..., 3J, 90))."""
         need = self._need
         batch = rv.shape[:-2]
-        R = np.broadcast_to(np.eye(3), batch + (N_JOINTS, 3, 3)).copy()
+        R = np.empty(batch + (N_JOINTS, 3, 3))
+        R[...] = _EYE29
         if jac:
             Rn, Jn = rotvec_to_matrix_and_jacobian(rv[..., need, :].reshape(-1, 3))
         else:
@@ -365,7 +367,8 @@ class Synthesizer:
         if self._spec_along or self._has_markers:
             C = C + np.einsum("...jab,jb->...ja", G[..., self._spec_j, :, :], self._spec_vec)
         if jac:
-            Jl = np.broadcast_to(np.eye(3), R.shape).copy()
+            Jl = np.empty(R.shape)
+            Jl[...] = _EYE29
             Jl[..., need, :, :] = Jn.reshape(batch + (len(need), 3, 3))
             return G, P, C, self._jacobian(Jl, G, P, C)
         return G, P, C
@@ -383,7 +386,8 @@ class Synthesizer:
         blocks[..., 1, :] = d[..., 0, None] * A[..., 2, :] - d[..., 2, None] * A[..., 0, :]
         blocks[..., 2, :] = d[..., 1, None] * A[..., 0, :] - d[..., 0, None] * A[..., 1, :]
         batch = A.shape[:-3]
-        Jfull = np.broadcast_to(self._J_root, batch + self._J_root.shape).copy()
+        Jfull = np.empty(batch + self._J_root.shape)
+        Jfull[...] = self._J_root
         Jfull.reshape(-1, self._J_root.size)[:, self._J_flat] = blocks.reshape(-1, self._J_flat.size)
         return Jfull
 
