@@ -32,7 +32,7 @@ from .errors import KinectSynthError
 from .motion import Motion
 from .naming import PAPER_SIX, PARENTS
 from .rotations import (inverse_left_jacobian_z, matrix_to_rotvec, quat_to_rotvec, rotvec_to_matrix,
-                        rotvec_to_matrix_and_jacobian, rotvec_to_quat, skew, wrap_rad, yaw_matrix)
+                        rotvec_to_matrix_and_jacobian, rotvec_to_quat, wrap_rad, yaw_matrix)
 from .signal import SkeletonFrame, SkeletonSequence
 from .smoothing import FixedLagPoseSmoother, smooth_poses, smooth_signal
 from .skeleton import LEVEL_PARENTS, LEVELS, N_JOINTS, Skeleton, sensor_specs
@@ -719,13 +719,12 @@ class Synthesizer:
         for a in range(0, len(live), 256):  # the frames do not depend on each other: in batches
             t = live[a:a + 256]
             _, _, C, Jc = self._fk1(root[t], rvs[t], jac=True)
-            r = C - W[t]
-            rob = 1.0 / (1.0 + (r ** 2).sum(axis=2) / (p.robust_cm / 100.0) ** 2)  # as _robust
-            Wr = np.repeat(conf[t] / (p.sigma_control_cm / 100.0) ** 2 * rob, 3, axis=1)
+            r = (C - W[t]).reshape(len(t), -1)
+            Wr = np.repeat(conf[t] / (p.sigma_control_cm / 100.0) ** 2, 3, axis=1) * self._robust(r)
             Jt = np.swapaxes(Jc, 1, 2)
             H = Jt @ (Wr[:, :, None] * Jc)
             H[:, np.arange(n), np.arange(n)] += np.maximum(lam, floors[t])  # a DOF its library never moves stays
-            dx = np.linalg.solve(H, Jt @ (Wr * r.reshape(len(t), -1))[..., None])[..., 0]
+            dx = np.linalg.solve(H, Jt @ (Wr * r)[..., None])[..., 0]
             root[t] -= dx[:, :3]
             rvs[t] -= dx[:, 3:].reshape(len(t), N_JOINTS, 3)
 
@@ -771,9 +770,10 @@ class Synthesizer:
         return out
 
     def _robust(self, r):
+        """Weights of control residuals (..., 3J): a point further off than ``robust_cm`` counts less."""
         tau = self.params.robust_cm / 100.0
-        rr = (r.reshape(-1, 3) ** 2).sum(1)
-        return np.repeat(1.0 / (1.0 + rr / tau ** 2), 3)
+        rr = (r.reshape(r.shape[:-1] + (-1, 3)) ** 2).sum(axis=-1)
+        return np.repeat(1.0 / (1.0 + rr / tau ** 2), 3, axis=-1)
 
     def _history_in_frame(self, h):
         """The last frames' states [root_pos, rotvecs] in the reference frame of heading h and this origin."""
