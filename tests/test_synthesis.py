@@ -319,13 +319,13 @@ def test_the_backward_pass_runs_beside_the_forward_one(db, monkeypatch):
     assert any(f"solved backwards {len(seq)}/{len(seq)}" in msg for _, msg in msgs)
 
     # a child that dies at once: the parent solves backwards itself, to the same poses
-    monkeypatch.setattr(synthesis, "_backward_child", lambda *a: os._exit(3))
+    monkeypatch.setattr(synthesis, "_pass_child", lambda *a: os._exit(3))
     died = Synthesizer(db, performer=m.skeleton).run(seq, smooth=True)
     assert children[-1].exitcode == 3
     assert np.allclose(died.rotvecs, serial.rotvecs, atol=1e-9)
 
     # cancelled while the child works: an error that says so, and no child left running
-    monkeypatch.setattr(synthesis, "_backward_child", lambda *a: time.sleep(60))
+    monkeypatch.setattr(synthesis, "_pass_child", lambda *a: time.sleep(60))
     calls = []
 
     def cancel():
@@ -335,6 +335,53 @@ def test_the_backward_pass_runs_beside_the_forward_one(db, monkeypatch):
     with pytest.raises(KinectSynthError, match="cancelled"):
         Synthesizer(db, performer=m.skeleton).run(seq, smooth=True, cancel=cancel)
     assert not children[-1].is_alive()
+
+
+def test_a_one_way_bake_is_solved_in_two_halves_side_by_side(db, monkeypatch):
+    """A one-way bake (Draft) on Linux with two cores is solved in two halves side by side, the
+    second from a fresh start ``split_overlap_s`` before the middle, cross-faded over that time: the
+    poses stay all but those of the one forward pass, progress counts both halves and ends at 1.
+    A take shorter than four overlaps is one forward pass, as is ``parallel`` off."""
+    import multiprocessing
+
+    from kinect_synth_addon.core import synthesis
+    from kinect_synth_addon.core.rotations import rotvec_to_quat
+    from conftest import require_data
+
+    if synthesis._fork_context() is None:
+        pytest.fail("this test needs Linux and two cores (CI has both)")
+    children = []
+
+    class Counted(multiprocessing.get_context("fork").Process):
+        def start(self):
+            super().start()
+            children.append(self)
+
+    monkeypatch.setattr(synthesis._fork_context(), "Process", Counted)
+    m = load_motion(require_data("mocap", "cmu", "asfamc", "49_18.amc")).resampled(30)  # 276 frames
+    seq = control_signal_from_motion(m, fps=None)
+    opts = dict(performer=m.skeleton, two_sided=False, posture_adapt=0.0, split_overlap_s=2.0)
+    serial = Synthesizer(db, parallel=False, **opts).run(seq, smooth=True)
+    assert not children
+    msgs = []
+    split = Synthesizer(db, **opts).run(seq, smooth=True, progress=lambda f, msg="": msgs.append((f, msg)))
+    assert len(children) == 1 and children[0].exitcode == 0
+    qa = rotvec_to_quat(serial.rotvecs.reshape(-1, 3))
+    qb = rotvec_to_quat(split.rotvecs.reshape(-1, 3))
+    ang = np.degrees(2 * np.arccos(np.clip(np.abs((qa * qb).sum(axis=1)), 0, 1))).reshape(len(seq), -1)
+    # measured: mean 0.00002 deg, at most 0.004 (the UTKinect take: 0.0001 and 0.22), about the seam
+    assert ang.mean() < 0.05 and ang.max() < 2.0, (ang.mean(), ang.max())
+    assert np.abs(split.root_pos - serial.root_pos).max() < 0.01
+    assert np.isfinite(split.meta["fit_cm"]).all() and np.allclose(split.meta["fit_cm"], serial.meta["fit_cm"],
+                                                                   atol=0.5)
+    assert msgs[-1][0] == 1.0 and all(a[0] <= b[0] for a, b in zip(msgs, msgs[1:]))
+    assert any("from the middle" in msg for _, msg in msgs)
+
+    short = load_motion(held_out_clips()[0]).resampled(30)  # 61 frames: under four overlaps
+    sig = control_signal_from_motion(short, fps=None)
+    a = Synthesizer(db, **{**opts, "performer": short.skeleton}).run(sig, smooth=True)
+    b = Synthesizer(db, parallel=False, **{**opts, "performer": short.skeleton}).run(sig, smooth=True)
+    assert len(children) == 1 and np.array_equal(a.rotvecs, b.rotvecs)
 
 
 def test_two_poses_average_as_rotations():

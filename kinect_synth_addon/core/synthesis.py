@@ -141,7 +141,9 @@ class SynthesisParams:
     # independent (held-out Bandai feminine, every second clip: MPJPE 3.40 -> 3.08 cm; masculine Euler
     # 2.92 -> 2.76 deg; README "How the bake solves the take both ways"); a third pass over the take
     two_sided: bool = True
-    parallel: bool = True  # ... and the backward pass runs beside the forward one on a second core (Linux)
+    parallel: bool = True  # ... and the backward pass runs beside the forward one on a second core (Linux);
+    # a one-way bake (Draft) is solved in two halves side by side instead, the second from a fresh start
+    split_overlap_s: float = 3.0  # ... this long before the middle, cross-faded into the first over that time
 
 
 # A bake's quality: "final" is the engine as measured (three passes: the performer's posture, then the take
@@ -827,28 +829,63 @@ class Synthesizer:
 
     def _solve_both_ways(self, seq, smooth, live, progress, cancel, done, total):
         """The take solved forwards and backwards: (forward pass, backward pass) as :meth:`_solve_take`
-        gives them.  The two are independent, so where a second core and ``fork`` are there
-        (:func:`_fork_context`, :attr:`SynthesisParams.parallel`) the backward pass runs in a forked
-        child process (the same code on a copy of this state: the same poses) while this one solves
-        forwards; progress counts both.  A child that dies without its result is replaced by the
-        backward pass run here; cancelling stops it."""
+        gives them.  The two are independent, so the backward one runs beside the forward one where it
+        can (:meth:`_solve_beside`)."""
         T = len(seq)
-        back = range(T - 1, -1, -1)
+        return self._solve_beside(seq, smooth, live, progress, cancel, done, total, 2 * T,
+                                  range(T), range(T - 1, -1, -1), "synthesized", "solved backwards")
+
+    def _solve_split(self, seq, smooth, progress, cancel, done, total):
+        """A one-way bake in two halves side by side (:meth:`_solve_beside`): the first half here, the
+        second in the other process from a fresh start ``split_overlap_s`` before the middle; over that
+        overlap the two are cross-faded (the second half's start-up is behind it by then, and the
+        smoothing after runs over the whole take).  A take too short to split, or no second core: one
+        forward pass."""
+        T = len(seq)
+        ov = int(round(self.params.split_overlap_s * (seq.fps or 30.0)))
+        if ov < 1 or T < 4 * ov or _fork_context() is None:
+            return self._solve_take(seq, range(T), smooth, None, progress, cancel, (done, total), "synthesized")
+        m = (T + ov) // 2
+        first, second = self._solve_beside(seq, smooth, None, progress, cancel, done, total, T, range(m),
+                                           range(m - ov, T), "synthesized", "synthesized from the middle")
+        lo = m - ov
+        out = [a.copy() for a in first]  # root, rotvecs, fits, prior trust, floors
+        for a, b in zip(out, second):
+            a[m:] = b[m:]
+        w = (np.arange(ov) + 0.5) / ov  # the second half's share over the overlap: 0 -> 1
+        out[0][lo:m], out[1][lo:m] = _mean_poses(first[0][lo:m], first[1][lo:m], second[0][lo:m],
+                                                 second[1][lo:m], w)
+        for a, x, y in zip(out[2:], first[2:], second[2:]):
+            ww = w.reshape((-1,) + (1,) * (x.ndim - 1))
+            a[lo:m] = (1.0 - ww) * x[lo:m] + ww * y[lo:m]
+        return tuple(out)
+
+    def _solve_beside(self, seq, smooth, live, progress, cancel, done, total, span, mine, theirs, label_mine,
+                      label_theirs):
+        """Two passes over the take (frame orders ``mine`` and ``theirs``, each from a fresh state), as
+        (:meth:`_solve_take` of ``mine``, of ``theirs``).  Where a second core and ``fork`` are there
+        (:func:`_fork_context`, :attr:`SynthesisParams.parallel`) ``theirs`` runs in a forked child
+        process (the same code on a copy of this state: the same poses) while this one solves
+        ``mine``, and progress counts both (``span``: the steps of ``total`` the two stand for).
+        A child that dies without its result is replaced by its pass run here; cancelling stops it."""
+        T = len(seq)
+        mine, theirs = list(mine), list(theirs)
         ctx = _fork_context() if self.params.parallel else None
         if ctx is None:
-            fwd = self._solve_take(seq, range(T), smooth, live, progress, cancel, (done, total), "synthesized")
-            return fwd, self._solve_take(seq, back, smooth, None, progress, cancel, (done + T, total),
-                                         "solved backwards")
+            a = self._solve_take(seq, mine, smooth, live, progress, cancel, (done, total), label_mine)
+            return a, self._solve_take(seq, theirs, smooth, None, progress, cancel, (done + len(mine), total),
+                                       label_theirs)
         recv, send = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_backward_child, args=(self, seq, smooth, send), daemon=True)
-        state = {"fwd": 0, "bwd": 0, "result": None}
+        proc = ctx.Process(target=_pass_child, args=(self, seq, theirs, smooth, send), daemon=True)
+        state = {"mine": 0, "theirs": 0, "result": None}
+        work = len(mine) + len(theirs)
 
         def drain(timeout=0.0):
             try:
                 while state["result"] is None and recv.poll(timeout):
                     msg = recv.recv()
                     if msg[0] == "progress":
-                        state["bwd"] = msg[1]
+                        state["theirs"] = msg[1]
                     else:
                         state["result"] = msg
                     timeout = 0.0
@@ -857,19 +894,20 @@ class Synthesizer:
 
         def report(frac=None, msg=""):
             if frac is not None:
-                state["fwd"] = int(round(frac * T))
+                state["mine"] = int(round(frac * len(mine)))
             drain()
             if progress:
-                progress((done + state["fwd"] + state["bwd"]) / total,
-                         f"synthesized {state['fwd']}/{T}, solved backwards {state['bwd']}/{T}")
+                progress((done + span * (state["mine"] + state["theirs"]) / work) / total,
+                         f"{label_mine} {state['mine']}/{len(mine)}, {label_theirs} {state['theirs']}/{len(theirs)}")
 
         proc.start()
         send.close()
         try:
-            fwd = self._solve_take(seq, range(T), smooth, live, report, cancel, (0, T), "synthesized")
+            a = self._solve_take(seq, mine, smooth, live, report, cancel, (0, len(mine)), label_mine)
             while state["result"] is None:
                 if cancel is not None and cancel():
-                    raise KinectSynthError(f"synthesis cancelled at frame {T - 1 - state['bwd']} (backwards)")
+                    raise KinectSynthError(f"synthesis cancelled at frame {theirs[min(state['theirs'], len(theirs) - 1)]}"
+                                           f" ({label_theirs})")
                 drain(0.1)
                 if state["result"] is None and not proc.is_alive():
                     drain()
@@ -878,12 +916,12 @@ class Synthesizer:
             if kind == "error":
                 raise KinectSynthError(value)
             if kind == "done":
-                state["bwd"] = T
+                state["theirs"] = len(theirs)
                 report()
-                return fwd, value
-            # the child died (killed, out of memory): solve backwards here
-            return fwd, self._solve_take(seq, back, smooth, None, progress, cancel, (done + T, total),
-                                         "solved backwards")
+                return a, value
+            # the child died (killed, out of memory): its pass here
+            return a, self._solve_take(seq, theirs, smooth, None, progress, cancel, (done + span * len(mine) / work,
+                                                                                      total), label_theirs)
         finally:
             recv.close()
             if state["result"] is not None and state["result"][0] in ("done", "error"):
@@ -923,6 +961,8 @@ class Synthesizer:
                 (root, rvs, fits, trust, floors), (rb, vb, fb, tb, flb) = fwd, bwd
                 root, rvs = _mean_poses(root, rvs, rb, vb)
                 fits, trust, floors = (fits + fb) / 2.0, (trust + tb) / 2.0, (floors + flb) / 2.0
+            elif smooth and self.method == "local" and self.solve == "soft" and p.parallel:
+                root, rvs, fits, trust, floors = self._solve_split(seq, smooth, progress, cancel, T * two, T * passes)
             else:
                 root, rvs, fits, trust, floors = self._solve_take(seq, range(T), smooth, live, progress, cancel,
                                                                   (T * two, T * passes), "synthesized")
@@ -982,13 +1022,13 @@ def _fork_context():
         return None
 
 
-def _backward_child(synth, seq, smooth, conn):
-    """In the forked child: the backward pass, its progress and its result (or error) to ``conn``."""
-    T = len(seq)
+def _pass_child(synth, seq, order, smooth, conn):
+    """In the forked child: a pass over the frames in ``order``, its progress and its result (or error)
+    to ``conn``."""
+    n = len(order)
     try:
-        res = synth._solve_take(seq, range(T - 1, -1, -1), smooth, None,
-                                lambda f, msg="": conn.send(("progress", int(round(f * T)))), None, (0, T),
-                                "solved backwards")
+        res = synth._solve_take(seq, order, smooth, None,
+                                lambda f, msg="": conn.send(("progress", int(round(f * n)))), None, (0, n), "")
         conn.send(("done", res))
     except Exception as e:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(("error", str(e) or type(e).__name__))
@@ -1003,15 +1043,22 @@ def _spd_solve(A, b):
     return x if info == 0 else np.linalg.solve(A, b)
 
 
-def _mean_poses(root_a, rv_a, root_b, rv_b):
+def _mean_poses(root_a, rv_a, root_b, rv_b, w=None):
     """Two estimates of each frame's pose, averaged: the roots' mean and each joint's mean
-    rotation (its two quaternions, sign-aligned, summed and normalised)."""
+    rotation (its two quaternions, sign-aligned, summed and normalised).  ``w`` (T,): the second
+    estimate's weight per frame (default one half)."""
     qa = rotvec_to_quat(rv_a.reshape(-1, 3))
     qb = rotvec_to_quat(rv_b.reshape(-1, 3))
     qb *= np.where((qa * qb).sum(axis=1) < 0, -1.0, 1.0)[:, None]
-    q = qa + qb
+    if w is None:
+        q = qa + qb
+        root = (root_a + root_b) / 2.0
+    else:
+        wq = np.repeat(np.asarray(w, dtype=np.float64), rv_a.shape[1])[:, None]
+        q = (1.0 - wq) * qa + wq * qb
+        root = (1.0 - w)[:, None] * root_a + w[:, None] * root_b
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return (root_a + root_b) / 2.0, quat_to_rotvec(q).reshape(rv_a.shape)
+    return root, quat_to_rotvec(q).reshape(rv_a.shape)
 
 
 def _same_branch(x, ref):
