@@ -402,3 +402,43 @@ def test_two_poses_average_as_rotations():
     a, b = 0.3 * axis, 1.1 * axis
     r, v = _mean_poses(root, a, root + 2.0, b)
     assert np.allclose(v, 0.7 * axis) and np.allclose(r, root + 1.0)
+
+
+def test_the_posture_pass_is_measured_in_two_halves_side_by_side(db, monkeypatch):
+    """Final's first pass (the posture) is split as a one-way bake is: the second half from a fresh
+    start before the middle, in a second process, the pulls cross-faded over the overlap; the offsets
+    stay all but those of one pass, as do the poses of the whole bake, and progress ends at 1."""
+    import multiprocessing
+
+    from kinect_synth_addon.core import synthesis
+    from kinect_synth_addon.core.metrics import geodesic_error
+    from conftest import require_data
+
+    if synthesis._fork_context() is None:
+        pytest.fail("this test needs Linux and two cores (CI has both)")
+    children = []
+
+    class Counted(multiprocessing.get_context("fork").Process):
+        def start(self):
+            super().start()
+            children.append(self)
+
+    monkeypatch.setattr(synthesis._fork_context(), "Process", Counted)
+    m = load_motion(require_data("mocap", "cmu", "asfamc", "49_18.amc")).resampled(30)  # 276 frames
+    seq = synthesis.smooth_signal(control_signal_from_motion(m, fps=None))
+    opts = dict(performer=m.skeleton, split_overlap_s=2.0)
+    one = Synthesizer(db, parallel=False, **opts)._measure_posture(seq)
+    assert not children
+    msgs = []
+    halves = Synthesizer(db, **opts)._measure_posture(seq, progress=lambda f, msg="": msgs.append((f, msg)), passes=1)
+    assert len(children) == 1 and children[0].exitcode == 0
+    assert np.degrees(np.abs(one)).max() > 0.1  # the pass measures a posture (here at most 0.38 deg)
+    diff = np.degrees(np.abs(halves - one))
+    # measured: mean 0.000005 deg, at most 0.00008 (the UTKinect take's whole bake: 0.0001 and 0.01)
+    assert diff.mean() < 0.001 and diff.max() < 0.05 * np.degrees(np.abs(one)).max(), (diff.mean(), diff.max())
+    assert msgs[-1][0] == 1.0 and any("measuring the posture" in msg and "from the middle" in msg for _, msg in msgs)
+    serial = Synthesizer(db, parallel=False, **opts).run(seq, smooth=True)
+    split = Synthesizer(db, **opts).run(seq, smooth=True)
+    assert len(children) == 3  # the posture's second half, then the backward pass
+    g = geodesic_error(serial.rotvecs, split.rotvecs)
+    assert g.mean() < 0.01 and g.max() < 0.5, (g.mean(), g.max())

@@ -200,7 +200,8 @@ class Synthesizer:
         self._prepare_jacobian_pairs()
         self.set_performer(performer if performer is not None else db.reference_skeleton())
         self._posture = None  # (T, 90) per-frame offsets of the local model's mean (second bake pass)
-        self._pulls = None  # {frame: pull} while the first bake pass measures them
+        self._pulls = None  # {frame: pull} while the first bake pass measures them ...
+        self._measuring = False  # ... (set for that pass: its _solve_take gives them too)
         self._frame_t = 0
         self._two_way = False  # run() sets it for a two-way bake's passes: no coverage trust in them
         self.reset()
@@ -739,27 +740,14 @@ class Synthesizer:
 
         p = self.params
         T = len(seq)
-        self.reset()
-        self._filter = None  # the targets are already smoothed
-        self._pulls = {}
+        self._measuring = True
         try:
-            for i in range(T):
-                if cancel is not None and cancel():
-                    raise KinectSynthError(f"synthesis cancelled at frame {i}")
-                self._frame_t = i
-                self.step(seq.frame(i))
-                if progress and (i % 100 == 0 or i == T - 1):
-                    progress((i + 1) / (passes * T), f"measuring the posture {i + 1}/{T}")
-            pulls = self._pulls
+            X, have = self._solve_split(seq, True, progress, cancel, 0, passes * T, "measuring the posture")[5:]
         finally:
-            self._pulls = None
+            self._measuring = False
         out = np.zeros((T, 3 + 3 * N_JOINTS))
-        if not pulls:
+        if not have.any():
             return out
-        have = np.zeros(T)
-        X = np.zeros_like(out)
-        for t, v in pulls.items():
-            X[t], have[t] = v, 1.0
         sigma = p.posture_window_s * float(seq.fps or 30.0)
         if sigma > 0 and T > 1:
             num = gaussian_filter1d(X, sigma, axis=0, mode="constant", truncate=3.0)
@@ -796,7 +784,8 @@ class Synthesizer:
     # ------------------------------------------------------------------ batch
     def _solve_take(self, seq, order, smooth, live, progress, cancel, at, label):
         """One pass over the take's frames in ``order`` (forwards or backwards) from a fresh state:
-        (root, rotvecs, fits, prior trust, each frame's prior floor), indexed by frame.  ``live``: a
+        (root, rotvecs, fits, prior trust, each frame's prior floor), indexed by frame, and in the
+        posture pass (``_measuring``) each frame's pull and whether it has one.  ``live``: a
         :class:`LiveSmoother` whose late poses fill the frames in order; ``at``: (steps done before
         this pass, steps in all) for progress."""
         p = self.params
@@ -810,6 +799,8 @@ class Synthesizer:
         fits = np.full(T, np.nan)
         trust = np.ones(T)
         floors = np.tile(np.diag(self._floor_inv), (T, 1))  # each frame's prior floor (the bake's refit)
+        if self._measuring:
+            self._pulls = {}
         step = live.step if live else self.step
         n = 0
         for c, i in enumerate(order):
@@ -825,7 +816,13 @@ class Synthesizer:
                     n += 1
             if progress and (c % 100 == 0 or c == len(order) - 1):
                 progress((at[0] + c + 1) / at[1], f"{label} {c + 1}/{T}")
-        return root, rvs, fits, trust, floors
+        if not self._measuring:
+            return root, rvs, fits, trust, floors
+        pulls, self._pulls = self._pulls, None
+        X, have = np.zeros((T, 3 + 3 * N_JOINTS)), np.zeros(T)
+        for t, v in pulls.items():
+            X[t], have[t] = v, 1.0
+        return root, rvs, fits, trust, floors, X, have
 
     def _solve_both_ways(self, seq, smooth, live, progress, cancel, done, total):
         """The take solved forwards and backwards: (forward pass, backward pass) as :meth:`_solve_take`
@@ -835,21 +832,21 @@ class Synthesizer:
         return self._solve_beside(seq, smooth, live, progress, cancel, done, total, 2 * T,
                                   range(T), range(T - 1, -1, -1), "synthesized", "solved backwards")
 
-    def _solve_split(self, seq, smooth, progress, cancel, done, total):
+    def _solve_split(self, seq, smooth, progress, cancel, done, total, label="synthesized"):
         """A one-way bake in two halves side by side (:meth:`_solve_beside`): the first half here, the
         second in the other process from a fresh start ``split_overlap_s`` before the middle; over that
         overlap the two are cross-faded (the second half's start-up is behind it by then, and the
         smoothing after runs over the whole take).  A take too short to split, or no second core: one
-        forward pass."""
+        forward pass.  The bake's posture pass is split the same way (its pulls cross-faded too)."""
         T = len(seq)
         ov = int(round(self.params.split_overlap_s * (seq.fps or 30.0)))
-        if ov < 1 or T < 4 * ov or _fork_context() is None:
-            return self._solve_take(seq, range(T), smooth, None, progress, cancel, (done, total), "synthesized")
+        if ov < 1 or T < 4 * ov or not self.params.parallel or _fork_context() is None:
+            return self._solve_take(seq, range(T), smooth, None, progress, cancel, (done, total), label)
         m = (T + ov) // 2
         first, second = self._solve_beside(seq, smooth, None, progress, cancel, done, total, T, range(m),
-                                           range(m - ov, T), "synthesized", "synthesized from the middle")
+                                           range(m - ov, T), label, f"{label} from the middle")
         lo = m - ov
-        out = [a.copy() for a in first]  # root, rotvecs, fits, prior trust, floors
+        out = [a.copy() for a in first]  # root, rotvecs, fits, prior trust, floors (, pulls, have)
         for a, b in zip(out, second):
             a[m:] = b[m:]
         w = (np.arange(ov) + 0.5) / ov  # the second half's share over the overlap: 0 -> 1
