@@ -61,6 +61,27 @@ def test_performer_features_rescale(db):
     assert np.allclose(big, same * 1.2, atol=1e-4)
 
 
+def test_performer_features_are_fk_of_every_frame_on_the_kept_rotations(db, monkeypatch):
+    """A skeleton is replayed on the database's global rotations, made once and kept: the features
+    (markers and points along bones too) are those of FK of every frame on that skeleton, and a
+    database too large to keep them gets the same from FK in chunks."""
+    from kinect_synth_addon.core import database
+
+    skel = db.reference_skeleton().scaled({"forearm": 1.1, "thigh": 0.9})
+    skel.markers = {"HandLeft": np.array([0.01, 0.02, -0.03]), "HipCenter": np.array([0.0, 0.05, 0.0])}
+    joints = ("HipCenter", "Head", "HandLeft", "FootRight", "ShoulderLeft")
+    got = db.features_for(skel, joints)
+    kept = db.cached("global rotations", lambda: None)
+    assert kept is not None and kept.shape == (29, 3, 3, len(db))  # made by the first call, kept
+    root = np.zeros((len(db), 3))
+    root[:, 2] = db.scaled_root_height(skel)
+    want = skel.sensor_points(root, db.rotvecs.astype(np.float64), joints)
+    assert got.dtype == np.float32 and np.abs(got - want).max() < 1e-6
+    monkeypatch.setattr(database, "GLOBAL_ROTATIONS_MAX_BYTES", 0)
+    assert db._global_rotations() is None
+    assert np.abs(db.features_for(skel, joints, chunk=500) - got).max() < 1e-6
+
+
 def test_cache_round_trip_and_rebuild(files, tmp_path):
     msgs = []
     db1 = MotionDatabase.load_or_build(files, cache=tmp_path, progress=lambda f, m: msgs.append((f, m)))

@@ -25,7 +25,8 @@ from .errors import KinectSynthError, MotionFileError
 from .motion import load_motion
 from .naming import KINECT_V1_JOINTS
 from .rotations import matrix_to_rotvec, rotvec_to_matrix, wrap_rad, yaw_matrix
-from .skeleton import FORWARD, Skeleton, mean_skeleton, sensor_specs
+from .skeleton import (FORWARD, Skeleton, global_rotations_frames_last, mean_skeleton, positions_frames_last,
+                       sensor_specs)
 
 DB_VERSION = 4
 MOTION_SUFFIXES = (".bvh", ".amc")
@@ -92,6 +93,10 @@ def sources_key(files, settings: dict) -> str:
     return h.hexdigest()[:20]
 
 
+# The largest database whose global rotations are kept for replaying skeletons on it (about 200k frames).
+GLOBAL_ROTATIONS_MAX_BYTES = 512 * 2 ** 20
+
+
 @dataclass
 class MotionDatabase:
     fps: float
@@ -146,6 +151,17 @@ class MotionDatabase:
         specs = sensor_specs(joints)
         out = np.empty((len(self), len(joints), 3), dtype=np.float32)
         heights = self.root_height / self.frame_leg_length() * skeleton.leg_length()
+        G = self._global_rotations()
+        if G is not None:  # the rotations replayed once; only the positions depend on the skeleton
+            root = np.zeros((len(self), 3))
+            root[:, 2] = heights
+            P = positions_frames_last(G, root, skeleton.offsets)
+            idx = np.array([j for j, _ in specs])
+            t = np.array([t for _, t in specs], dtype=np.float64)
+            pts = P[idx] + np.einsum("jabn,jb->jan", G[idx], t[:, None] * skeleton.bone_vectors[idx]
+                                     + skeleton.marker_offsets(joints))
+            out[:] = np.moveaxis(pts, -1, 0)
+            return out
         for a in range(0, len(self), chunk):
             b = min(a + chunk, len(self))
             root = np.zeros((b - a, 3))
@@ -153,6 +169,25 @@ class MotionDatabase:
             P, G = skeleton.fk(root, self.rotvecs[a:b].astype(np.float64), return_rotations=True)
             out[a:b] = skeleton.points(P, G, specs, skeleton.marker_offsets(joints))
         return out
+
+    def _global_rotations(self):
+        """(29, 3, 3, N) every frame's global joint rotations, frames last, made on first use and
+        kept while the database lives (they are the same for every skeleton: each calibration
+        round and synthesizer replays only positions on them); None for a database too large to
+        keep them (:data:`GLOBAL_ROTATIONS_MAX_BYTES`)."""
+        if len(self) * 29 * 9 * 8 > GLOBAL_ROTATIONS_MAX_BYTES:
+            return None
+        return self.cached("global rotations", lambda: global_rotations_frames_last(
+            np.moveaxis(rotvec_to_matrix(self.rotvecs.astype(np.float64)), 0, -1)))
+
+    def cached(self, key, make):
+        """``make()``, made once per database object and key and kept while it lives (figures that
+        depend only on the database: every synthesizer and calibration round on it shares them).
+        A database's frames are not changed once it is built."""
+        cache = self.__dict__.setdefault("_derived", {})
+        if key not in cache:
+            cache[key] = make()
+        return cache[key]
 
     def scaled_root_height(self, skeleton: Skeleton | None) -> np.ndarray:
         if skeleton is None:

@@ -205,17 +205,33 @@ def fk_from_matrices(R: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray):
             G[:, idx] = Gp @ R[:, idx]
             P[:, idx] = P[:, par] + np.einsum("tjab,jb->tja", Gp, offsets[idx])
         return G, P
-    Rt = np.ascontiguousarray(np.moveaxis(R, 0, -1))  # (29, 3, 3, T)
+    G = global_rotations_frames_last(np.moveaxis(R, 0, -1))
+    P = positions_frames_last(G, root_pos, offsets)
+    return np.ascontiguousarray(np.moveaxis(G, -1, 0)), np.ascontiguousarray(np.moveaxis(P, -1, 0))
+
+
+def global_rotations_frames_last(Rt: np.ndarray) -> np.ndarray:
+    """Global rotations (29, 3, 3, T) from local ones (29, 3, 3, T), frames last.  They do not
+    depend on the bones' lengths: a database's, once made, serve every skeleton replayed on it."""
+    Rt = np.ascontiguousarray(Rt)
     G = np.empty_like(Rt)
-    P = np.empty((N_JOINTS, 3, T))
     G[0] = Rt[0]
+    for idx, par in zip(LEVELS, LEVEL_PARENTS):
+        Gp, Ri = G[par], Rt[idx]
+        G[idx] = Gp[:, :, 0, None] * Ri[:, None, 0] + Gp[:, :, 1, None] * Ri[:, None, 1] + Gp[:, :, 2, None] * Ri[:, None, 2]
+    return G
+
+
+def positions_frames_last(G: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Joint positions (29, 3, T) from global rotations (29, 3, 3, T), the roots (T, 3) and a
+    skeleton's offsets."""
+    P = np.empty((N_JOINTS, 3, G.shape[-1]))
     P[0] = np.asarray(root_pos, dtype=np.float64).T
     for idx, par in zip(LEVELS, LEVEL_PARENTS):
-        Gp, Ri, o = G[par], Rt[idx], offsets[idx]
-        G[idx] = Gp[:, :, 0, None] * Ri[:, None, 0] + Gp[:, :, 1, None] * Ri[:, None, 1] + Gp[:, :, 2, None] * Ri[:, None, 2]
+        Gp, o = G[par], offsets[idx]
         P[idx] = P[par] + Gp[:, :, 0] * o[:, None, 0, None] + Gp[:, :, 1] * o[:, None, 1, None] + \
             Gp[:, :, 2] * o[:, None, 2, None]
-    return np.ascontiguousarray(np.moveaxis(G, -1, 0)), np.ascontiguousarray(np.moveaxis(P, -1, 0))
+    return P
 
 
 def mean_skeleton(skeletons, name: str = "mean") -> Skeleton:

@@ -251,19 +251,21 @@ class Synthesizer:
         frame_origin = np.repeat(np.array([names.index(o) for o in origins], dtype=np.int64), n_frames) \
             if len(names) > 1 and p.floor_per_origin else np.zeros(len(db), dtype=np.int64)
         self._frame_origin = frame_origin
-        rng = np.random.default_rng(0)
 
-        def blocks_of(rows):
+        def joint_covariances(rows):  # (29, 3, 3) of the rows' poses (of a fixed sample of 50k at most)
             if len(rows) > 50000:
-                rows = rng.choice(rows, 50000, replace=False)
+                rows = np.random.default_rng(0).choice(rows, 50000, replace=False)
             X = self._db_poses[np.sort(rows)].astype(np.float64).reshape(len(rows), N_JOINTS, 3)
             Xc = X - X.mean(axis=0)
-            cov = np.einsum("nja,njb->jab", Xc, Xc) / max(len(X) - 1, 1)
+            return np.einsum("nja,njb->jab", Xc, Xc) / max(len(X) - 1, 1)
+
+        def blocks_of(key, rows):
+            cov = db.cached(("pose covariances", key), lambda: joint_covariances(rows))
             return p.prior_floor_scale ** 2 * cov + np.radians(p.prior_floor_deg) ** 2 * np.eye(3)
 
-        everything = blocks_of(np.arange(len(db)))
+        everything = blocks_of("all", np.arange(len(db)))
         n_o = int(frame_origin.max()) + 1 if len(frame_origin) else 1
-        self._origin_blocks = np.array([blocks_of(np.flatnonzero(frame_origin == o)) for o in range(n_o)]) \
+        self._origin_blocks = np.array([blocks_of(names[o], np.flatnonzero(frame_origin == o)) for o in range(n_o)]) \
             if n_o > 1 else everything[None]
         self._origin_floor_inv = [self._floor_matrix(np.linalg.inv(b)) for b in self._origin_blocks]
         return self._floor_matrix(np.linalg.inv(everything))
