@@ -115,17 +115,69 @@ def _rts_back(filt, pred, smoothed_next):
     x, v, a, b, c = filt
     xp, vp, pa, pb, pc = pred
     sx, sv, sa, sb, sc = smoothed_next
-    det = np.maximum(pa * pc - pb * pb, 1e-30)
-    ia, ib, ic = pc / det, -pb / det, pa / det  # inverse of the predicted covariance
-    m00, m01, m10, m11 = a + b, b, b + c, c  # P_t F^T
-    G00, G01 = m00 * ia + m01 * ib, m00 * ib + m01 * ic
-    G10, G11 = m10 * ia + m11 * ib, m10 * ib + m11 * ic
+    G00, G01, G10, G11 = _rts_gains(a, b, c, pa, pb, pc)
     dx, dv = sx - xp, sv - vp
     da, db, dc = sa - pa, sb - pb, sc - pc
     na = a + G00 * (G00 * da + G01 * db) + G01 * (G00 * db + G01 * dc)
     nb = b + G00 * (G10 * da + G11 * db) + G01 * (G10 * db + G11 * dc)
     nc = c + G10 * (G10 * da + G11 * db) + G11 * (G10 * db + G11 * dc)
     return x + G00 * dx + G01 * dv, v + G10 * dx + G11 * dv, na, nb, nc
+
+
+def _forward(z: np.ndarray, ok: np.ndarray, noise, accel):
+    """The Kalman filter of :class:`_CV` over ``z`` (T, C): (filtered states (T, 5, C), predicted
+    states (T, 5, C), row 0 unused; each state is x, v and the covariance a, b, c) and the
+    innovations' log-likelihood per channel."""
+    T, C = z.shape
+    kf = _CV(C, noise, accel)
+    filt = np.empty((T, 5, C))
+    pred = np.empty((T, 5, C))
+    for t in range(T):
+        if t > 0:
+            pred[t] = kf.predict()
+        filt[t] = kf.update(z[t], ok[t])
+    return filt, pred, kf.loglik
+
+
+def _backward(filt: np.ndarray, pred: np.ndarray, variance: bool = True):
+    """The RTS pass back over :func:`_forward`'s states: (smoothed values (T, C), their variance,
+    or None without ``variance``: then the gains, which the states' covariances alone fix, are
+    worked out for every frame at once and only the means are run back)."""
+    T, _, C = filt.shape
+    out = np.empty((T, C))
+    if variance:
+        var = np.empty((T, C))
+        sm = tuple(filt[-1])
+        out[-1], var[-1] = sm[0], sm[2]
+        for t in range(T - 2, -1, -1):
+            sm = _rts_back(filt[t], pred[t + 1], sm)
+            out[t], var[t] = sm[0], sm[2]
+        return out, var
+    G00, G01, G10, G11 = _rts_gains(*filt[:-1, 2:].transpose(1, 0, 2), *pred[1:, 2:].transpose(1, 0, 2))
+    x, v = filt[:, 0], filt[:, 1]
+    xp, vp = pred[:, 0], pred[:, 1]
+    sx, sv = x[-1], v[-1]
+    out[-1] = sx
+    for t in range(T - 2, -1, -1):
+        dx, dv = sx - xp[t + 1], sv - vp[t + 1]
+        sx, sv = x[t] + G00[t] * dx + G01[t] * dv, v[t] + G10[t] * dx + G11[t] * dv
+        out[t] = sx
+    return out, None
+
+
+def _rts_gains(a, b, c, pa, pb, pc):
+    """The RTS smoother's gain P_t F^T P_{t+1|t}^-1 (its four entries) from the filtered covariance
+    at t (a, b, c) and the predicted one at t+1 (pa, pb, pc), elementwise."""
+    det = np.maximum(pa * pc - pb * pb, 1e-30)
+    ia, ib, ic = pc / det, -pb / det, pa / det  # inverse of the predicted covariance
+    m00, m01, m10, m11 = a + b, b, b + c, c  # P_t F^T
+    return m00 * ia + m01 * ib, m00 * ib + m01 * ic, m10 * ia + m11 * ib, m10 * ib + m11 * ic
+
+
+def _likeliest(loglik: np.ndarray, G: int, C: int, pool: int) -> np.ndarray:
+    """Per channel, the index (0..G-1) of the grid figure whose filter's innovations were likeliest,
+    pooled over consecutive groups of ``pool`` channels (loglik: G blocks of C)."""
+    return np.repeat(np.argmax(loglik.reshape(G, C // pool, pool).sum(axis=2), axis=0), pool)
 
 
 def fit_accel(z: np.ndarray, noise, grid, pool: int = 1) -> np.ndarray:
@@ -137,41 +189,23 @@ def fit_accel(z: np.ndarray, noise, grid, pool: int = 1) -> np.ndarray:
     T, C = z.shape
     grid = np.asarray(grid, dtype=np.float64)
     G = len(grid)
-    kf = _CV(C * G, np.tile(np.broadcast_to(noise, (C,)), G), np.repeat(grid, C))
-    zz = np.tile(z, (1, G))
-    ok = np.ones(C * G, dtype=bool)
-    for t in range(T):
-        if t > 0:
-            kf.predict()
-        kf.update(zz[t], ok)
-    ll = kf.loglik.reshape(G, C // pool, pool).sum(axis=2)
-    return np.repeat(grid[np.argmax(ll, axis=0)], pool)
+    _, _, ll = _forward(np.tile(z, (1, G)), np.ones((T, C * G), dtype=bool),
+                        np.tile(np.broadcast_to(noise, (C,)), G), np.repeat(grid, C))
+    return grid[_likeliest(ll, G, C, pool)]
 
 
-def rts_smooth(z: np.ndarray, ok: np.ndarray, noise, accel: float) -> tuple[np.ndarray, np.ndarray]:
+def rts_smooth(z: np.ndarray, ok: np.ndarray, noise, accel, std: bool = True):
     """RTS smoother of a constant-velocity model on each channel of ``z`` (T, C).
 
     ``ok`` (T, C) marks measured samples (others are predicted through);
     ``noise``: measurement std (scalar or per channel); ``accel``: std of the
-    change of velocity per frame.  Returns (smoothed values, their std)."""
+    change of velocity per frame (scalar or per channel).  Returns (smoothed values, their std, or
+    None without ``std``)."""
     z = np.asarray(z, dtype=np.float64)
-    T, C = z.shape
     ok = np.asarray(ok, dtype=bool) & np.isfinite(z)
-    kf = _CV(C, noise, accel)
-    filt, pred = [], [None]
-    z0 = np.nan_to_num(z)
-    for t in range(T):
-        if t > 0:
-            pred.append(kf.predict())
-        filt.append(kf.update(z0[t], ok[t]))
-    out = np.empty((T, C))
-    var = np.empty((T, C))
-    sm = filt[-1]
-    out[-1], var[-1] = sm[0], sm[2]
-    for t in range(T - 2, -1, -1):
-        sm = _rts_back(filt[t], pred[t + 1], sm)
-        out[t], var[t] = sm[0], sm[2]
-    return out, np.sqrt(np.maximum(var, 0.0))
+    filt, pred, _ = _forward(np.nan_to_num(z), ok, noise, accel)
+    out, var = _backward(filt, pred, variance=std)
+    return out, (np.sqrt(np.maximum(var, 0.0)) if std else None)
 
 
 class FixedLagPoseSmoother:
@@ -240,7 +274,7 @@ def smooth_signal(seq: SkeletonSequence, accel_cm: float = 0.5, bypass_cm: float
     s = float(noise_level(z, okc))
     if s <= bypass_cm / 100.0 or T < 4:
         return seq
-    sm, _ = rts_smooth(z, okc, s, accel_cm / 100.0)
+    sm, _ = rts_smooth(z, okc, s, accel_cm / 100.0, std=False)
     sm = sm.reshape(T, J, 3)
     bridge = _short_gaps(ok, max_gap)
     out_pos = np.where(ok[..., None], sm, P)
@@ -286,16 +320,22 @@ def smooth_poses(root: np.ndarray, rotvecs: np.ndarray, accel_deg: float = 0.6, 
     s = np.where(s * 2 < np.radians(bypass_deg), 0.0, s)
     if noise_deg is not None:
         s = np.full(J, np.radians(noise_deg) / 2.0)
-    accel_q = np.radians(accel_deg) / 2.0
-    if accel_grid_deg is not None:  # per joint, the likeliest of these (pooled over its 4 components)
-        accel_q = fit_accel(z, np.repeat(np.maximum(s, 1e-9), 4), np.radians(np.asarray(accel_grid_deg)) / 2.0,
-                            pool=4)
-    sm, _ = rts_smooth(z, okz, np.repeat(np.maximum(s, 1e-9), 4), accel_q)
-    sm = sm.reshape(T, J, 4)
+    sr = float(noise_level(root, np.ones_like(root, dtype=bool))) if noise_cm is None else noise_cm / 100.0
+    # one filter pass over the quaternions (under each figure of the grid, to pick the likeliest per
+    # joint, as fit_accel does) and the root, then the RTS pass back over the channels kept
+    C = 4 * J
+    grid = np.radians(np.asarray(accel_grid_deg if accel_grid_deg is not None else [accel_deg], dtype=np.float64)) / 2
+    G = len(grid)
+    zz = np.concatenate([np.tile(z, (1, G)), root], axis=1)
+    noise = np.concatenate([np.tile(np.repeat(np.maximum(s, 1e-9), 4), G), np.full(3, max(sr, 1e-9))])
+    accel = np.concatenate([np.repeat(grid, C), np.full(3, accel_cm / 100.0)])
+    filt, pred, ll = _forward(zz, np.ones(zz.shape, dtype=bool), noise, accel)
+    keep_cols = np.concatenate([_likeliest(ll[:G * C], G, C, 4) * C + np.arange(C), G * C + np.arange(3)])
+    out, _ = _backward(filt[:, :, keep_cols], pred[:, :, keep_cols], variance=False)
+    sm = out[:, :C].reshape(T, J, 4)
     keep = s == 0.0
     sm[:, keep] = q[:, keep]
     sm /= np.linalg.norm(sm, axis=2, keepdims=True)
     out_rv = quat_to_rotvec(sm.reshape(-1, 4)).reshape(T, J, 3)
-    sr = float(noise_level(root, np.ones_like(root, dtype=bool))) if noise_cm is None else noise_cm / 100.0
-    out_root, _ = rts_smooth(root, np.ones_like(root, dtype=bool), max(sr, 1e-9), accel_cm / 100.0)
+    out_root = out[:, C:]
     return out_root, out_rv
