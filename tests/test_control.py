@@ -152,6 +152,16 @@ def test_virtual_markers_bring_the_body_to_a_real_sensor(default_db):
         fits.append(np.linalg.norm(P - np.nan_to_num(seq.positions), axis=2)[ok].mean())
     assert perf.markers and all(np.linalg.norm(v) <= 0.08 + 1e-9 for v in perf.markers.values())
     assert fits[1] < 0.85 * fits[0]
+    # the calibration frames are solved half in a second process where one can run: the same body
+    from kinect_synth_addon.core import synthesis
+
+    if synthesis._fork_context() is not None:
+        import unittest.mock
+
+        with unittest.mock.patch.object(synthesis, "_fork_context", lambda: None):
+            alone = calibrate_performer(seq, db, KINECT_V1_JOINTS, frames=40, marker_rounds=1)
+        assert np.array_equal(alone.offsets, perf.offsets) and np.array_equal(
+            alone.marker_offsets(KINECT_V1_JOINTS), perf.marker_offsets(KINECT_V1_JOINTS))
     # markers survive the skeleton's round trip (database caches, presets)
     from kinect_synth_addon.core.skeleton import Skeleton
 

@@ -442,3 +442,50 @@ def test_the_posture_pass_is_measured_in_two_halves_side_by_side(db, monkeypatch
     assert len(children) == 3  # the posture's second half, then the backward pass
     g = geodesic_error(serial.rotvecs, split.rotvecs)
     assert g.mean() < 0.01 and g.max() < 0.5, (g.mean(), g.max())
+
+
+def test_map_beside_works_half_the_items_in_a_second_process(monkeypatch):
+    """map_beside gives what the plain loop gives, the second half from a forked child (which sees
+    the parent's state as it was at the fork); a child that dies or fails leaves its half to the
+    parent, where an error is raised as the loop would raise it; a short list is not split."""
+    import multiprocessing
+
+    from kinect_synth_addon.core import synthesis
+
+    if synthesis._fork_context() is None:
+        pytest.fail("this test needs Linux and two cores (CI has both)")
+    children = []
+
+    class Counted(multiprocessing.get_context("fork").Process):
+        def start(self):
+            super().start()
+            children.append(self)
+
+    monkeypatch.setattr(synthesis._fork_context(), "Process", Counted)
+    pids = []
+
+    def fn(x):
+        pids.append(os.getpid())  # only the parent's calls land in this list
+        return (x * x, os.getpid())
+
+    out = synthesis.map_beside(fn, range(10))
+    assert [v for v, _ in out] == [x * x for x in range(10)]
+    assert len(children) == 1 and children[0].exitcode == 0
+    assert {p for _, p in out[:5]} == {os.getpid()} and {p for _, p in out[5:]} == {children[0].pid}
+    assert len(pids) == 5
+    assert synthesis.map_beside(fn, range(3)) == [(x * x, os.getpid()) for x in range(3)] and len(children) == 1
+
+    monkeypatch.setattr(synthesis, "_map_child", lambda *a: os._exit(3))  # a child that dies at once
+    assert [v for v, _ in synthesis.map_beside(fn, range(10))] == [x * x for x in range(10)]
+    assert children[-1].exitcode == 3
+    monkeypatch.undo()
+    monkeypatch.setattr(synthesis._fork_context(), "Process", Counted)
+
+    def bad(x):
+        if x == 8:
+            raise KinectSynthError(f"item {x} is bad")
+        return x
+
+    with pytest.raises(KinectSynthError, match="item 8 is bad"):
+        synthesis.map_beside(bad, range(10))
+    assert not children[-1].is_alive()

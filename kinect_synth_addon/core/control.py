@@ -259,11 +259,18 @@ def _calibration_frames(seq, joints, frames):
 CALIBRATION_SOLVE = dict(use_graph=False, sigma_control_cm=1.5, coverage_cm=0.0, floor_per_origin=False)
 
 
-def _frame_solver(db, joints, method, skel):
-    """A synthesizer for calibration frames, each solved on its own (reset before each)."""
-    from .synthesis import Synthesizer
+def _solve_frames(db, joints, method, skel, seq, pick) -> list:
+    """The poses of calibration frames ``pick``, each synthesized on its own (global search, heading
+    from the data), half of them in a second process where one can run beside this one."""
+    from .synthesis import Synthesizer, map_beside
 
-    return Synthesizer(db, joints=joints, method=method, performer=skel, **CALIBRATION_SOLVE)
+    syn = Synthesizer(db, joints=joints, method=method, performer=skel, **CALIBRATION_SOLVE)
+
+    def one(i):
+        syn.reset()
+        return syn.step(seq.frame(int(i)))
+
+    return map_beside(one, pick)
 
 
 def _calibration_fit(seq, db, joints, skel, frames) -> float:
@@ -271,11 +278,7 @@ def _calibration_fit(seq, db, joints, skel, frames) -> float:
     frames, each synthesized on its own: what the calibration minimises, so comparing it across
     starting skeletons makes the calibration a multi-start fit."""
     _, _, pick = _calibration_frames(seq, tuple(joints), frames)
-    syn = _frame_solver(db, joints, "local", skel)
-    fits = []
-    for i in pick:
-        syn.reset()
-        fits.append(syn.step(seq.frame(int(i))).fit_cm)
+    fits = [pose.fit_cm for pose in _solve_frames(db, joints, "local", skel, seq, pick)]
     return float(np.nanmean(fits)) if fits else float("inf")
 
 
@@ -295,11 +298,8 @@ def _calibrate(seq, db, joints, reference, frames, schedule, ridge, bounds, mark
     if lengths:
         skel, seg_factors = fit_segment_lengths(ref, seq, joints)
     for method in (schedule if len(seg_factors) < len(KINECT_SEGMENTS) else ()):
-        syn = _frame_solver(db, joints, method, skel)
         used, poses = [], []
-        for i in pick:
-            syn.reset()  # each calibration frame on its own: global search, heading from the data
-            pose = syn.step(seq.frame(int(i)))
+        for i, pose in zip(pick, _solve_frames(db, joints, method, skel, seq, pick)):
             if len(pose.matches):
                 used.append(int(i))
                 poses.append(pose.rotvecs)
@@ -342,11 +342,8 @@ def _fit_pelvis(seq, db, joints, skel, pick, P, C, min_frames: int = 5):
     todo = [r for r in RIGID_OFFSETS if r[1] in joints and r[2] in joints]
     if not todo:
         return skel
-    syn = _frame_solver(db, joints, "local", skel)
     vec = {r[0]: [] for r in todo}
-    for i in pick:
-        syn.reset()
-        pose = syn.step(seq.frame(int(i)))
+    for i, pose in zip(pick, _solve_frames(db, joints, "local", skel, seq, pick)):
         _, G = skel.fk(pose.root_pos, pose.rotvecs, return_rotations=True)
         for j, a, b, frame in todo:
             ca, cb = joints.index(a), joints.index(b)
@@ -375,11 +372,8 @@ def _marker_round(seq, db, joints, skel, pick, P, C, max_len):
 
     specs = sensor_specs(joints)
     cur = skel.marker_offsets(joints)
-    syn = _frame_solver(db, joints, "local", skel)
     res = [[] for _ in joints]
-    for i in pick:
-        syn.reset()
-        pose = syn.step(seq.frame(int(i)))
+    for i, pose in zip(pick, _solve_frames(db, joints, "local", skel, seq, pick)):
         Pj, Gj = skel.fk(pose.root_pos, pose.rotvecs, return_rotations=True)
         pts = skel.points(Pj, Gj, specs, cur)
         for c, (j, _) in enumerate(specs):

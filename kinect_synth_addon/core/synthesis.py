@@ -1021,6 +1021,46 @@ def _fork_context():
         return None
 
 
+def map_beside(fn, items, min_items: int = 8) -> list:
+    """``[fn(x) for x in items]``, the second half worked out in a forked child process beside this
+    one where one can run (:func:`_fork_context`), for short work without progress or cancelling
+    (the calibration's frames).  ``fn`` must not depend on what the first half does to shared
+    state.  A child that fails or dies leaves its half to this process (where an error is then
+    raised as it would be without the child)."""
+    items = list(items)
+    ctx = _fork_context() if len(items) >= min_items else None
+    if ctx is None:
+        return [fn(x) for x in items]
+    h = len(items) // 2
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_map_child, args=(fn, items[h:], send), daemon=True)
+    proc.start()
+    send.close()
+    theirs = None
+    try:
+        mine = [fn(x) for x in items[:h]]
+        try:
+            kind, value = recv.recv()
+            theirs = value if kind == "done" else None
+        except (EOFError, OSError):  # the child is gone
+            pass
+    finally:
+        recv.close()
+        if theirs is None and proc.is_alive():  # an error here, or the child's: no need to wait
+            proc.terminate()
+        proc.join(5.0)
+    return mine + (theirs if theirs is not None else [fn(x) for x in items[h:]])
+
+
+def _map_child(fn, items, conn):
+    try:
+        conn.send(("done", [fn(x) for x in items]))
+    except Exception as e:  # noqa: BLE001 - the parent works the half out again and raises it there
+        conn.send(("error", str(e)))
+    finally:
+        conn.close()
+
+
 def _pass_child(synth, seq, order, smooth, conn):
     """In the forked child: a pass over the frames in ``order``, its progress and its result (or error)
     to ``conn``."""
