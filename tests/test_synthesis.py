@@ -365,7 +365,8 @@ def test_a_one_way_bake_is_solved_in_two_halves_side_by_side(db, monkeypatch):
     assert not children
     msgs = []
     split = Synthesizer(db, **opts).run(seq, smooth=True, progress=lambda f, msg="": msgs.append((f, msg)))
-    assert len(children) == 1 and children[0].exitcode == 0
+    # the second half, then the refit's second batch of frames (map_beside)
+    assert len(children) == 2 and all(c.exitcode == 0 for c in children)
     qa = rotvec_to_quat(serial.rotvecs.reshape(-1, 3))
     qb = rotvec_to_quat(split.rotvecs.reshape(-1, 3))
     ang = np.degrees(2 * np.arccos(np.clip(np.abs((qa * qb).sum(axis=1)), 0, 1))).reshape(len(seq), -1)
@@ -381,7 +382,7 @@ def test_a_one_way_bake_is_solved_in_two_halves_side_by_side(db, monkeypatch):
     sig = control_signal_from_motion(short, fps=None)
     a = Synthesizer(db, **{**opts, "performer": short.skeleton}).run(sig, smooth=True)
     b = Synthesizer(db, parallel=False, **{**opts, "performer": short.skeleton}).run(sig, smooth=True)
-    assert len(children) == 1 and np.array_equal(a.rotvecs, b.rotvecs)
+    assert len(children) == 2 and np.array_equal(a.rotvecs, b.rotvecs)
 
 
 def test_two_poses_average_as_rotations():
@@ -439,7 +440,7 @@ def test_the_posture_pass_is_measured_in_two_halves_side_by_side(db, monkeypatch
     assert msgs[-1][0] == 1.0 and any("measuring the posture" in msg and "from the middle" in msg for _, msg in msgs)
     serial = Synthesizer(db, parallel=False, **opts).run(seq, smooth=True)
     split = Synthesizer(db, **opts).run(seq, smooth=True)
-    assert len(children) == 3  # the posture's second half, then the backward pass
+    assert len(children) == 4  # the posture's second half, the backward pass, the refit's second batch
     g = geodesic_error(serial.rotvecs, split.rotvecs)
     assert g.mean() < 0.01 and g.max() < 0.5, (g.mean(), g.max())
 

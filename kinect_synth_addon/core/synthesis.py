@@ -721,15 +721,18 @@ class Synthesizer:
         lam[3:] = 1.0 / np.radians(p.smooth_refit_deg) ** 2
         n = len(lam)
         live = np.flatnonzero(conf.any(axis=1))  # frames with a target to go back to
-        for a in range(0, len(live), 256):  # the frames do not depend on each other: in batches
-            t = live[a:a + 256]
+        batches = [live[a:a + 256] for a in range(0, len(live), 256)]
+
+        def step(t):  # the frames do not depend on each other: in batches, half of them beside
             _, _, C, Jc = self._fk1(root[t], rvs[t], jac=True)
             r = (C - W[t]).reshape(len(t), -1)
             Wr = np.repeat(conf[t] / (p.sigma_control_cm / 100.0) ** 2, 3, axis=1) * self._robust(r)
             Jt = np.swapaxes(Jc, 1, 2)
             H = Jt @ (Wr[:, :, None] * Jc)
             H[:, np.arange(n), np.arange(n)] += np.maximum(lam, floors[t])  # a DOF its library never moves stays
-            dx = np.linalg.solve(H, Jt @ (Wr * r)[..., None])[..., 0]
+            return np.linalg.solve(H, Jt @ (Wr * r)[..., None])[..., 0]
+
+        for t, dx in zip(batches, map_beside(step, batches, min_items=2 if self.params.parallel else 10 ** 9)):
             root[t] -= dx[:, :3]
             rvs[t] -= dx[:, 3:].reshape(len(t), N_JOINTS, 3)
 
