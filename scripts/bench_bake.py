@@ -144,10 +144,16 @@ def bench_batch(args, bpy, bake, pipeline, build_rig, data):
 
     totals = {}
     one_core = "final, one core"
-    synthesis.BAKE_QUALITIES[one_core] = {**synthesis.BAKE_QUALITIES["final"], "parallel": False}
+    fork_context = synthesis._fork_context
     for quality in ("final", "draft", one_core):  # the batch bake's --quality, in the same process
+        # one core: no work beside this process (the passes, halves, calibration frames, refit)
+        synthesis._fork_context = (lambda: None) if quality == one_core else fork_context
         t0 = time.perf_counter()
-        motion = pipeline.take_from_file(rec, db=db, method=args.method, quality=quality)
+        try:
+            motion = pipeline.take_from_file(rec, db=db, method=args.method,
+                                             quality="final" if quality == one_core else quality)
+        finally:
+            synthesis._fork_context = fork_context
         t_syn = time.perf_counter() - t0
         t0 = time.perf_counter()
         bake.bake_motion(obj, motion, f"batch_{quality.replace(', ', '_')}", 1, fps=30.0)
@@ -159,7 +165,6 @@ def bench_batch(args, bpy, bake, pipeline, build_rig, data):
                   f"({db.summary()}) ready in {t_db:.1f} s")
         print(f"   {quality}: load+synthesis ({args.method}) {t_syn:.2f} s + bake {t_bake:.3f} s = {total:.2f} s: "
               f"{dur / total:.1f}x faster than real time")
-    del synthesis.BAKE_QUALITIES[one_core]
     print(f"   draft / final time: {totals['draft'] / totals['final']:.2f}; final / final on one core: "
           f"{totals['final'] / totals[one_core]:.2f}")
 
