@@ -288,29 +288,39 @@ def test_the_bake_solves_the_take_both_ways(db):
     assert Synthesizer(db).params.two_sided
 
 
-def test_the_backward_pass_runs_beside_the_forward_one(db, monkeypatch):
-    """On Linux with two cores the backward pass runs in a forked child beside the forward pass:
-    the same poses as the passes one after the other, progress that counts both and ends at 1;
-    a child that dies without its result is replaced by the pass run in this process, and a
-    cancel stops the child and says so."""
+@pytest.fixture
+def fork_children(monkeypatch):
+    """The child processes the engine forks during a test (Linux with two cores: CI has both), in
+    the order they start."""
     import multiprocessing
 
     from kinect_synth_addon.core import synthesis
 
     if synthesis._fork_context() is None:
         pytest.fail("this test needs Linux and two cores (CI has both)")
-    m = load_motion(held_out_clips()[0]).resampled(30)
-    seq = control_signal_from_motion(m, fps=None)
-    serial = Synthesizer(db, performer=m.skeleton, parallel=False).run(seq, smooth=True)
     children = []
-    real_process = multiprocessing.get_context("fork").Process
 
-    class Counted(real_process):
+    class Counted(multiprocessing.get_context("fork").Process):
         def start(self):
             super().start()
             children.append(self)
 
     monkeypatch.setattr(synthesis._fork_context(), "Process", Counted)
+    return children
+
+
+def test_the_backward_pass_runs_beside_the_forward_one(db, monkeypatch, fork_children):
+    """On Linux with two cores the backward pass runs in a forked child beside the forward pass:
+    the same poses as the passes one after the other, progress that counts both and ends at 1;
+    a child that dies without its result is replaced by the pass run in this process, and a
+    cancel stops the child and says so."""
+    from kinect_synth_addon.core import synthesis
+
+    children = fork_children
+    m = load_motion(held_out_clips()[0]).resampled(30)
+    seq = control_signal_from_motion(m, fps=None)
+    serial = Synthesizer(db, performer=m.skeleton, parallel=False).run(seq, smooth=True)
+    assert not children
     msgs = []
     par = Synthesizer(db, performer=m.skeleton).run(seq, smooth=True, progress=lambda f, msg="": msgs.append((f, msg)))
     assert len(children) == 1 and children[0].exitcode == 0
@@ -337,27 +347,15 @@ def test_the_backward_pass_runs_beside_the_forward_one(db, monkeypatch):
     assert not children[-1].is_alive()
 
 
-def test_a_one_way_bake_is_solved_in_two_halves_side_by_side(db, monkeypatch):
+def test_a_one_way_bake_is_solved_in_two_halves_side_by_side(db, monkeypatch, fork_children):
     """A one-way bake (Draft) on Linux with two cores is solved in two halves side by side, the
     second from a fresh start ``split_overlap_s`` before the middle, cross-faded over that time: the
     poses stay all but those of the one forward pass, progress counts both halves and ends at 1.
     A take shorter than four overlaps is one forward pass, as is ``parallel`` off."""
-    import multiprocessing
-
-    from kinect_synth_addon.core import synthesis
     from kinect_synth_addon.core.rotations import rotvec_to_quat
     from conftest import require_data
 
-    if synthesis._fork_context() is None:
-        pytest.fail("this test needs Linux and two cores (CI has both)")
-    children = []
-
-    class Counted(multiprocessing.get_context("fork").Process):
-        def start(self):
-            super().start()
-            children.append(self)
-
-    monkeypatch.setattr(synthesis._fork_context(), "Process", Counted)
+    children = fork_children
     m = load_motion(require_data("mocap", "cmu", "asfamc", "49_18.amc")).resampled(30)  # 276 frames
     seq = control_signal_from_motion(m, fps=None)
     opts = dict(performer=m.skeleton, two_sided=False, posture_adapt=0.0, split_overlap_s=2.0)
@@ -405,26 +403,15 @@ def test_two_poses_average_as_rotations():
     assert np.allclose(v, 0.7 * axis) and np.allclose(r, root + 1.0)
 
 
-def test_the_posture_pass_is_measured_in_two_halves_side_by_side(db, monkeypatch):
+def test_the_posture_pass_is_measured_in_two_halves_side_by_side(db, monkeypatch, fork_children):
     """Final's first pass (the posture) is split as a one-way bake is: the second half from a fresh
     start before the middle, in a second process, the pulls cross-faded over the overlap; the offsets
     stay all but those of one pass, as do the poses of the whole bake, and progress ends at 1."""
-    import multiprocessing
-
     from kinect_synth_addon.core import synthesis
     from kinect_synth_addon.core.metrics import geodesic_error
     from conftest import require_data
 
-    if synthesis._fork_context() is None:
-        pytest.fail("this test needs Linux and two cores (CI has both)")
-    children = []
-
-    class Counted(multiprocessing.get_context("fork").Process):
-        def start(self):
-            super().start()
-            children.append(self)
-
-    monkeypatch.setattr(synthesis._fork_context(), "Process", Counted)
+    children = fork_children
     m = load_motion(require_data("mocap", "cmu", "asfamc", "49_18.amc")).resampled(30)  # 276 frames
     seq = synthesis.smooth_signal(control_signal_from_motion(m, fps=None))
     opts = dict(performer=m.skeleton, split_overlap_s=2.0)
@@ -445,24 +432,13 @@ def test_the_posture_pass_is_measured_in_two_halves_side_by_side(db, monkeypatch
     assert g.mean() < 0.01 and g.max() < 0.5, (g.mean(), g.max())
 
 
-def test_map_beside_works_half_the_items_in_a_second_process(monkeypatch):
+def test_map_beside_works_half_the_items_in_a_second_process(monkeypatch, fork_children):
     """map_beside gives what the plain loop gives, the second half from a forked child (which sees
     the parent's state as it was at the fork); a child that dies or fails leaves its half to the
     parent, where an error is raised as the loop would raise it; a short list is not split."""
-    import multiprocessing
-
     from kinect_synth_addon.core import synthesis
 
-    if synthesis._fork_context() is None:
-        pytest.fail("this test needs Linux and two cores (CI has both)")
-    children = []
-
-    class Counted(multiprocessing.get_context("fork").Process):
-        def start(self):
-            super().start()
-            children.append(self)
-
-    monkeypatch.setattr(synthesis._fork_context(), "Process", Counted)
+    children = fork_children
     pids = []
 
     def fn(x):
@@ -476,11 +452,11 @@ def test_map_beside_works_half_the_items_in_a_second_process(monkeypatch):
     assert len(pids) == 5
     assert synthesis.map_beside(fn, range(3)) == [(x * x, os.getpid()) for x in range(3)] and len(children) == 1
 
+    real_map_child = synthesis._map_child
     monkeypatch.setattr(synthesis, "_map_child", lambda *a: os._exit(3))  # a child that dies at once
     assert [v for v, _ in synthesis.map_beside(fn, range(10))] == [x * x for x in range(10)]
     assert children[-1].exitcode == 3
-    monkeypatch.undo()
-    monkeypatch.setattr(synthesis._fork_context(), "Process", Counted)
+    monkeypatch.setattr(synthesis, "_map_child", real_map_child)
 
     def bad(x):
         if x == 8:
