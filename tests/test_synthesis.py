@@ -334,8 +334,16 @@ def test_the_backward_pass_runs_beside_the_forward_one(db, monkeypatch, fork_chi
     assert children[-1].exitcode == 3
     assert np.allclose(died.rotvecs, serial.rotvecs, atol=1e-9)
 
-    # cancelled while the child works: an error that says so, and no child left running
+    # a child that hangs (alive, silent): taken for lost after CHILD_SILENCE_S, stopped, its pass here
     monkeypatch.setattr(synthesis, "_pass_child", lambda *a: time.sleep(60))
+    monkeypatch.setattr(synthesis, "CHILD_SILENCE_S", 1.0)
+    hung = Synthesizer(db, performer=m.skeleton).run(seq, smooth=True)
+    assert np.allclose(hung.rotvecs, serial.rotvecs, atol=1e-9)
+    children[-1].join(5.0)
+    assert not children[-1].is_alive()
+    monkeypatch.setattr(synthesis, "CHILD_SILENCE_S", 30.0)
+
+    # cancelled while the child works: an error that says so, and no child left running
     calls = []
 
     def cancel():
@@ -456,6 +464,13 @@ def test_map_beside_works_half_the_items_in_a_second_process(monkeypatch, fork_c
     monkeypatch.setattr(synthesis, "_map_child", lambda *a: os._exit(3))  # a child that dies at once
     assert [v for v, _ in synthesis.map_beside(fn, range(10))] == [x * x for x in range(10)]
     assert children[-1].exitcode == 3
+    monkeypatch.setattr(synthesis, "_map_child", lambda *a: time.sleep(60))  # one that hangs
+    monkeypatch.setattr(synthesis, "CHILD_SILENCE_S", 0.5)
+    t0 = time.perf_counter()
+    assert [v for v, _ in synthesis.map_beside(fn, range(10))] == [x * x for x in range(10)]
+    assert time.perf_counter() - t0 < 10.0
+    children[-1].join(5.0)
+    assert not children[-1].is_alive()
     monkeypatch.setattr(synthesis, "_map_child", real_map_child)
 
     def bad(x):

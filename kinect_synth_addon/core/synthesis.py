@@ -869,7 +869,8 @@ class Synthesizer:
         (:func:`_fork_context`, :attr:`SynthesisParams.parallel`) ``theirs`` runs in a forked child
         process (the same code on a copy of this state: the same poses) while this one solves
         ``mine``, and progress counts both (``span``: the steps of ``total`` the two stand for).
-        A child that dies without its result is replaced by its pass run here; cancelling stops it."""
+        A child that dies without its result, or falls silent for :data:`CHILD_SILENCE_S` (hung), is
+        replaced by its pass run here; cancelling stops it."""
         T = len(seq)
         mine, theirs = list(mine), list(theirs)
         ctx = _fork_context() if self.params.parallel else None
@@ -879,13 +880,14 @@ class Synthesizer:
                                        label_theirs)
         recv, send = ctx.Pipe(duplex=False)
         proc = ctx.Process(target=_pass_child, args=(self, seq, theirs, smooth, send), daemon=True)
-        state = {"mine": 0, "theirs": 0, "result": None}
+        state = {"mine": 0, "theirs": 0, "result": None, "heard": time.perf_counter()}
         work = len(mine) + len(theirs)
 
         def drain(timeout=0.0):
             try:
                 while state["result"] is None and recv.poll(timeout):
                     msg = recv.recv()
+                    state["heard"] = time.perf_counter()
                     if msg[0] == "progress":
                         state["theirs"] = msg[1]
                     else:
@@ -914,6 +916,8 @@ class Synthesizer:
                 if state["result"] is None and not proc.is_alive():
                     drain()
                     state["result"] = state["result"] or ("lost", None)
+                elif state["result"] is None and time.perf_counter() - state["heard"] > CHILD_SILENCE_S:
+                    state["result"] = ("lost", None)  # alive but silent (hung): stopped below, its pass done here
             kind, value = state["result"]
             if kind == "error":
                 raise KinectSynthError(value)
@@ -921,7 +925,9 @@ class Synthesizer:
                 state["theirs"] = len(theirs)
                 report()
                 return a, value
-            # the child died (killed, out of memory): its pass here
+            # the child died (killed, out of memory) or hung: its pass here
+            if proc.is_alive():
+                proc.terminate()
             return a, self._solve_take(seq, theirs, smooth, None, progress, cancel, (done + span * len(mine) / work,
                                                                                       total), label_theirs)
         finally:
@@ -1001,6 +1007,11 @@ _LR_PAIRS = (("HandLeft", "HandRight"), ("FootLeft", "FootRight"), ("ShoulderLef
              ("AnkleLeft", "AnkleRight"), ("WristLeft", "WristRight"))
 
 
+# A forked child that says nothing for this long (seconds) while alive is taken for hung: it is
+# stopped and its work done in the parent (its progress comes every 100 frames, a fraction of a second).
+CHILD_SILENCE_S = 30.0
+
+
 def _fork_context():
     """multiprocessing's fork context where a second pass can run beside this one: Linux (fork is
     cheap and safe there for numpy work; macOS and Windows have no safe fork) with two or more
@@ -1041,10 +1052,12 @@ def map_beside(fn, items, min_items: int = 8) -> list:
     send.close()
     theirs = None
     try:
+        t0 = time.perf_counter()
         mine = [fn(x) for x in items[:h]]
-        try:
-            kind, value = recv.recv()
-            theirs = value if kind == "done" else None
+        try:  # the child's half is as long as this one: long past that, it has hung
+            if recv.poll(CHILD_SILENCE_S + 4.0 * (time.perf_counter() - t0)):
+                kind, value = recv.recv()
+                theirs = value if kind == "done" else None
         except (EOFError, OSError):  # the child is gone
             pass
     finally:
