@@ -263,7 +263,7 @@ class Synthesizer:
             cov = db.cached(("pose covariances", key), lambda: joint_covariances(rows))
             return p.prior_floor_scale ** 2 * cov + np.radians(p.prior_floor_deg) ** 2 * np.eye(3)
 
-        everything = blocks_of("all", np.arange(len(db)))
+        everything = blocks_of(None, np.arange(len(db)))  # key None: all frames; else a library's name
         n_o = int(frame_origin.max()) + 1 if len(frame_origin) else 1
         self._origin_blocks = np.array([blocks_of(names[o], np.flatnonzero(frame_origin == o)) for o in range(n_o)]) \
             if n_o > 1 else everything[None]
@@ -1039,8 +1039,9 @@ def map_beside(fn, items, min_items: int = 8) -> list:
     """``[fn(x) for x in items]``, the second half worked out in a forked child process beside this
     one where one can run (:func:`_fork_context`), for short work without progress or cancelling
     (the calibration's frames).  ``fn`` must not depend on what the first half does to shared
-    state.  A child that fails or dies leaves its half to this process (where an error is then
-    raised as it would be without the child)."""
+    state.  A child that fails, dies or hangs (no answer :data:`CHILD_SILENCE_S` plus four times
+    this half's time after this half is done) is stopped and leaves its half to this process
+    (where an error is then raised as it would be without the child)."""
     items = list(items)
     ctx = _fork_context() if len(items) >= min_items else None
     if ctx is None:
