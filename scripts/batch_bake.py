@@ -189,7 +189,11 @@ def run(argv=None) -> int:
     scene.render.fps_base = scene.render.fps / fps
     try:
         if args.target_rig is not None:
+            from kinect_synth_addon.blender.retarget_bake import plan_target
+
             obj, binding = load_target_rig(bpy, args), None
+            # the bone map, root motion and keying checked once, before any take is solved
+            log("target: " + plan_target(obj, args.bone_map, args.root_motion, args.bake_onto).describe(obj))
         else:
             obj = load_rig(bpy, args)
             binding = bind_armature(obj)

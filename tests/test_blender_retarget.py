@@ -128,7 +128,7 @@ def test_bake_onto_a_linked_character_with_library_override(scene, bpy, tmp_path
 
 
 def test_unknown_armature_is_refused(scene, bpy):
-    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted, plan_target
     from kinect_synth_addon.core.jointmap import JointMapError
 
     skel = mixamo_rig()
@@ -137,6 +137,18 @@ def test_unknown_armature_is_refused(scene, bpy):
     m = load_motion(require_data(*BANDAI_KICK)).slice(0, 5)
     with pytest.raises(JointMapError, match="no bone map preset fits"):
         bake_retargeted(obj, m)
+    with pytest.raises(JointMapError, match="no bone map preset fits"):
+        plan_target(obj)  # what a batch checks before it solves any take
+    named = build_armature(bpy, mixamo_rig(), "Named")
+    plan = plan_target(named)
+    assert plan.onto == "bones" and plan.bone_map.name == "mixamo" and plan.root_motion == "none"
+    assert "bone map 'mixamo'" in plan.describe(named) and plan.mapping["mixamorig:Hips"] == "root"
+    with pytest.raises(KinectSynthError, match="ground root motion on 'Named': bone map 'mixamo' names no root"):
+        plan_target(named, root_motion="ground")  # a Mixamo skeleton has no ground-level root bone
+    with pytest.raises(KinectSynthError, match="bake onto must be one of auto, bones, controls"):
+        plan_target(named, onto="everywhere")
+    with pytest.raises(KinectSynthError, match="works with the rigify bone map"):
+        plan_target(named, "mixamo", onto="controls")
 
 
 def test_batch_bake_onto_a_linked_rigify_character(scene, bpy, tmp_path):
@@ -155,6 +167,15 @@ def test_batch_bake_onto_a_linked_rigify_character(scene, bpy, tmp_path):
                         str(out), "--mode", "clip", "--target-rig", str(lib), "--target-object", "Hero",
                         "--bone-map", "rigify"], capture_output=True, text=True, timeout=300, env=env, cwd=root)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert "target: 'Hero': bone map 'rigify', " in r.stdout and "root motion none" in r.stdout
+    # a bone map that does not fit the character fails before the database is loaded or any take solved
+    bad = tmp_path / "bad.blend"
+    r2 = subprocess.run([sys.executable, str(root / "scripts" / "batch_bake.py"), "--input", str(clip), "--output",
+                         str(bad), "--target-rig", str(lib), "--target-object", "Hero", "--bone-map", "mixamo"],
+                        capture_output=True, text=True, timeout=300, env=env, cwd=root)
+    assert r2.returncode == 1, r2.stdout + r2.stderr
+    assert "batch_bake: error: bone map 'mixamo' finds no bone for the engine root on 'Hero'" in r2.stdout
+    assert "database" not in r2.stdout and not bad.exists()
     bpy.ops.wm.open_mainfile(filepath=str(out))
     o = bpy.data.objects["Hero"]
     assert o.override_library is not None

@@ -21,6 +21,7 @@ animated and is refused with a clear error.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -86,6 +87,51 @@ def root_motion_mode(root_motion) -> str | None:
 ONTO = ("auto", "bones", "controls")
 
 
+@dataclass
+class TargetPlan:
+    """How a take will land on an armature, checked before any take is solved (:func:`plan_target`)."""
+    onto: str  # "bones" (the mapped bones) or "controls" (a generated Rigify rig's FK controls)
+    root_motion: str  # "none" or "ground"
+    bone_map: object = None  # the BoneMap (bones only)
+    mapping: dict | None = None  # armature bone -> engine joint (bones only)
+    target: TargetSkeleton | None = None
+    root_bone: str | None = None
+
+    def describe(self, obj) -> str:
+        if self.onto == "controls":
+            return f"{obj.name!r}: a generated Rigify rig, keys on its FK controls, root motion {self.root_motion}"
+        return (f"{obj.name!r}: bone map {self.bone_map.name!r}, {len(self.mapping)} bones mapped, "
+                f"root motion {self.root_motion}" + (f" on {self.root_bone!r}" if self.root_motion == "ground" else ""))
+
+
+def plan_target(obj, bone_map=None, root_motion="auto", onto="auto") -> TargetPlan:
+    """Everything about baking onto ``obj`` that the take does not decide: where the keys go, the bone
+    map (a preset, a file or auto-detected) and the root motion, each problem a clear
+    :class:`KinectSynthError` (a batch checks this once, before it solves any take)."""
+    onto = str(onto or "auto").lower()
+    if onto not in ONTO:
+        raise KinectSynthError(f"bake onto must be one of {', '.join(ONTO)}, not {onto!r}")
+    mode = root_motion_mode(root_motion)
+    if obj is None or obj.type != "ARMATURE":
+        raise KinectSynthError("the retarget target must be an armature object")
+    rigify_map = bone_map in (None, "", "auto", "AUTO", "rigify")
+    if onto == "controls" or (onto == "auto" and rigify_map and is_rigify_rig(obj)):
+        if not rigify_map:
+            raise KinectSynthError(f"baking onto controls works with the rigify bone map, not {bone_map!r}")
+        return TargetPlan("controls", check_rigify_controls(obj, root_motion))
+    check_animatable(obj)
+    bm, mapping = resolve_map(obj, bone_map)
+    target = read_target(obj)
+    root_bone = bm.resolve_root_bone(target.names)
+    if mode is None:
+        mode = bm.root_motion if root_bone is not None else "none"
+    if mode == "ground" and root_bone is None:
+        raise KinectSynthError(f"ground root motion on {obj.name!r}: bone map {bm.name!r} names no root bone the "
+                               f"armature has" + (f" (looked for {bm.root_bone!r})" if bm.root_bone else
+                                                  "; give one as 'root_bone' in a bone map file"))
+    return TargetPlan("bones", mode, bm, mapping, target, root_bone)
+
+
 def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, frame_start: int = 1,
                     fps: float | None = None, assign: bool = True, fake_user: bool = True,
                     root_motion="auto", onto="auto") -> BakeResult:
@@ -96,30 +142,15 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
     ground-plane translation and heading, the pelvis the rest).
     ``onto``: "bones" keys the mapped bones; "controls" keys a generated Rigify rig's FK controls
     (:func:`bake_rigify_controls`); "auto" picks controls on a generated Rigify rig, else bones."""
-    onto = str(onto or "auto").lower()
-    if onto not in ONTO:
-        raise KinectSynthError(f"bake onto must be one of {', '.join(ONTO)}, not {onto!r}")
-    rigify_map = bone_map in (None, "", "auto", "AUTO", "rigify")
-    if onto == "controls" or (onto == "auto" and rigify_map and is_rigify_rig(obj)):
-        if not rigify_map:
-            raise KinectSynthError(f"baking onto controls works with the rigify bone map, not {bone_map!r}")
+    plan = plan_target(obj, bone_map, root_motion, onto)
+    if plan.onto == "controls":
         return bake_rigify_controls(obj, motion, action_name, frame_start, fps, assign, fake_user,
-                                    root_motion=root_motion_mode(root_motion) or "none")
-    check_animatable(obj)
+                                    root_motion=plan.root_motion)
     if fps and motion.fps and abs(fps - motion.fps) > 1e-6:
         motion = motion.resampled(fps)
     if len(motion) == 0:
         raise KinectSynthError("nothing to bake: the take has no frames")
-    bm, mapping = resolve_map(obj, bone_map)
-    target = read_target(obj)
-    mode = root_motion_mode(root_motion)
-    root_bone = bm.resolve_root_bone(target.names)
-    if mode is None:
-        mode = bm.root_motion if root_bone is not None else "none"
-    if mode == "ground" and root_bone is None:
-        raise KinectSynthError(f"ground root motion on {obj.name!r}: bone map {bm.name!r} names no root bone the "
-                               f"armature has" + (f" (looked for {bm.root_bone!r})" if bm.root_bone else
-                                                  "; give one as 'root_bone' in a bone map file"))
+    bm, mapping, target, mode, root_bone = plan.bone_map, plan.mapping, plan.target, plan.root_motion, plan.root_bone
     res = retarget(motion, target, mapping, root_motion=mode, root_bone=root_bone,
                    copies=bm.resolve_copies(target.names))
     for name in res.bone_names:
@@ -670,6 +701,17 @@ def rigify_root_path(obj, motion, P_pelvis, root=RIGIFY_ROOT):
     return q, (P_r - h_root) @ R_rest  # the root control has no parent: basis = B^T g B, B^T (p - head)
 
 
+def check_rigify_controls(obj, root_motion="none") -> str:
+    """That ``obj``'s FK controls can be keyed with ``root_motion``; the root motion mode ("none" for auto)."""
+    check_animatable(obj)
+    if not is_rigify_rig(obj):
+        raise KinectSynthError(f"{obj.name!r} is not a generated Rigify rig (no FK controls and IK/FK switches)")
+    mode = root_motion_mode(root_motion) or "none"
+    if mode == "ground" and RIGIFY_ROOT not in obj.data.bones:
+        raise KinectSynthError(f"ground root motion on {obj.name!r}: the rig has no {RIGIFY_ROOT!r} control")
+    return mode
+
+
 def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_start: int = 1,
                          fps: float | None = None, assign: bool = True, fake_user: bool = True,
                          report: dict | None = None, proxy: bool = True, root_motion: str = "none",
@@ -695,16 +737,11 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
 
     from ..core.retarget import target_fk
 
-    check_animatable(obj)
+    root_motion = check_rigify_controls(obj, root_motion)
     if fps and motion.fps and abs(fps - motion.fps) > 1e-6:
         motion = motion.resampled(fps)
     if len(motion) == 0:
         raise KinectSynthError("nothing to bake: the take has no frames")
-    if not is_rigify_rig(obj):
-        raise KinectSynthError(f"{obj.name!r} is not a generated Rigify rig (no FK controls and IK/FK switches)")
-    root_motion = root_motion_mode(root_motion) or "none"
-    if root_motion == "ground" and RIGIFY_ROOT not in obj.data.bones:
-        raise KinectSynthError(f"ground root motion on {obj.name!r}: the rig has no {RIGIFY_ROOT!r} control")
     bm = load_bone_map("rigify")
     org = BoneMap_with_prefix(bm, "ORG-")
     mapping, _ = org.resolve(obj.data.bones.keys())
