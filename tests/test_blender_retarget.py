@@ -209,6 +209,13 @@ def test_bake_operator_retargets_and_locks_feet(addon, tmp_path):
     s.bone_map = "ENGINE"
     with pytest.raises(RuntimeError, match="engine's joint names"):  # reported as an error, not a traceback
         bpy.ops.ksynth.bake()
+    # a bone map that does not fit stops the bake before any work: here the database would fail to load
+    # (no such folder), yet the error is the bone map's, and no Action is made
+    s.clip_mode, s.bone_map, s.db_sources = "synth", "unreal", str(tmp_path / "no-such-library")
+    n_actions = len(bpy.data.actions)
+    with pytest.raises(RuntimeError, match="bone map 'unreal' finds no bone for the engine root on 'MixamoRig'"):
+        bpy.ops.ksynth.bake()
+    assert len(bpy.data.actions) == n_actions
 
 
 def test_unreal_root_motion_in_blender(scene, bpy, tmp_path):

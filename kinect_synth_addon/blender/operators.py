@@ -248,6 +248,9 @@ def bake_request(context) -> dict:
     mode = s.clip_mode if pipeline.is_mocap(path) else "synth"
     if s.frame_end and s.frame_end < s.frame_start:
         raise KinectSynthError(f"end frame {s.frame_end} is before start frame {s.frame_start}")
+    from .retarget_bake import take_target
+
+    take_target(obj, s.bone_map, s.root_motion, s.bake_onto)  # a map that does not fit stops it here, not after
     return {"target": obj.as_pointer(), "target_name": obj.name, "path": path, "mode": mode,
             "db_sources": db_sources(context, s) if mode != "clip" else None, "cache": cache_path(context),
             "joints": s.joint_set, "method": s.method, "noise_cm": s.noise_cm, "smooth": s.smooth,

@@ -195,6 +195,16 @@ def has_engine_bones(obj) -> bool:
     return set(JOINTS) <= set(obj.data.bones.keys())
 
 
+def take_target(obj, bone_map="AUTO", root_motion="AUTO", onto="AUTO") -> TargetPlan | None:
+    """How :func:`bake_take` will key ``obj``: None straight onto an engine-named rig's bones, else the
+    retarget's :class:`TargetPlan`; raises what would stop the bake (the panel checks it before it starts)."""
+    if bone_map == "ENGINE" and not has_engine_bones(obj):
+        raise KinectSynthError(f"{obj.name!r} does not have the engine's joint names: pick a bone map")
+    if has_engine_bones(obj) and bone_map in ("AUTO", "ENGINE", "", None):
+        return None
+    return plan_target(obj, None if bone_map == "AUTO" else bone_map, root_motion, onto)
+
+
 def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | None = None,
               world_space: bool = False, bone_map: str = "AUTO", foot_lock: bool = False, root_motion="AUTO",
               onto="AUTO"):
@@ -204,15 +214,13 @@ def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | 
     one kept beside it.  Returns the BakeResults, raw first."""
     from .bake import bake_motion
 
+    direct = take_target(obj, bone_map, root_motion, onto) is None
     takes = [(action_name, motion)]
     if foot_lock:
         from ..core.footlock import foot_lock as lock
 
         locked, _report = lock(motion)
         takes.append((action_name + "_footlock", locked))
-    direct = has_engine_bones(obj) and bone_map in ("AUTO", "ENGINE", "", None)
-    if bone_map == "ENGINE" and not has_engine_bones(obj):
-        raise KinectSynthError(f"{obj.name!r} does not have the engine's joint names: pick a bone map")
     out = []
     for name, m in takes:
         if direct:
