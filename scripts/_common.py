@@ -15,11 +15,13 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 
 def script_args(argv=None):
-    """Arguments after ``--`` when run inside Blender, else the usual ones."""
-    argv = list(sys.argv if argv is None else argv)
-    if "--" in argv:
-        return argv[argv.index("--") + 1:]
-    return argv[1:]
+    """A script's arguments: ``argv`` when a caller gives them (a list, as it is), else the command
+    line's, those after ``--`` when Blender runs the script (``blender -b -P x.py -- ...``) or after
+    the script's name."""
+    if argv is not None:
+        return list(argv)
+    argv = sys.argv
+    return argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
 
 
 def write_json(path, report) -> None:

@@ -25,15 +25,8 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-
-def script_args():
-    """Arguments after "--" (inside Blender) or after the script name (plain Python)."""
-    argv = sys.argv
-    return argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ (blender -P does not add it)
+from _common import script_args  # noqa: E402  (sets the import path)
 
 
 def smooth_strength(text):
@@ -169,7 +162,7 @@ def load_rig(bpy, args):
 
 def run(argv=None) -> int:
     try:
-        args = parse(script_args() if argv is None else list(argv))
+        args = parse(script_args(argv))
     except SystemExit as e:
         return 2 if e.code else 0
 

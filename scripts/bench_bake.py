@@ -30,15 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ (blender -P does not add it)
+from _common import script_args  # noqa: E402  (sets the import path)
 
 
 def main(argv=None) -> int:
-    if argv is None:
-        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
-    ap = argparse.ArgumentParser(description="Benchmark baking and the live consumer")
+    argv = script_args(argv)
+    ap = argparse.ArgumentParser(prog="bench_bake.py", description="Benchmark baking and the live consumer")
     ap.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000])
     ap.add_argument("--insert-max", type=int, default=10000,
                     help="largest N also timed with keyframe_insert (10k takes minutes: it grows quadratically)")

@@ -16,9 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from _common import script_args  # noqa: E402  (sets the import path)
 
 from kinect_synth_addon.core import fetch as F  # noqa: E402
 from kinect_synth_addon.core.errors import KinectSynthError  # noqa: E402
@@ -76,11 +74,7 @@ def parse_args(argv):
 
 
 def main(argv=None) -> int:
-    if argv is None:
-        argv = sys.argv[1:]
-        if "--" in argv:
-            argv = argv[argv.index("--") + 1:]
-    args = parse_args(argv)
+    args = parse_args(script_args(argv))
     sources = args.source or list(F.DEFAULT_SOURCES)
     if "all" in sources:
         sources = list(F.SOURCES)

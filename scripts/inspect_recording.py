@@ -18,9 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from _common import script_args  # noqa: E402  (sets the import path)
 
 import numpy as np  # noqa: E402
 
@@ -100,8 +98,7 @@ def format_text(info: dict) -> str:
 
 
 def main(argv=None) -> int:
-    if argv is None:
-        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    argv = script_args(argv)
     args = build_parser().parse_args(argv)
     options = {k: v for k, v in vars(args).items() if k not in BASE_OPTIONS}
     try:

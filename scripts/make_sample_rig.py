@@ -12,15 +12,13 @@ import argparse
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ (blender -P does not add it)
+from _common import ROOT, script_args  # noqa: E402  (sets the import path)
 
 
 def main(argv=None) -> int:
-    if argv is None:
-        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
-    ap = argparse.ArgumentParser(description="Write the Kinect Synth sample rig .blend")
+    argv = script_args(argv)
+    ap = argparse.ArgumentParser(prog="make_sample_rig.py", description="Write the Kinect Synth sample rig .blend")
     ap.add_argument("--output", type=Path, default=ROOT / "sample_rigs" / "kinect_synth_rig.blend")
     ap.add_argument("--no-body", action="store_true", help="armature only, no body mesh")
     args = ap.parse_args(argv)

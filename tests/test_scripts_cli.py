@@ -1,0 +1,54 @@
+"""The command-line scripts run the way ``blender --background --python SCRIPT -- ARGS`` runs them.
+
+Blender executes the file with ``__file__`` set and ``__name__ == "__main__"``, does not put the
+script's folder on ``sys.path``, and leaves its own arguments in ``sys.argv`` before ``--``.
+"""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# what Blender does with -P, in a plain interpreter started elsewhere (no scripts/ on the path)
+AS_BLENDER = """
+import sys
+path = sys.argv[1]
+sys.argv = ["blender", "--background", "--python", path, "--"] + sys.argv[2:]
+sys.path = [p for p in sys.path if p not in ("", ".")]
+code = compile(open(path).read(), path, "exec")
+exec(code, {"__file__": path, "__name__": "__main__"})
+"""
+
+
+def as_blender(script, *args, cwd):
+    return subprocess.run([sys.executable, "-c", AS_BLENDER, str(ROOT / "scripts" / script), *args],
+                          capture_output=True, text=True, cwd=cwd, timeout=120)
+
+
+@pytest.mark.parametrize("script, option", [("batch_bake.py", "--target-rig"), ("make_sample_rig.py", "--no-body"),
+                                            ("bench_bake.py", "--sections")])
+def test_blender_run_scripts_read_the_arguments_after_the_double_dash(tmp_path, script, option):
+    r = as_blender(script, "--help", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert f"usage: {script}" in r.stdout and option in r.stdout
+
+
+def test_batch_bake_ignores_blenders_own_arguments(tmp_path):
+    # Blender's "--background --python FILE" must not reach argparse; what follows "--" must
+    r = as_blender("batch_bake.py", "--input", str(tmp_path / "take.txt"), cwd=tmp_path)
+    assert r.returncode == 2
+    assert "the following arguments are required: --output" in r.stderr
+    assert "--background" not in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_call_from_python_passes_its_arguments_as_they_are():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        from _common import script_args
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    assert script_args(["--methods", "nn"]) == ["--methods", "nn"]  # none dropped as a program name
+    assert script_args(["-x", "--", "--y"]) == ["-x", "--", "--y"]
