@@ -1,5 +1,6 @@
 import os
 import time
+from dataclasses import fields
 
 import numpy as np
 import pytest
@@ -9,7 +10,10 @@ from kinect_synth_addon.core.errors import KinectSynthError
 from kinect_synth_addon.core.graph import NeighbourGraph
 from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.naming import KINECT_V1_JOINTS, PAPER_SIX
-from kinect_synth_addon.core.synthesis import Synthesizer
+from kinect_synth_addon.core.synthesis import (BAKE_QUALITIES, OPTION_RULES, SynthesisParams, Synthesizer,
+                                                bake_quality_options, check_smooth_strength, check_synthesis_option,
+                                                check_synthesis_options, check_synthesis_params,
+                                                parse_synthesis_option)
 
 from engine_data import held_out_clips, small_db
 
@@ -136,6 +140,101 @@ def test_bad_options(db):
     for bad in (0, -1.0, float("nan"), "strong", 11):
         with pytest.raises(KinectSynthError, match="smoothing strength"):
             Synthesizer(db, smooth_strength=bad)
+    # every option is checked, given as a keyword or in a params object, before any work
+    with pytest.raises(KinectSynthError, match="option k=0: k must be a whole number"):
+        Synthesizer(db, k=0)
+    with pytest.raises(KinectSynthError, match="option iterations=0: iterations must be a whole number"):
+        Synthesizer(db, params=SynthesisParams(iterations=0))
+    with pytest.raises(KinectSynthError, match="synthesis params must be a SynthesisParams"):
+        Synthesizer(db, params={"k": 3})
+    mine = SynthesisParams()
+    syn = Synthesizer(db, params=mine, k=5.0, smooth_pose_accel_fit=[1, 2])
+    assert syn.params.k == 5 and isinstance(syn.params.k, int) and syn.params.smooth_pose_accel_fit == (1.0, 2.0)
+    assert mine == SynthesisParams()  # the caller's params are not changed
+
+
+# (option, value, what the message says): each once a deep numpy/scipy/Python error or silently taken
+BAD_OPTIONS = [
+    ("k", 0, "option k=0: k must be a whole number from 1 to"),
+    ("k", -3, "option k=-3: k must be a whole number"),
+    ("k", "abc", "option k='abc': k must be a whole number"),
+    ("k", 1.5, "option k=1.5: k must be a whole number"),
+    ("k", float("nan"), "option k=nan: k must be a whole number"),
+    ("k", True, "option k=True: k must be a whole number"),
+    ("k_search", 0, "k_search must be a whole number from 1"),
+    ("iterations", -1, "option iterations=-1: iterations must be a whole number from 1 to 100"),
+    ("iterations", 1e9, "iterations must be a whole number from 1 to 100"),
+    ("sigma_control_cm", 0, "option sigma_control_cm=0: sigma_control_cm must be a number > 0"),
+    ("kernel_scale", -1, "kernel_scale must be a number > 0"),
+    ("kernel_scale", 0, "kernel_scale must be a number > 0"),
+    ("pca_energy", 2, "pca_energy must be a number > 0 and <= 1"),
+    ("pca_energy", 0, "pca_energy must be a number > 0 and <= 1"),
+    ("kd_eps", -1, "kd_eps must be a number >= 0"),
+    ("posture_window_s", -1, "posture_window_s must be a number >= 0"),
+    ("prior_floor_deg", 0, "prior_floor_deg must be a number > 0"),
+    ("prior_scale", 0, "prior_scale must be a number > 0"),
+    ("robust_cm", float("inf"), "robust_cm must be a number > 0"),
+    ("predict_velocity", 1.5, "predict_velocity must be a number from 0 to 1"),
+    ("coverage_max", 0.5, "coverage_max must be a number >= 1"),
+    ("smooth_refit_cm", 0, "smooth_refit_cm must be a number > 0"),
+    ("smooth_pose_accel_fit", 5, "smooth_pose_accel_fit must be a list of numbers > 0"),
+    ("smooth_pose_accel_fit", [0.6, -1], "smooth_pose_accel_fit must be a list of numbers > 0"),
+    ("smooth_pose_accel_fit", "0.6", "smooth_pose_accel_fit must be a list of numbers > 0"),
+    ("two_sided", 1, "option two_sided=1: two_sided must be true or false"),
+    ("two_sided", "false", "two_sided must be true or false"),
+    ("use_graph", None, "use_graph must be true or false"),
+    ("smooth_strength", 0, "option smooth_strength=0: the smoothing strength must be a number > 0 and <= 10"),
+]
+
+
+@pytest.mark.parametrize("name,value,message", BAD_OPTIONS, ids=[f"{n}={v!r}" for n, v, _ in BAD_OPTIONS])
+def test_a_bad_option_value_is_named_with_what_it_must_be(name, value, message):
+    with pytest.raises(KinectSynthError) as err:
+        check_synthesis_option(name, value)
+    assert message in str(err.value)
+
+
+def test_every_option_has_a_rule_and_every_default_passes_it():
+    defaults = SynthesisParams()
+    names = [f.name for f in fields(SynthesisParams)]
+    assert sorted(OPTION_RULES) == sorted(names)
+    for name in names:
+        assert check_synthesis_option(name, getattr(defaults, name)) == getattr(defaults, name), name
+    assert check_synthesis_params(defaults) == defaults
+    for quality in BAKE_QUALITIES:
+        check_synthesis_options(bake_quality_options(quality))
+
+
+def test_option_values_are_taken_as_the_fields_type():
+    assert check_synthesis_option("k", 3.0) == 3 and isinstance(check_synthesis_option("k", 3.0), int)
+    assert check_synthesis_option("k", np.int64(7)) == 7
+    assert check_synthesis_option("kernel_scale", 1) == 1.0 and isinstance(check_synthesis_option("kernel_scale", 1),
+                                                                           float)
+    assert check_synthesis_option("smooth_pose_accel_fit", [1, 2]) == (1.0, 2.0)
+    assert check_synthesis_option("smooth_pose_accel_fit", []) == ()  # empty: the fixed figure
+    assert check_synthesis_option("two_sided", np.bool_(False)) is False
+    assert check_synthesis_option("posture_adapt", 0) == 0.0  # 0: off
+    assert check_smooth_strength("2") == 2.0  # batch_bake gives its text
+    assert parse_synthesis_option(" k = 12") == ("k", 12)
+    assert parse_synthesis_option("smooth_pose_accel_fit=[0.5, 1]") == ("smooth_pose_accel_fit", (0.5, 1.0))
+    assert parse_synthesis_option("two_sided=false") == ("two_sided", False)
+    with pytest.raises(KinectSynthError, match="unknown synthesis option 'kk' \\(did you mean 'k'\\?\\)"):
+        check_synthesis_option("kk", 3)
+
+
+@pytest.mark.parametrize("text,message", [
+    ("k=0", "option k=0: k must be a whole number"),
+    ("=3", "option '=3': give NAME=VALUE"),
+    ("k", "option 'k': give NAME=VALUE"),
+    ("k=abc", "option 'k=abc': the value must be JSON"),
+    ("log=1", "unknown synthesis option 'log'"),
+    ("fps=1", "unknown synthesis option 'fps'"),
+    ("iterations=NaN", "option iterations=nan: iterations must be a whole number"),
+])
+def test_parse_synthesis_option(text, message):
+    with pytest.raises(KinectSynthError) as err:
+        parse_synthesis_option(text)
+    assert message in str(err.value)
 
 
 def test_smoothing_strength_trades_jitter_for_detail(db, graph, clip):

@@ -19,13 +19,16 @@ Per frame (method.md):
 
 from __future__ import annotations
 
+import difflib
+import json
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 from scipy.linalg.lapack import dposv
 from scipy.spatial import cKDTree
 
+from .checks import Flag, Number, Numbers, Whole, shown
 from .control import TargetFilter
 from .database import MotionDatabase, body_heading
 from .errors import KinectSynthError
@@ -159,13 +162,97 @@ def bake_quality_options(quality) -> dict:
     return dict(BAKE_QUALITIES[quality])
 
 
-def check_smooth_strength(value) -> float:
-    """``value`` as a smoothing strength, or a KinectSynthError that says what is wrong with it."""
+_POSITIVE = Number(0, above=True)
+_NON_NEGATIVE = Number(0)
+SMOOTH_STRENGTH = Number(0, 10, above=True)
+
+#: What each :class:`SynthesisParams` field accepts, by what its comment says it means: the one place a
+#: synthesis option's value is checked (:func:`check_synthesis_option`), for ``Synthesizer(**kw)``, a
+#: ``params`` object and the scripts' ``--option NAME=VALUE`` alike.
+OPTION_RULES = {
+    "k": Whole(1, 1000), "kernel_scale": _POSITIVE, "lwr_kernel_scale": _POSITIVE,
+    "sigma_control_cm": _POSITIVE, "robust_cm": _POSITIVE, "smooth_rot_deg": _POSITIVE, "smooth_pos_cm": _POSITIVE,
+    "predict_velocity": Number(0, 1),  # 1: constant velocity; less damps
+    "prior_scale": _POSITIVE,  # 0 leaves a first frame's solve without a prior (singular)
+    "coverage_cm": _NON_NEGATIVE,  # 0: off
+    "coverage_max": Number(1), "coverage_frames": Number(1),  # the trust is between 1 and coverage_max
+    "prior_floor_scale": _NON_NEGATIVE,
+    "prior_floor_deg": _POSITIVE,  # keeps the floor invertible when a joint never moves
+    "floor_per_origin": Flag(), "pca_energy": Number(0, 1, above=True), "yaw_sigma_deg": _POSITIVE,
+    "iterations": Whole(1, 100), "use_graph": Flag(),
+    "fallback_ratio": _NON_NEGATIVE, "fallback_cm": _NON_NEGATIVE,  # 0 and 0: always the global search
+    "k_search": Whole(1, 1000), "global_every": Whole(0),  # 0: only on bad fit
+    "candidates_from": Whole(1, 1000), "start_headings": Whole(1, 360),
+    "filter_targets": Flag(), "filter_accel_cm": _POSITIVE,
+    "joint_limits": Flag(), "limit_margin_deg": Number(0, 180),
+    "kd_eps": _NON_NEGATIVE,  # 0: the exact search
+    "scan_min_dims": Whole(0), "scan_max_values": Whole(0),
+    "smooth_signal_accel_cm": _POSITIVE,
+    "smooth_pose_deg": _NON_NEGATIVE, "smooth_pose_exact_deg": _NON_NEGATIVE, "smooth_pose_cm": _NON_NEGATIVE,
+    "smooth_strength": SMOOTH_STRENGTH,
+    "smooth_pose_accel_deg": _POSITIVE, "smooth_pose_accel_fit": Numbers(_POSITIVE),  # empty: the fixed figure
+    "smooth_refit_deg": _NON_NEGATIVE,  # 0: off
+    "smooth_refit_cm": _POSITIVE, "smooth_refit_again": _NON_NEGATIVE,  # 0: not
+    "posture_adapt": _NON_NEGATIVE,  # 0: off
+    "posture_window_s": _NON_NEGATIVE,  # 0: the whole take
+    "two_sided": Flag(), "parallel": Flag(), "split_overlap_s": _NON_NEGATIVE,
+}
+_LABELS = {"smooth_strength": "the smoothing strength"}  # what the UI and batch call it
+
+
+def check_synthesis_option(name, value):
+    """``value`` for the :class:`SynthesisParams` field ``name``, as the field's type (``3.0`` as ``3``, a
+    list as a tuple), or a KinectSynthError that names the option and says what it must be."""
+    rule = OPTION_RULES.get(name)
+    if rule is None:
+        close = difflib.get_close_matches(str(name), OPTION_RULES, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise KinectSynthError(f"unknown synthesis option {name!r}{hint}")
+    v = rule.accept(value)
+    if v is None:
+        raise KinectSynthError(f"option {name}={shown(value)}: {_LABELS.get(name, name)} must be {rule.wants}")
+    return v
+
+
+def check_synthesis_options(options) -> dict:
+    """Every option of ``options`` (name: value) checked by :func:`check_synthesis_option`."""
+    return {name: check_synthesis_option(name, value) for name, value in dict(options).items()}
+
+
+def check_synthesis_params(params) -> "SynthesisParams":
+    """A copy of ``params`` with every field checked by :func:`check_synthesis_option`."""
+    if not isinstance(params, SynthesisParams):
+        raise KinectSynthError(f"synthesis params must be a SynthesisParams, not {type(params).__name__}")
+    return replace(params, **{f.name: check_synthesis_option(f.name, getattr(params, f.name)) for f in fields(params)})
+
+
+def parse_synthesis_option(text: str):
+    """``NAME=VALUE`` (a command line's ``--option``; the value as JSON) as a checked (name, value)."""
+    name, sep, value = str(text).partition("=")
+    name = name.strip()
+    if not sep or not name:
+        raise KinectSynthError(f"option {text!r}: give NAME=VALUE (a synthesis setting, the value as JSON)")
+    if name not in OPTION_RULES:
+        check_synthesis_option(name, None)  # says it is unknown
     try:
-        v = float(value)
-    except (TypeError, ValueError):
-        v = float("nan")
-    if not (np.isfinite(v) and 0.0 < v <= 10.0):
+        v = json.loads(value)
+    except ValueError:
+        raise KinectSynthError(f"option {text!r}: the value must be JSON (a number, true/false, a list, "
+                               f"a quoted string)") from None
+    return name, check_synthesis_option(name, v)
+
+
+def check_smooth_strength(value) -> float:
+    """``value`` (a number, or its text) as a smoothing strength, or a KinectSynthError that says what is
+    wrong with it (the rule of the ``smooth_strength`` option)."""
+    v = value
+    if isinstance(value, str):
+        try:
+            v = float(value)
+        except ValueError:
+            pass
+    v = SMOOTH_STRENGTH.accept(v)
+    if v is None:
         raise KinectSynthError(f"smoothing strength {value!r}: give a number above 0 and at most 10 (1: the default)")
     return v
 
@@ -184,12 +271,9 @@ class Synthesizer:
         self.joints = tuple(joints)
         self.method = method
         self.solve = solve
-        self.params = params or SynthesisParams()
-        for k_, v in kw.items():
-            if not hasattr(self.params, k_):
-                raise KinectSynthError(f"unknown synthesis option {k_!r}")
-            setattr(self.params, k_, v)
-        check_smooth_strength(self.params.smooth_strength)
+        # a checked copy: the caller's params are never changed, and a bad option is refused here
+        self.params = replace(check_synthesis_params(params if params is not None else SynthesisParams()),
+                              **check_synthesis_options(kw))
         self.graph = graph
         self.specs = sensor_specs(self.joints)
         self.J = len(self.joints)
