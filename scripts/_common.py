@@ -1,5 +1,6 @@
 """Shared bits of the command-line scripts: import path, argument handling, reports."""
 
+import argparse
 import json
 import os
 import sys
@@ -22,6 +23,52 @@ def script_args(argv=None):
         return list(argv)
     argv = sys.argv
     return argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
+
+
+def arg_type(rule):
+    """An argparse ``type`` for a value checked by ``rule`` (a :mod:`kinect_synth_addon.core.checks` rule):
+    a bad one is a usage error naming the argument and what it must be (exit 2, before any work)."""
+
+    def convert(text):
+        value = rule.parse(text)
+        if value is None:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {rule.wants}")
+        return value
+
+    return convert
+
+
+def synthesis_option(text):
+    """argparse ``type`` of ``--option NAME=VALUE``: a (name, value) pair checked by the synthesis options'
+    rules (``core.synthesis.parse_synthesis_option``), so a bad one stops the script before any work."""
+    from kinect_synth_addon.core.errors import KinectSynthError
+    from kinect_synth_addon.core.synthesis import parse_synthesis_option
+
+    try:
+        return parse_synthesis_option(text)
+    except KinectSynthError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def output_problem(path, folder: bool = False):
+    """Why ``path`` (a file to write, or with ``folder`` a folder to write in, made as needed) cannot be
+    written, or None: checked before the work whose result it is to hold.  The text follows the path:
+    ``--json out/r.json: cannot be made: out is a file, not a folder``."""
+    path = Path(path).expanduser()
+    if path.is_dir() and not folder:
+        return "a folder, not a file"
+    if path.exists() and not path.is_dir() and folder:
+        return "a file, not a folder"
+    if path.exists() and not os.access(path, os.W_OK):
+        return "not writable"
+    parent = path if folder else path.parent
+    while not parent.exists() and parent != parent.parent:  # the nearest folder that is there
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"cannot be made: {parent} is a file, not a folder"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"cannot be made: {parent} is not writable"
+    return None
 
 
 def write_json(path, report) -> None:

@@ -5,7 +5,7 @@ import sys
 import pytest
 
 from kinect_synth_addon.core.errors import KinectSynthError
-from kinect_synth_addon.core.evaluation import METRIC_KEYS, evaluate, split_holdout
+from kinect_synth_addon.core.evaluation import METRIC_KEYS, evaluate, pool_reports, split_holdout
 
 from conftest import ROOT, require_data
 from engine_data import hdm05_files, held_out_clips, small_db
@@ -69,14 +69,115 @@ def test_evaluate_script(tmp_path):
     out = tmp_path / "eval.json"
     r = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), "--db", *map(str, files),
                         "--test", str(test), "--noise-cm", "2", "--dropout", "0.1", "--max-frames", "60",
-                        "--cache", str(tmp_path), "--json", str(out)], capture_output=True, text=True, timeout=600)
+                        "--option", "k=16", "--cache", str(tmp_path), "--json", str(out)],
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     rep = json.loads(out.read_text())
     assert rep["settings"]["noise_cm"] == 2 and rep["settings"]["dropout"] == 0.1
+    assert rep["settings"]["k"] == 16  # a synthesis option, in every method's synthesizer
     assert "local" in r.stdout and "mpjpe_cm" in r.stdout
     bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), "--db", str(tmp_path / "none"),
                           "--test", str(test)], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 1 and "none" in bad.stderr and "Traceback" not in bad.stderr
+    missing = tmp_path / "nope.amc"  # a test clip is called one, not a database source
+    bad = subprocess.run(EVALUATE + ["--db", *map(str, files), "--test", str(missing)], capture_output=True,
+                         text=True, timeout=120)
+    assert bad.returncode == 1 and f"error: test clip {missing} does not exist" in bad.stderr
+    assert "Traceback" not in bad.stderr
+
+
+EVALUATE = [sys.executable, str(ROOT / "scripts" / "evaluate.py")]
+
+
+def test_evaluate_script_refuses_bad_arguments_before_any_work(tmp_path):
+    """Each of these once crashed deep inside numpy or Python (k=0 an IndexError, iterations=-1 an
+    UnboundLocalError, --lag -1 an IndexError, --json in a folder that cannot be made a
+    FileNotFoundError at the end), passed an option for one of evaluate()'s own arguments
+    (log, fps), or was taken silently; now each is a one-line usage error (exit 2) before the
+    database is built: nothing on stdout, no cache written."""
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    cases = [
+        (["--option", "k=0"], "error: argument --option: option k=0: k must be a whole number from 1 to 1000"),
+        (["--option", 'k="abc"'], "option k='abc': k must be a whole number"),
+        (["--option", "k=1.5"], "option k=1.5: k must be a whole number"),
+        (["--option", "iterations=-1"], "option iterations=-1: iterations must be a whole number from 1 to 100"),
+        (["--option", "iterations=1e9"], "iterations must be a whole number from 1 to 100"),
+        (["--option", "sigma_control_cm=0"], "sigma_control_cm must be a number > 0"),
+        (["--option", "smooth_pose_accel_fit=5"], "smooth_pose_accel_fit must be a list of numbers > 0"),
+        (["--option", "pca_energy=2"], "pca_energy must be a number > 0 and <= 1"),
+        (["--option", "two_sided=1"], "two_sided must be true or false"),
+        (["--option", "k=abc"], "option 'k=abc': the value must be JSON"),
+        (["--option", "=3"], "option '=3': give NAME=VALUE"),
+        (["--option", "kk=3"], "unknown synthesis option 'kk' (did you mean 'k'?)"),
+        (["--option", "log=1"], "unknown synthesis option 'log'"),
+        (["--option", "fps=1"], "unknown synthesis option 'fps'"),
+        (["--option", "cache=1"], "unknown synthesis option 'cache'"),
+        (["--option", "use_graph=false"], "option use_graph: the evaluation sets it itself"),
+        (["--max-frames", "-5"], "error: argument --max-frames: '-5' is not a whole number >= 1"),
+        (["--max-frames", "0"], "error: argument --max-frames: '0' is not a whole number >= 1"),
+        (["--lag", "-1"], "error: argument --lag: '-1' is not a whole number >= 0"),
+        (["--noise-cm", "-5"], "error: argument --noise-cm: '-5' is not a number >= 0"),
+        (["--dropout", "2"], "error: argument --dropout: '2' is not a number from 0 to 1"),
+        (["--outliers", "-1"], "error: argument --outliers: '-1' is not a number from 0 to 1"),
+        (["--seed", "-1"], "error: argument --seed: '-1' is not a whole number >= 0"),
+        (["--json", str(a_file / "r.json")], f"--json {a_file / 'r.json'}: cannot be made: {a_file} is a file"),
+        (["--json", str(tmp_path)], f"--json {tmp_path}: a folder, not a file"),
+        (["--cache", str(a_file / "db")], f"--cache {a_file / 'db'}: cannot be made: {a_file} is a file"),
+        (["--methods", "nn,magic"], "--methods: unknown 'magic'; choose from nn, lwr, local"),
+        (["--joints", "Nose"], "--joints: unknown control joint(s) Nose"),
+    ]
+    files = hdm05_files(("bd",), patterns=("*hop*",), per_pattern=1)
+    cache = tmp_path / "cache"
+    for args, message in cases:
+        r = subprocess.run(EVALUATE + ["--db", *map(str, files), "--test", str(held_out_clips()[0]),
+                                       "--cache", str(cache), *args], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2, (args, r.stderr)
+        assert message in r.stderr.splitlines()[-1], (args, r.stderr)
+        assert "Traceback" not in r.stderr and r.stdout == "", args
+        assert not cache.exists(), args  # no database was built
+
+
+def test_evaluate_checks_its_settings_and_options_first(tmp_path):
+    """evaluate() itself: synthesis options come as a dict of their own (never mixed with its
+    arguments), and options and settings are checked before any clip is read."""
+    never = [tmp_path / "never_read.amc"]
+    quiet = dict(log=lambda s: None)
+    for kw, message in ((dict(options={"k": 0}), "option k=0: k must be a whole number"),
+                        (dict(options={"use_graph": False}), "option use_graph: the evaluation sets it itself"),
+                        (dict(options={"log": print}), "unknown synthesis option 'log'"),
+                        (dict(max_frames=-5), "max_frames -5: must be a whole number >= 1"),
+                        (dict(lag=-1), "lag -1: must be a whole number >= 0"),
+                        (dict(dropout=2.0), "dropout 2.0: must be a number from 0 to 1"),
+                        (dict(noise_cm=float("nan")), "noise_cm nan: must be a number >= 0")):
+        with pytest.raises(KinectSynthError) as err:
+            evaluate(never, never, **quiet, **kw)
+        assert message in str(err.value)
+    with pytest.raises(KinectSynthError, match="test clip .*never_read.amc does not exist"):
+        evaluate(never, never, **quiet)
+    with pytest.raises(TypeError):
+        evaluate(never, never, k=3, **quiet)  # options are not keyword arguments of evaluate()
+
+
+def test_pool_refuses_reports_with_bad_figures(tmp_path):
+    """A report whose frames or figures are not numbers is named (once a ValueError from numpy)."""
+    good = {k: 1.0 for k in METRIC_KEYS} | {"frames": 10}
+    for bad, message in (({"frames": "x"}, "method 'nn': frames is 'x', not a whole number >= 1"),
+                         ({"frames": 0}, "method 'nn': frames is 0, not a whole number >= 1"),
+                         ({"frames": 2.5}, "method 'nn': frames is 2.5"),
+                         ({"mpjpe_cm": "4 cm"}, "method 'nn': mpjpe_cm is '4 cm', not a number"),
+                         ({"euler_deg": None}, "method 'nn': euler_deg is None, not a number")):
+        with pytest.raises(KinectSynthError) as err:
+            pool_reports([{"methods": {"nn": good}}, {"methods": {"nn": good | bad}}], ["a.json", "b.json"])
+        assert f"b.json: {message}" in str(err.value)
+    with pytest.raises(KinectSynthError, match="b.json: method 'nn' is 3, not a method's figures"):
+        pool_reports([{"methods": {"nn": good}}, {"methods": {"nn": 3}}], ["a.json", "b.json"])
+    assert pool_reports([{"methods": {"nn": good | {"jitter": float("nan")}}}])["frames"] == 10  # NaN: not computed
+    path = tmp_path / "frames_x.json"
+    path.write_text(json.dumps({"methods": {"nn": good | {"frames": "x"}}}))
+    r = subprocess.run(EVALUATE + ["--pool", str(path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and f"error: {path}: method 'nn': frames is 'x'" in r.stderr
+    assert "Traceback" not in r.stderr
 
 
 def test_pool_reports_weighs_folds_by_frames(tmp_path):

@@ -61,8 +61,9 @@ def normalise_heading(root_pos: np.ndarray, rotvecs: np.ndarray):
     return h, matrix_to_rotvec(Rn)
 
 
-def collect_motion_files(sources) -> list[Path]:
-    """Motion files from a list of files and folders (folders searched recursively)."""
+def collect_motion_files(sources, what: str = "database source") -> list[Path]:
+    """Motion files from a list of files and folders (folders searched recursively); ``what`` says in
+    an error what the sources are for (a missing path: "test clip /x.amc does not exist")."""
     out = []
     for s in sources:
         p = Path(s).expanduser()
@@ -73,7 +74,7 @@ def collect_motion_files(sources) -> list[Path]:
                 raise MotionFileError(p, "not a motion file (.bvh or .amc)")
             out.append(p)
         else:
-            raise KinectSynthError(f"database source {p} does not exist")
+            raise KinectSynthError(f"{what} {p} does not exist")
     # de-duplicate, keep order
     seen, uniq = set(), []
     for p in out:

@@ -6,12 +6,14 @@ noisy); every method runs on the same frames in one process, one thread.
 
 from __future__ import annotations
 
+import numbers
 import time
 from pathlib import Path
 
 import numpy as np
 
 from .catalog import actor_of, file_class, file_fps
+from .checks import Number, Whole, shown
 from .control import calibrate_performer, control_signal_from_motion
 from .database import MotionDatabase, collect_motion_files
 from .errors import KinectSynthError
@@ -19,9 +21,33 @@ from .metrics import pose_metrics
 from .motion import load_motion
 from .naming import PAPER_SIX
 from .signal import SkeletonSequence
-from .synthesis import METHODS, LiveSmoother, Synthesizer
+from .synthesis import METHODS, LiveSmoother, Synthesizer, check_synthesis_options
 
 METRIC_KEYS = ("euler_deg", "euler_deg_major", "geodesic_deg", "mpjpe_cm", "jitter", "jitter_gt", "control_cm")
+
+#: What the evaluation's own settings may be (scripts/evaluate.py checks its arguments by them too).
+SETTING_RULES = {"noise_cm": Number(0), "dropout": Number(0, 1), "outliers": Number(0, 1), "seed": Whole(0),
+                 "fps": Number(0, above=True), "max_frames": Whole(1), "lag": Whole(0)}
+
+
+def check_settings(**settings) -> None:
+    """A KinectSynthError for the first of ``settings`` (:data:`SETTING_RULES`) that is out of its range;
+    ``max_frames`` may be None (every frame)."""
+    for name, value in settings.items():
+        rule = SETTING_RULES[name]
+        if not (value is None and name == "max_frames") and rule.accept(value) is None:
+            raise KinectSynthError(f"{name} {shown(value)}: must be {rule.wants}")
+
+
+def evaluation_options(options) -> dict:
+    """An evaluation's synthesis options, checked (:func:`~.synthesis.check_synthesis_options`).
+    ``use_graph`` is not one of them here: the evaluation's own ``use_graph`` decides it, since only then
+    does it build the neighbour graph the option would search."""
+    options = dict(options or {})
+    if "use_graph" in options:
+        raise KinectSynthError("option use_graph: the evaluation sets it itself: use_graph=True "
+                               "(scripts/evaluate.py --graph) builds a neighbour graph and searches it")
+    return check_synthesis_options(options)
 
 
 def _concat(seqs) -> SkeletonSequence:
@@ -42,8 +68,12 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
              dropout: float = 0.0, outliers: float = 0.0, seed: int = 0, fps: float = 30.0, asf=None,
              solve: str = "soft", calibrate: bool = True, use_graph: bool = False, cache=None,
              max_frames: int | None = None, log=print, db: MotionDatabase | None = None, offline: bool = False,
-             lag: int = 0, **options) -> dict:
+             lag: int = 0, options: dict | None = None) -> dict:
     """Run every method on the same held-out frames; returns the report dict.
+
+    ``options``: synthesis options (:class:`~.synthesis.SynthesisParams` fields) for every method, checked
+    before anything is loaded (:func:`evaluation_options`); a dict of their own, so no option can stand
+    in for one of this function's arguments.
 
     ``offline``: every method runs as a bake does (the whole take at once,
     zero-phase smoothing before and after the per-frame solve); latency is
@@ -51,7 +81,10 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
     in one at a time as live does; ``lag`` > 0 smooths them as the live path
     does with that many frames of delay (:class:`LiveSmoother`; the latency
     figures include it, the delay itself is ``lag`` / fps)."""
-    test_files = collect_motion_files(test_sources)
+    options = evaluation_options(options)
+    check_settings(noise_cm=noise_cm, dropout=dropout, outliers=outliers, seed=seed, fps=fps, max_frames=max_frames,
+                   lag=lag)
+    test_files = collect_motion_files(test_sources, what="test clip")
     if not test_files:
         raise KinectSynthError("no test clips")
     db_files = collect_motion_files(db_sources) if db is None else []
@@ -210,9 +243,17 @@ def pool_reports(reports, names=None) -> dict:
         if not isinstance(rep, dict) or not isinstance(rep.get("methods"), dict) or not rep["methods"]:
             raise KinectSynthError(f"{name}: not an evaluation report (no methods)")
         for m, r in rep["methods"].items():
+            if not isinstance(r, dict):
+                raise KinectSynthError(f"{name}: method {m!r} is {shown(r)}, not a method's figures")
             missing = [k for k in METRIC_KEYS + ("frames",) if k not in r]
             if missing:
                 raise KinectSynthError(f"{name}: method {m!r} lacks {', '.join(missing)}")
+            if Whole(1).accept(r["frames"]) is None:
+                raise KinectSynthError(f"{name}: method {m!r}: frames is {shown(r['frames'])}, "
+                                       f"not {Whole(1).wants}")
+            for k in METRIC_KEYS:  # NaN stands for a figure a report could not compute
+                if isinstance(r[k], bool) or not isinstance(r[k], numbers.Real):
+                    raise KinectSynthError(f"{name}: method {m!r}: {k} is {shown(r[k])}, not a number")
             methods.setdefault(m, []).append(r)
     pooled = {m: _aggregate(rows) for m, rows in methods.items()}
     folds = {name: {"frames": int(max(r["frames"] for r in rep["methods"].values())),
