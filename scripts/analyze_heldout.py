@@ -27,12 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import script_args  # noqa: F401  (sets the import path)
+from _common import arg_type, script_args, synthesis_option  # (sets the import path)
 
 from kinect_synth_addon.core.catalog import actor_of
 from kinect_synth_addon.core.control import calibrate_performer, control_signal_from_motion
 from kinect_synth_addon.core.database import MotionDatabase, collect_motion_files, normalise_heading
-from kinect_synth_addon.core.evaluation import _concat, _limit
+from kinect_synth_addon.core.evaluation import SETTING_RULES, _concat, _limit
 from kinect_synth_addon.core.graph import NeighbourGraph
 from kinect_synth_addon.core.metrics import MAJOR_INDEX, canonical_euler, euler_error, pose_metrics
 from kinect_synth_addon.core.motion import load_motion
@@ -78,20 +78,19 @@ def main(argv=None):
     ap.add_argument("--db", nargs="+", required=True)
     ap.add_argument("--test", nargs="+", required=True)
     ap.add_argument("--methods", default="nn,lwr,local")
-    ap.add_argument("--max-frames", type=int)
+    ap.add_argument("--max-frames", type=arg_type(SETTING_RULES["max_frames"]))
     ap.add_argument("--cache")
     ap.add_argument("--no-oracle", action="store_true")
-    ap.add_argument("--option", action="append", default=[], help="synthesis option name=value (repeatable)")
+    ap.add_argument("--option", action="append", default=[], metavar="NAME=VALUE", type=synthesis_option,
+                    help="a synthesis setting (a SynthesisParams field, value as JSON), repeatable; checked before "
+                         "anything is loaded")
     ap.add_argument("--same-origin", action="store_true",
                     help="experiment: keep only the neighbours from the nearest match's library (lwr, local)")
     ap.add_argument("--perf-cache", help="pickle of the calibrated performers (reused when present)")
     ap.add_argument("--save", help="write per-frame outputs (npz)")
     ap.add_argument("--json", help="write the summary here")
     a = ap.parse_args(script_args(argv))
-    options = {}
-    for o in a.option:
-        k, v = o.split("=", 1)
-        options[k] = json.loads(v)
+    options = dict(a.option)
     test_files = collect_motion_files(a.test)
     tset = {f.resolve() for f in test_files}
     db_files = [f for f in collect_motion_files(a.db) if f.resolve() not in tset]

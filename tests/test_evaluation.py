@@ -136,6 +136,12 @@ def test_evaluate_script_refuses_bad_arguments_before_any_work(tmp_path):
         assert message in r.stderr.splitlines()[-1], (args, r.stderr)
         assert "Traceback" not in r.stderr and r.stdout == "", args
         assert not cache.exists(), args  # no database was built
+    # analyze_heldout.py takes --option the same way
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "analyze_heldout.py"), "--db", *map(str, files),
+                        "--test", str(held_out_clips()[0]), "--cache", str(cache), "--option", "k=0"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "option k=0: k must be a whole number" in r.stderr and r.stdout == ""
+    assert not cache.exists()
 
 
 def test_evaluate_checks_its_settings_and_options_first(tmp_path):
