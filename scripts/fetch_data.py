@@ -16,7 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from _common import script_args  # noqa: E402  (sets the import path)
+from _common import arg_type, script_args  # noqa: E402  (sets the import path)
 
 from kinect_synth_addon.core import fetch as F  # noqa: E402
 from kinect_synth_addon.core.errors import KinectSynthError  # noqa: E402
@@ -68,8 +68,10 @@ def parse_args(argv):
                     help="download again files that fail verification")
     ap.add_argument("--lock", type=Path, default=None,
                     help=f"checksum lock file (default: DEST/{F.LOCK_NAME})")
-    ap.add_argument("--retries", type=int, default=3)
-    ap.add_argument("--timeout", type=float, default=30.0, help="seconds per request")
+    ap.add_argument("--retries", type=arg_type(F.SETTING_RULES["retries"]), default=3,
+                    help="retries of a file after a network error (0-100)")
+    ap.add_argument("--timeout", type=arg_type(F.SETTING_RULES["timeout"]), default=30.0,
+                    help="seconds per request")
     return ap.parse_args(argv)
 
 
@@ -78,14 +80,8 @@ def main(argv=None) -> int:
     sources = args.source or list(F.DEFAULT_SOURCES)
     if "all" in sources:
         sources = list(F.SOURCES)
-    bases = {}
-    for item in args.base_url:
-        key, sep, url = item.partition("=")
-        if sep and key in F.SOURCES:
-            bases[key] = url
-        else:
-            bases["*"] = item
     try:
+        bases = F.parse_base_urls(args.base_url)
         entries = F.select(F.default_manifest(dict.fromkeys(sources)), args.only)
         dest = args.dest if args.dest is not None else data_dir()
         report = F.fetch(entries, dest, bases=bases, progress=Printer(), lock_path=args.lock,

@@ -416,3 +416,44 @@ def test_cli_failure_exit_code_and_message(site, tmp_path):
     assert f"{site.url}/subjects/35/35.asf" in proc.stderr and "404" in proc.stderr
     proc = _cli("--dest", str(tmp_path), "--only", "no_such_trial")
     assert proc.returncode == 2 and "matches nothing" in proc.stderr
+
+
+def test_bad_settings_are_refused_before_any_request(tmp_path):
+    """Once a ValueError from urllib (a timeout below 0, a base URL that is none), an
+    IsADirectoryError (a lock that is a folder), or taken silently (no attempt at all for
+    retries -1; a misspelt source's URL used for every source)."""
+    entries = small_set()[:1]
+    for kw, message in ((dict(retries=-1), "retries -1: must be a whole number from 0 to 100"),
+                        (dict(retries=1.5), "retries 1.5: must be a whole number"),
+                        (dict(timeout=-1), "timeout -1: must be a number > 0"),
+                        (dict(timeout=0), "timeout 0: must be a number > 0"),
+                        (dict(bases={"*": "::notaurl"}), "base URL '::notaurl': give an http:// or https:// URL"),
+                        (dict(bases={"cmu": "mirror/cmu"}), "base URL of cmu 'mirror/cmu': give an http://"),
+                        (dict(bases={"bogus": "http://x"}), "unknown source 'bogus' in base URL"),
+                        (dict(lock_path=tmp_path), f"lock file {tmp_path} is a folder: give a file")):
+        for dry_run in (False, True):
+            with pytest.raises(KinectSynthError) as err:
+                F.fetch(entries, tmp_path / "data", dry_run=dry_run, **kw)
+            assert message in str(err.value), kw
+    assert not (tmp_path / "data").exists()
+    with pytest.raises(KinectSynthError, match="retries -1"):
+        F.download("http://127.0.0.1:9/x.amc", tmp_path / "x.amc", kind="amc", retries=-1)
+    with pytest.raises(KinectSynthError, match="is a folder"):
+        F.load_lock(tmp_path)
+    assert F.parse_base_urls(["http://h/p?a=b", "hdm05=https://m/hdm05"]) == {"*": "http://h/p?a=b",
+                                                                             "hdm05": "https://m/hdm05"}
+    with pytest.raises(KinectSynthError, match="unknown source 'bogus'"):
+        F.parse_base_urls(["bogus=http://x"])
+
+
+def test_cli_bad_arguments_exit_2_with_one_line(tmp_path):
+    cases = [(["--lock", str(tmp_path)], f"error: lock file {tmp_path} is a folder"),
+             (["--base-url", "::notaurl"], "error: base URL '::notaurl': give an http:// or https:// URL"),
+             (["--base-url", "bogus=http://127.0.0.1:9"], "error: unknown source 'bogus' in base URL"),
+             (["--timeout", "-1"], "error: argument --timeout: '-1' is not a number > 0"),
+             (["--retries", "-1"], "error: argument --retries: '-1' is not a whole number from 0 to 100")]
+    for args, message in cases:
+        proc = _cli("--dest", str(tmp_path / "data"), "--only", "35_01", "--dry-run", *args)
+        assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
+        assert message in proc.stderr.splitlines()[-1], (args, proc.stderr)
+        assert "Traceback" not in proc.stderr and "to fetch" not in proc.stdout, args

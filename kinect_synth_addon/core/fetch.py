@@ -26,12 +26,14 @@ import re
 import shutil
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
+from .checks import Number, Whole, shown
 from .errors import KinectSynthError
 from .paths import data_dir
 
@@ -116,6 +118,17 @@ LOCK_NAME = "fetch-lock.json"
 DOWNLOADS = ".downloads"  # archives, under the destination
 USER_AGENT = "kinect-synth-fetch/1"
 CHUNK = 64 * 1024
+
+#: What the download settings may be (scripts/fetch_data.py checks its arguments by them too).
+SETTING_RULES = {"retries": Whole(0, 100), "timeout": Number(0, above=True), "backoff": Number(0)}
+
+
+def check_settings(**settings) -> None:
+    """A KinectSynthError for the first of ``settings`` (:data:`SETTING_RULES`) out of its range."""
+    for name, value in settings.items():
+        rule = SETTING_RULES[name]
+        if rule.accept(value) is None:
+            raise KinectSynthError(f"{name} {shown(value)}: must be {rule.wants}")
 
 
 @dataclass(frozen=True)
@@ -204,18 +217,40 @@ def select(entries: list[Entry], patterns: Iterable[str]) -> list[Entry]:
 
 
 def base_urls(overrides: dict[str, str] | None = None) -> dict[str, str]:
-    """SOURCES with overrides; key ``"*"`` overrides every source."""
+    """SOURCES with overrides; key ``"*"`` overrides every source.  Each must be an http(s) URL."""
     bases = dict(SOURCES)
     overrides = dict(overrides or {})
+    for key, url in overrides.items():
+        if key != "*" and key not in SOURCES:
+            raise KinectSynthError(f"unknown source {key!r} in base URL: "
+                                   f"choose from {', '.join(SOURCES)} (or give the URL alone, for every source)")
+        _check_url(url, key)
     if "*" in overrides:
         every = overrides.pop("*")
         bases = dict.fromkeys(bases, every)
-    for key, url in overrides.items():
-        if key not in SOURCES:
-            raise KinectSynthError(f"unknown source {key!r} in base URL: "
-                                   f"choose from {', '.join(SOURCES)}")
-        bases[key] = url
+    bases.update(overrides)
     return bases
+
+
+def parse_base_urls(items: Iterable[str]) -> dict[str, str]:
+    """``--base-url`` values (``URL`` for every source, ``SOURCE=URL`` for one) as :func:`base_urls`
+    overrides, checked: a ``NAME=`` prefix that is no source is refused, not taken for a URL."""
+    out = {}
+    for item in items:
+        key, sep, url = str(item).partition("=")
+        if sep and re.fullmatch(r"[A-Za-z][\w-]*", key):  # a URL's own "=" comes after its "://"
+            out[key] = url
+        else:
+            out["*"] = item
+    base_urls(out)
+    return out
+
+
+def _check_url(url, key: str) -> None:
+    parts = urllib.parse.urlsplit(str(url))
+    if parts.scheme not in ("http", "https") or not parts.netloc:
+        what = "base URL" if key == "*" else f"base URL of {key}"
+        raise KinectSynthError(f"{what} {url!r}: give an http:// or https:// URL (e.g. http://mirror/cmu)")
 
 
 def url_for(entry: Entry, bases: dict[str, str]) -> str:
@@ -360,6 +395,7 @@ def download(url: str, target, *, kind: str, size: int | None = None,
     ``backoff``, then twice as long, ...), resuming the partial file.  HTTP
     4xx errors are not retried.  A file that fails verification is deleted.
     """
+    check_settings(retries=retries, timeout=timeout, backoff=backoff)
     target = Path(target)
     part = target.with_name(target.name + ".part")
     on_bytes = on_bytes or (lambda done, total: None)
@@ -403,13 +439,21 @@ def download(url: str, target, *, kind: str, size: int | None = None,
 
 def load_lock(path) -> dict:
     path = Path(path)
+    _check_lock_path(path)
     if not path.exists():
         return {}
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
         return dict(data["files"])
+    except OSError as e:
+        raise KinectSynthError(f"{path}: cannot read the lock file ({e.strerror or e})") from None
     except (ValueError, KeyError, TypeError) as e:
         raise KinectSynthError(f"{path}: not a fetch lock file ({e}); delete it to start afresh")
+
+
+def _check_lock_path(path: Path) -> None:
+    if path.is_dir():
+        raise KinectSynthError(f"lock file {path} is a folder: give a file (e.g. {path / LOCK_NAME})")
 
 
 def save_lock(path, files: dict) -> None:
@@ -477,9 +521,11 @@ def fetch(entries: list[Entry], dest=None, *, bases: dict[str, str] | None = Non
     manifest or the lock file (``dest/fetch-lock.json``) and skipped; a file
     that fails is reported and left alone unless ``refetch``.
     """
+    check_settings(retries=retries, timeout=timeout, backoff=backoff)
     dest = Path(dest) if dest is not None else data_dir()
     bases = base_urls(bases)
     lock_path = Path(lock_path) if lock_path is not None else dest / LOCK_NAME
+    _check_lock_path(lock_path)
     report = FetchReport(dest)
     if dry_run:
         report.planned = [(e, url_for(e, bases), _status(e, dest)) for e in entries]
@@ -588,6 +634,6 @@ def _extract(entry: Entry, archive: Path, dest: Path, lock: dict, url: str) -> b
 __all__ = [
     "SOURCES", "CMU_TRIALS", "PINNED", "HDM05_CLASSES", "Entry", "Progress", "FetchReport",
     "FetchError", "ChecksumError", "cmu_entries", "hdm05_entries", "default_manifest",
-    "select", "base_urls", "url_for", "download", "fetch", "format_problem", "sha256_of",
+    "select", "base_urls", "parse_base_urls", "url_for", "download", "fetch", "format_problem", "sha256_of",
     "load_lock", "save_lock",
 ]
