@@ -213,6 +213,12 @@ def test_option_values_are_taken_as_the_fields_type():
     assert check_synthesis_option("smooth_pose_accel_fit", [1, 2]) == (1.0, 2.0)
     assert check_synthesis_option("smooth_pose_accel_fit", []) == ()  # empty: the fixed figure
     assert check_synthesis_option("two_sided", np.bool_(False)) is False
+    assert check_synthesis_option("smooth_pose_accel_fit", np.array([0.6, 1.2])) == (0.6, 1.2)  # numpy values
+    assert check_synthesis_option("k", np.array(5)) == 5
+    with pytest.raises(KinectSynthError, match=r"option smooth_pose_accel_fit=\[0.6, -1.0\]: .* list of numbers > 0"):
+        check_synthesis_option("smooth_pose_accel_fit", np.array([0.6, -1.0]))
+    with pytest.raises(KinectSynthError, match="option k=True: k must be a whole number"):
+        check_synthesis_option("k", np.bool_(True))
     assert check_synthesis_option("posture_adapt", 0) == 0.0  # 0: off
     assert check_smooth_strength("2") == 2.0  # batch_bake gives its text
     assert parse_synthesis_option(" k = 12") == ("k", 12)

@@ -16,16 +16,20 @@ import numbers
 from dataclasses import dataclass
 
 
+def _scalar(value):
+    """A numpy scalar or 0-d array as the Python value it holds; anything else as it is."""
+    if type(value).__module__ == "numpy" and getattr(value, "ndim", None) == 0:
+        return value.item()
+    return value
+
+
 def _real(value):
     """``value`` as a finite float, or None: bools and strings are not numbers here."""
-    if isinstance(value, bool) or _is_numpy_bool(value) or not isinstance(value, numbers.Real):
+    value = _scalar(value)
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
         return None
     v = float(value)
     return v if math.isfinite(v) else None
-
-
-def _is_numpy_bool(value) -> bool:
-    return type(value).__module__ == "numpy" and type(value).__name__ in ("bool_", "bool")
 
 
 def _text_number(text):
@@ -97,7 +101,8 @@ class Flag:
     wants = "true or false"
 
     def accept(self, value):
-        return bool(value) if isinstance(value, bool) or _is_numpy_bool(value) else None
+        value = _scalar(value)
+        return value if isinstance(value, bool) else None
 
     def parse(self, text):
         return {"true": True, "false": False}.get(str(text).strip().lower())
@@ -114,6 +119,8 @@ class Numbers:
         return f"a list of numbers{self.each.range_text()} (or an empty list)"
 
     def accept(self, value):
+        if getattr(value, "ndim", None) == 1 and hasattr(value, "tolist"):  # a numpy vector
+            value = value.tolist()
         if not isinstance(value, (list, tuple)):
             return None
         out = tuple(self.each.accept(v) for v in value)
@@ -125,6 +132,7 @@ class Numbers:
 
 def shown(value) -> str:
     """A value as a message quotes it: ``0``, ``1.5``, ``'abc'``, ``nan`` (numpy scalars as plain numbers)."""
-    if _is_numpy_bool(value) or (type(value).__module__ == "numpy" and hasattr(value, "item")):
-        value = value.item()
+    value = _scalar(value)
+    if type(value).__module__ == "numpy" and hasattr(value, "tolist"):  # an array
+        value = value.tolist()
     return repr(value)
