@@ -268,3 +268,44 @@ def test_bandai_missing_joints_are_the_same_identity_in_database_and_test_clips(
     np.testing.assert_allclose(db.rotvecs[:n, 1:], g.rotvecs[:n, 1:], atol=1e-5)  # float32 in the database
     _, root = normalise_heading(g.root_pos, g.rotvecs)
     np.testing.assert_allclose(db.rotvecs[:n, 0], root[:n], atol=1e-5)
+
+
+# --- a user's joint map file: every mistake named with the file and the field --------------------------------
+
+BANDAI_WALK = BANDAI1 + ("dataset-1_walk_normal_001.bvh",)
+
+
+def preset_file_dict(name, kind="source"):
+    """A real preset file's JSON, as a user would copy it to start a map of their own."""
+    from kinect_synth_addon.core.jointmap import preset_path
+
+    return json.loads(preset_path(name, kind).read_text(encoding="utf-8"))
+
+
+def write_map(tmp_path, content, name="my_map.json"):
+    p = tmp_path / name
+    p.write_bytes(content if isinstance(content, bytes) else json.dumps(content, indent=2).encode("utf-8"))
+    return p
+
+
+def test_joint_map_file_with_a_byte_order_mark_loads(tmp_path):
+    d = preset_file_dict("bandai")
+    p = write_map(tmp_path, b"\xef\xbb\xbf" + json.dumps(d, indent=2).encode("utf-8"))
+    jm = load_joint_map(p)
+    ref = load_joint_map("bandai")
+    assert jm.joints == ref.joints and jm.units == ref.units and jm.rest.keys() == ref.rest.keys()
+    m = load_motion(require_data(*BANDAI_WALK), joint_map=str(p))
+    assert m.meta["joint_map"] == "bandai"
+
+
+def test_joint_map_file_not_utf8_names_the_file_and_line(tmp_path):
+    d = preset_file_dict("mixamo")
+    text = json.dumps(d, indent=2).replace('"Mixamo characters', '"Mixamo caf\u00e9 characters')
+    p = write_map(tmp_path, text.encode("latin-1"))
+    with pytest.raises(KinectSynthError) as e:
+        load_motion(require_data(*BANDAI_WALK), joint_map=str(p))
+    msg = str(e.value)
+    assert msg.startswith(f"{p}:4: ") and "not UTF-8" in msg and "0xe9" in msg, msg
+    p.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR")  # a binary file given by mistake
+    with pytest.raises(KinectSynthError, match=re.escape(f"{p}:1: not UTF-8 text: byte 0x89")):
+        load_joint_map(p)

@@ -1,5 +1,8 @@
 """Retargeting engine takes onto other armatures: Bandai round trip, Rigify and Mixamo rigs, detection."""
 
+import json
+import re
+
 import numpy as np
 import pytest
 
@@ -504,3 +507,28 @@ def test_bone_map_copies():
     with pytest.raises(KinectSynthError, match="copied bone must be a mapped bone"):
         retarget(take("cmu").slice(0, 3), mixamo_rig(), {"mixamorig:Hips": "root"},
                  copies={"mixamorig:LeftHand": "mixamorig:LeftForeArm"})
+
+
+# --- a user's bone map file: every mistake named with the file and the field ---------------------------------
+
+def preset_file_dict(name):
+    """A real bone map preset file's JSON, as a user would copy it to start a map of their own."""
+    from kinect_synth_addon.core.jointmap import preset_path
+
+    return json.loads(preset_path(name, "target").read_text(encoding="utf-8"))
+
+
+def write_map(tmp_path, content, name="my_rig.json"):
+    p = tmp_path / name
+    p.write_bytes(content if isinstance(content, bytes) else json.dumps(content, indent=2).encode("utf-8"))
+    return p
+
+
+def test_bone_map_file_with_a_byte_order_mark_loads(tmp_path):
+    p = write_map(tmp_path, b"\xef\xbb\xbf" + json.dumps(preset_file_dict("mixamo")).encode("utf-8"))
+    bm, ref = load_bone_map(p), load_bone_map("mixamo")
+    assert (bm.bones, bm.copies, bm.prefixes) == (ref.bones, ref.copies, ref.prefixes)
+    assert bm.resolve(mixamo_rig().names) == ref.resolve(mixamo_rig().names)
+    p = write_map(tmp_path, json.dumps(preset_file_dict("mixamo")).replace("Mixamo", "Mixam\u00f6").encode("latin-1"))
+    with pytest.raises(KinectSynthError, match=re.escape(f"{p}:") + r"\d+: not UTF-8 text: byte 0xf6"):
+        load_bone_map(p)

@@ -44,6 +44,7 @@ from the source's full forward kinematics.
 
 from __future__ import annotations
 
+import codecs
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -200,11 +201,29 @@ class JointMap:
         return out
 
 
-def _read_json(path: Path) -> dict:
+def _read_json(path: Path):
+    """The JSON value of a map file: UTF-8 text, a leading byte-order mark allowed.
+
+    Only reads; :meth:`JointMap.from_dict` / :meth:`BoneMap.from_dict` check
+    what the value holds.
+    """
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        raw = path.read_bytes()
     except OSError as e:
         raise JointMapError(f"{path}: cannot read: {e.strerror or e}") from None
+    if raw.startswith(codecs.BOM_UTF8):  # what Windows editors write: "utf-8-sig"
+        raw = raw[len(codecs.BOM_UTF8):]
+    elif raw.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        raise MotionFileError(path, "UTF-16 text; save the map file as UTF-8", 1)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise MotionFileError(path, f"not UTF-8 text: byte 0x{raw[e.start]:02x} cannot be decoded (binary data, or "
+                                    f"text in another encoding such as Latin-1; save the map file as UTF-8)",
+                              line) from None
+    try:
+        return json.loads(text)
     except json.JSONDecodeError as e:
         raise MotionFileError(path, f"not valid JSON: {e.msg}", e.lineno) from None
 
