@@ -309,3 +309,69 @@ def test_joint_map_file_not_utf8_names_the_file_and_line(tmp_path):
     p.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR")  # a binary file given by mistake
     with pytest.raises(KinectSynthError, match=re.escape(f"{p}:1: not UTF-8 text: byte 0x89")):
         load_joint_map(p)
+
+
+def bandai_with(change):
+    d = preset_file_dict("bandai")
+    change(d)
+    return d
+
+
+def _set(*keys, value):
+    def change(d):
+        for k in keys[:-1]:
+            d = d[k]
+        d[keys[-1]] = value
+    return change
+
+
+BAD_JOINT_MAPS = [  # (a map file's contents, what the error says after "<file>: ")
+    ([1, 2, 3], "a joint map is a JSON object ({\"name\": ..., \"joints\": {engine joint: source joint}, ...}), "
+                "got [1, 2, 3]"),
+    ("bandai", "a joint map is a JSON object"),
+    (bandai_with(_set("joints", "head", value=5)), "'joints'.'head' must be a bone name (a string) or null, got 5"),
+    (bandai_with(_set("joints", "head", value=["Head"])),
+     "'joints'.'head' must be a bone name (a string) or null, got [\"Head\"]"),
+    (bandai_with(_set("joints", value=["Hips"])), "a joint map needs a 'joints' object (engine joint -> source joint), "
+                                                 "got [\"Hips\"]"),
+    (bandai_with(_set("up", value=5)), "'up' must be an axis (+X, -X, +Y, -Y, +Z, -Z), got 5"),
+    (bandai_with(_set("forward", value="+Y")), "'up' '+Y' and 'forward' '+Y' must be perpendicular"),
+    (bandai_with(_set("rest", "Hips", "x", value=5)), "'rest'.'Hips'.'x' must be an axis (+X, -X, +Y, -Y, +Z, -Z), "
+                                                      "got 5"),
+    (bandai_with(_set("rest", "Hips", value="x")), "'rest'.'Hips' must be an object giving where the joint's axes"),
+    (bandai_with(_set("rest", value=["Hips"])), "'rest' must be \"tpose\" or an object of per-joint axes"),
+    (bandai_with(_set("spread", value=5)), "'spread' must be a list of engine joints, got 5"),
+    (bandai_with(_set("spread", value=["lowerback", 7])), "'spread' lists 7, which is not an engine joint"),
+    (bandai_with(_set("spread", value="thorax")), "'spread' joint 'thorax' must be an engine joint without a source "
+                                                  "joint (it has 'Chest')"),
+    # the left thigh given the right one's name: both legs would hang from one hip
+    (bandai_with(_set("joints", "lfemur", value="UpperLeg_R")),
+     "'joints': 'UpperLeg_R' is given for both 'lfemur' and 'rfemur'; a source joint drives one engine joint"),
+    (bandai_with(_set("units", value="furlongs")), "'units' must be \"auto\" or one of m, cm, mm, inch, cmu, "
+                                                   "got \"furlongs\""),
+    (bandai_with(_set("name", value=5)), "'name' must be a string, got 5"),
+    (preset_file_dict("mixamo", "target"), "this is a bone map for a character (kind \"target\"), not a joint map"),
+]
+
+
+@pytest.mark.parametrize("content,problem", BAD_JOINT_MAPS, ids=range(len(BAD_JOINT_MAPS)))
+def test_bad_joint_map_file_names_the_file_and_the_field(tmp_path, content, problem):
+    """A copied preset with one mistake: the error names the user's file (not the map's "name", not the motion
+    file) and the field, when the motion is loaded, before its BVH is read."""
+    p = write_map(tmp_path, content)
+    with pytest.raises(KinectSynthError) as e:
+        load_motion(require_data(*BANDAI_WALK), joint_map=str(p))
+    assert str(e.value).startswith(f"{p}: {problem}"), str(e.value)
+    with pytest.raises(JointMapError, match=re.escape(f"{p}: {problem}")):
+        load_joint_map(p)
+
+
+def test_joint_map_spread_may_be_one_joint(tmp_path):
+    """"spread": "upperneck" is that one joint (it was read as its letters: "spread joint 'u'")."""
+    d = preset_file_dict("mixamo")
+    one = load_joint_map(write_map(tmp_path, dict(d, spread="upperneck"), "one.json"))
+    listed = load_joint_map(write_map(tmp_path, dict(d, spread=["upperneck"]), "listed.json"))
+    assert one.spread == listed.spread == ("upperneck",)
+    _, renamed = _renamed_cmu(tmp_path, MIXAMO_NAMES)
+    np.testing.assert_array_equal(load_motion(renamed, joint_map=str(tmp_path / "one.json")).rotvecs,
+                                  load_motion(renamed, joint_map=str(tmp_path / "listed.json")).rotvecs)

@@ -72,12 +72,27 @@ class JointMapError(KinectSynthError):
     """A joint map or bone map that cannot be used (bad preset, missing joints)."""
 
 
-def axis_vector(label: str) -> np.ndarray:
-    key = label.strip().upper()
+def _shown(value) -> str:
+    """A value from a map file as the user wrote it (JSON), shortened: for "..., got <value>"."""
+    try:
+        text = json.dumps(value, ensure_ascii=False)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _field(*keys) -> str:
+    """A place in a map file: ``'joints'.'head'``."""
+    return ".".join(repr(k) for k in keys)
+
+
+def axis_vector(label: str, what: str = "an axis label") -> np.ndarray:
+    """``"+Y"`` (or ``"y"``, ``"-z"``) as a unit vector; ``what`` names the value in the error."""
+    key = label.strip().upper() if isinstance(label, str) else None
     if key in ("X", "Y", "Z"):
         key = "+" + key
     if key not in _AXES:
-        raise JointMapError(f"unknown axis {label!r}: one of {', '.join(_AXES)}")
+        raise JointMapError(f"{what} must be an axis ({', '.join(_AXES)}), got {_shown(label)}")
     return np.array(_AXES[key], dtype=np.float64)
 
 
@@ -98,16 +113,21 @@ def world_to_engine(up: str, forward: str) -> np.ndarray:
     return eng @ src.T
 
 
-def axes_rotation(spec: dict, where: str = "") -> np.ndarray:
-    """A rotation from where two (or three) of its local axes point: {"x": "+Y", "y": "-X"}."""
+def axes_rotation(spec: dict, where: str = "rest axes") -> np.ndarray:
+    """A rotation from where two (or three) of its local axes point: {"x": "+Y", "y": "-X"}.
+
+    ``where`` names the spec in errors (``<file>: 'rest'.'Hips'``).
+    """
+    if not isinstance(spec, dict):
+        raise JointMapError(f"{where} must be an object giving where the joint's axes point in the T-pose, "
+                            f'such as {{"x": "+Y", "y": "-X"}}, got {_shown(spec)}')
     cols = {}
     for k, v in spec.items():
-        k = k.lower()
-        if k not in ("x", "y", "z"):
-            raise JointMapError(f"{where}: rest axes are given as x/y/z, got {k!r}")
-        cols["xyz".index(k)] = axis_vector(v)
+        if str(k).lower() not in ("x", "y", "z"):
+            raise JointMapError(f"{where}: the axes are x, y and z, got {k!r}")
+        cols["xyz".index(str(k).lower())] = axis_vector(v, f"{where}.{k!r}")
     if len(cols) < 2:
-        raise JointMapError(f"{where}: give at least two rest axes")
+        raise JointMapError(f"{where}: give at least two axes (x, y, z), got {_shown(spec)}")
     M = np.zeros((3, 3))
     for i, v in cols.items():
         M[:, i] = v
@@ -151,24 +171,82 @@ class JointMap:
     up: str = "+Y"
     forward: str = "+Z"
     units: str = "auto"
-    rest: dict = field(default_factory=dict)  # source joint -> (3, 3) T-pose rotation relative to the BVH rest
-    spread: tuple = ()
+    # source joint -> (3, 3) T-pose rotation relative to the BVH rest; given as axes ({"x": "+Y", "y": "-X"}, as
+    # in a file) or as matrices, or "tpose" for none
+    rest: dict = field(default_factory=dict)
+    spread: tuple = ()  # a list, or one engine joint's name
     description: str = ""
-    path: str = ""
+    path: str = ""  # the file it was read from ("" for a map built in code)
 
     def __post_init__(self):
+        self._check()
+
+    @property
+    def where(self) -> str:
+        """What an error about this map's contents starts with: its file, else its name."""
+        return self.path or f"joint map {self.name!r}"
+
+    def _check(self):
+        """Every check of a map's fields (a map file's or one built in code): each error names the map's
+        file (else its name), the field and what is wrong, before any motion file is touched."""
+        from .bvh import UNIT_SCALES
+
+        w = self.where
+        for key in ("name", "description"):
+            if not isinstance(getattr(self, key), str):
+                raise JointMapError(f"{w}: {key!r} must be a string, got {_shown(getattr(self, key))}")
+        if not isinstance(self.joints, dict):
+            raise JointMapError(f"{w}: a joint map needs a 'joints' object (engine joint -> source joint), "
+                                f"got {_shown(self.joints)}")
         unknown = [j for j in self.joints if j not in JOINT_INDEX]
         if unknown:
-            raise JointMapError(f"joint map {self.name!r}: unknown engine joints {', '.join(unknown)}; "
+            raise JointMapError(f"{w}: 'joints': unknown engine joints {', '.join(map(repr, unknown))}; "
                                 f"engine joints are {', '.join(JOINTS)}")
+        driven = {}  # source joint -> the engine joint it drives
+        for j in JOINTS:
+            s = self.joints.get(j)
+            if s is None:
+                continue
+            if not isinstance(s, str) or not s:
+                raise JointMapError(f"{w}: {_field('joints', j)} must be a bone name (a string) or null, "
+                                    f"got {_shown(s)}")
+            if s in driven:  # its two engine joints would sit on one point: the second is null (placed on the bone)
+                raise JointMapError(f"{w}: 'joints': {s!r} is given for both {driven[s]!r} and {j!r}; a source joint "
+                                    f"drives one engine joint (give the other null)")
+            driven[s] = j
         if not self.joints.get("root"):
-            raise JointMapError(f"joint map {self.name!r}: the engine root must have a source joint")
+            raise JointMapError(f"{w}: the engine root must have a source joint ('joints'.'root')")
         self.joints = {j: self.joints.get(j) for j in JOINTS}
-        for j in self.spread:
-            if j not in JOINT_INDEX or self.joints[j]:
-                raise JointMapError(f"joint map {self.name!r}: spread joint {j!r} must be an engine joint without a "
-                                    f"source joint")
-        world_to_engine(self.up, self.forward)  # validates
+        up = axis_vector(self.up, f"{w}: 'up'")
+        forward = axis_vector(self.forward, f"{w}: 'forward'")
+        if abs(up @ forward) > 1e-9:
+            raise JointMapError(f"{w}: 'up' {self.up!r} and 'forward' {self.forward!r} must be perpendicular")
+        if not (isinstance(self.units, str) and (self.units == "auto" or self.units in UNIT_SCALES)):
+            raise JointMapError(f"{w}: 'units' must be \"auto\" or one of {', '.join(UNIT_SCALES)}, "
+                                f"got {_shown(self.units)}")
+        spread = (self.spread,) if isinstance(self.spread, str) else self.spread
+        if not isinstance(spread, (list, tuple)):
+            raise JointMapError(f"{w}: 'spread' must be a list of engine joints, got {_shown(self.spread)}")
+        for j in spread:
+            if not isinstance(j, str) or j not in JOINT_INDEX:
+                raise JointMapError(f"{w}: 'spread' lists {_shown(j)}, which is not an engine joint; engine joints "
+                                    f"are {', '.join(JOINTS)}")
+            if self.joints[j]:
+                raise JointMapError(f"{w}: 'spread' joint {j!r} must be an engine joint without a source joint "
+                                    f"(it has {self.joints[j]!r})")
+        self.spread = tuple(spread)
+        rest = {} if isinstance(self.rest, str) and self.rest == "tpose" else self.rest
+        if not isinstance(rest, dict):
+            raise JointMapError(f"{w}: 'rest' must be \"tpose\" or an object of per-joint axes "
+                                f'(source joint -> {{"x": "+Y", "y": "-X"}}), got {_shown(self.rest)}')
+        self.rest = {}
+        for s, R in rest.items():
+            if isinstance(R, np.ndarray):
+                if R.shape != (3, 3) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6):
+                    raise JointMapError(f"{w}: {_field('rest', s)} must be a (3, 3) rotation matrix")
+                self.rest[s] = np.asarray(R, dtype=np.float64)
+            else:
+                self.rest[s] = axes_rotation(R, f"{w}: {_field('rest', s)}")
 
     @property
     def source_joints(self) -> list[str]:
@@ -176,19 +254,22 @@ class JointMap:
 
     @classmethod
     def from_dict(cls, d: dict, path: str = "") -> "JointMap":
-        where = path or d.get("name", "joint map")
-        if not isinstance(d.get("joints"), dict):
-            raise JointMapError(f"{where}: a joint map needs a 'joints' object (engine joint -> source joint)")
-        rest = {}
-        spec = d.get("rest", "tpose")
-        if isinstance(spec, dict):
-            for src, axes in spec.items():
-                rest[src] = axes_rotation(axes, f"{where}: rest of {src!r}")
-        elif spec != "tpose":
-            raise JointMapError(f"{where}: 'rest' is \"tpose\" or per-joint axes, got {spec!r}")
-        return cls(name=d.get("name") or Path(path).stem, joints=dict(d["joints"]), up=d.get("up", "+Y"),
-                   forward=d.get("forward", "+Z"), units=d.get("units", "auto"), rest=rest,
-                   spread=tuple(d.get("spread", ())), description=d.get("description", ""), path=str(path))
+        """A joint map from its JSON form (a file's contents; ``path`` the file, named in every error)."""
+        path = str(path)
+        if not isinstance(d, dict):
+            raise JointMapError(f"{path or 'joint map'}: a joint map is a JSON object "
+                                f'({{"name": ..., "joints": {{engine joint: source joint}}, ...}}), got {_shown(d)}')
+        kind = d.get("kind", "source")
+        if kind == "target":
+            raise JointMapError(f"{path or 'joint map'}: this is a bone map for a character (kind \"target\"), not a "
+                                f"joint map of a mocap library (kind \"source\")")
+        if kind != "source":
+            raise JointMapError(f"{path or 'joint map'}: 'kind' must be \"source\" for a joint map, got {_shown(kind)}")
+        joints = d.get("joints")
+        return cls(name=d.get("name") or Path(path).stem, joints=dict(joints) if isinstance(joints, dict) else joints,
+                   up=d.get("up", "+Y"), forward=d.get("forward", "+Z"), units=d.get("units", "auto"),
+                   rest=d.get("rest", "tpose"), spread=d.get("spread", ()), description=d.get("description", ""),
+                   path=path)
 
     def to_dict(self) -> dict:
         out = {"name": self.name, "kind": "source", "description": self.description, "up": self.up,
@@ -515,6 +596,8 @@ def load_mapped_bvh(path, joint_map=None, units: str | None = None):
     """Load a BVH of any skeleton through a joint map (auto-detected from its joint names when None)."""
     from .bvh import parse_bvh
 
+    if joint_map is not None:
+        joint_map = load_joint_map(joint_map)  # a bad map file is reported before the BVH is read
     bvh = parse_bvh(path)
     if joint_map is None:
         try:
