@@ -375,3 +375,26 @@ def test_joint_map_spread_may_be_one_joint(tmp_path):
     _, renamed = _renamed_cmu(tmp_path, MIXAMO_NAMES)
     np.testing.assert_array_equal(load_motion(renamed, joint_map=str(tmp_path / "one.json")).rotvecs,
                                   load_motion(renamed, joint_map=str(tmp_path / "listed.json")).rotvecs)
+
+
+AGAINST_THE_FILE = [  # (a mistake only the motion file shows, the error after "<bvh>: joint map 'bandai' (<map>)")
+    # a rest entry for a joint the file lacks (it used to be ignored, and that joint's T-pose with it)
+    (_set("rest", "Tail", value={"x": "+Y", "y": "-X"}),
+     ": 'rest' gives T-pose axes for 'Tail', which this file lacks"),
+    # two names that differ in case only, both the file's right thigh
+    (_set("joints", "lfemur", value="upperleg_r"),
+     ": 'joints' gives 'upperleg_r' for 'lfemur' and 'UpperLeg_R' for 'rfemur', both this file's joint 'UpperLeg_R'; "
+     "a source joint drives one engine joint"),
+    # a joint the file lacks: the map is named by its file too
+    (_set("joints", "head", value="Skull"), " needs joints this file lacks: Skull"),
+]
+
+
+@pytest.mark.parametrize("change,problem", AGAINST_THE_FILE, ids=["rest", "same_joint", "missing"])
+def test_joint_map_against_the_motion_file_names_both_files(tmp_path, change, problem):
+    """What only the motion file can tell: the error names the BVH, the map's file and the joints."""
+    walk = require_data(*BANDAI_WALK)
+    p = write_map(tmp_path, bandai_with(change))
+    with pytest.raises(MotionFileError) as e:
+        load_motion(walk, joint_map=str(p))
+    assert str(e.value) == f"{walk}: joint map 'bandai' ({p}){problem}", str(e.value)

@@ -186,6 +186,11 @@ class JointMap:
         """What an error about this map's contents starts with: its file, else its name."""
         return self.path or f"joint map {self.name!r}"
 
+    @property
+    def label(self) -> str:
+        """The map in an error about a motion file: its name and, when read from one, its file."""
+        return f"{self.name!r} ({self.path})" if self.path else repr(self.name)
+
     def _check(self):
         """Every check of a map's fields (a map file's or one built in code): each error names the map's
         file (else its name), the field and what is wrong, before any motion file is touched."""
@@ -394,23 +399,43 @@ class SourceRig:
 
 
 def _source_index(bvh, jmap: JointMap) -> dict:
+    """Engine joint -> index of its source joint in the parsed BVH.
+
+    The one check of a map against a motion file: every joint the map names
+    (in ``joints`` and in ``rest``) is in the file, and no file joint is
+    matched by two of the map's joints.  Errors name the motion file, the map
+    and its file, and the joints.
+    """
     names = [j.name for j in bvh.joints]
     found = match_names(jmap.source_joints, names)
     missing = [s for s in jmap.source_joints if s not in found]
     if missing:
-        raise MotionFileError(bvh.path, f"joint map {jmap.name!r} needs joints this file lacks: {', '.join(missing)}")
+        raise MotionFileError(bvh.path, f"joint map {jmap.label} needs joints this file lacks: {', '.join(missing)}")
+    rest_missing = [s for s in jmap.rest if s not in match_names(list(jmap.rest), names)]
+    if rest_missing:
+        raise MotionFileError(bvh.path, f"joint map {jmap.label}: 'rest' gives T-pose axes for "
+                                        f"{', '.join(map(repr, rest_missing))}, which this file lacks")
+    engine_of = {}  # file joint -> the engine joint it drives (the map's names may differ in case or prefix)
+    for j, s in jmap.joints.items():
+        if not s:
+            continue
+        other = engine_of.setdefault(found[s], j)
+        if other != j:
+            raise MotionFileError(bvh.path, f"joint map {jmap.label}: 'joints' gives {jmap.joints[other]!r} for "
+                                            f"{other!r} and {s!r} for {j!r}, both this file's joint {found[s]!r}; a "
+                                            f"source joint drives one engine joint")
     by_name = {n: i for i, n in enumerate(names)}
     return {j: by_name[found[s]] for j, s in jmap.joints.items() if s}
 
 
 def _rest_of(bvh, jmap: JointMap) -> np.ndarray:
+    """Each source joint's T-pose rotation (n, 3, 3); the names were checked by :func:`_source_index`."""
     W = np.broadcast_to(np.eye(3), (len(bvh.joints), 3, 3)).copy()
     if jmap.rest:
         found = match_names(list(jmap.rest), [j.name for j in bvh.joints])
         by_name = {j.name: i for i, j in enumerate(bvh.joints)}
         for s, R in jmap.rest.items():
-            if s in found:
-                W[by_name[found[s]]] = R
+            W[by_name[found[s]]] = R
     return W
 
 
