@@ -511,11 +511,11 @@ def test_bone_map_copies():
 
 # --- a user's bone map file: every mistake named with the file and the field ---------------------------------
 
-def preset_file_dict(name):
-    """A real bone map preset file's JSON, as a user would copy it to start a map of their own."""
+def preset_file_dict(name, kind="target"):
+    """A real preset file's JSON, as a user would copy it to start a map of their own."""
     from kinect_synth_addon.core.jointmap import preset_path
 
-    return json.loads(preset_path(name, "target").read_text(encoding="utf-8"))
+    return json.loads(preset_path(name, kind).read_text(encoding="utf-8"))
 
 
 def write_map(tmp_path, content, name="my_rig.json"):
@@ -532,3 +532,55 @@ def test_bone_map_file_with_a_byte_order_mark_loads(tmp_path):
     p = write_map(tmp_path, json.dumps(preset_file_dict("mixamo")).replace("Mixamo", "Mixam\u00f6").encode("latin-1"))
     with pytest.raises(KinectSynthError, match=re.escape(f"{p}:") + r"\d+: not UTF-8 text: byte 0xf6"):
         load_bone_map(p)
+
+
+def mixamo_with(change):
+    d = preset_file_dict("mixamo")
+    change(d)
+    return d
+
+
+def _set(*keys, value):
+    def change(d):
+        for k in keys[:-1]:
+            d = d[k]
+        d[keys[-1]] = value
+    return change
+
+
+BAD_BONE_MAPS = [  # (a bone map file's contents, what the error says after "<file>: ")
+    ([1, 2, 3], "a bone map is a JSON object ({\"name\": ..., \"bones\": {target bone: engine joint}, ...}), "
+                "got [1, 2, 3]"),
+    ("mixamo", "a bone map is a JSON object"),
+    (mixamo_with(_set("bones", "Head", value=["head"])), "'bones'.'Head' must be an engine joint (a string), "
+                                                         "got [\"head\"]"),
+    (mixamo_with(_set("bones", "Head", value=5)), "'bones'.'Head' must be an engine joint (a string), got 5"),
+    (mixamo_with(_set("bones", value=[["Hips", "root"]])), "a bone map needs a 'bones' object (target bone -> "
+                                                           "engine joint), got [[\"Hips\", \"root\"]]"),
+    (mixamo_with(_set("prefixes", value=5)), "'prefixes' must be a list of bone name prefixes tried in order "
+                                             "(such as [\"mixamorig:\", \"\"]; \"\" for the bare names), got 5"),
+    (mixamo_with(_set("prefixes", value=["mixamorig:", None])), "'prefixes' must be a list of bone name prefixes"),
+    (mixamo_with(_set("copies", "LeftHandIndex1", value=["LeftHandMiddle1"])),
+     "'copies'.'LeftHandIndex1' must be a bone name (a string), got [\"LeftHandMiddle1\"]"),
+    (mixamo_with(_set("mirror", value="yes")), "'mirror' must be true or false, got \"yes\""),
+    (mixamo_with(_set("root_bone", value=5)), "'root_bone' must be a bone name (a string) or null, got 5"),
+    (mixamo_with(_set("root_motion", value=["ground"])), "'root_motion' must be one of none, ground, got [\"ground\"]"),
+    (preset_file_dict("bandai", "source"), "this is a joint map for a mocap library (kind \"source\"), not a bone map"),
+]
+
+
+@pytest.mark.parametrize("content,problem", BAD_BONE_MAPS, ids=range(len(BAD_BONE_MAPS)))
+def test_bad_bone_map_file_names_the_file_and_the_field(tmp_path, content, problem):
+    """A copied preset with one mistake: a KinectSynthError naming the user's file and the field."""
+    p = write_map(tmp_path, content)
+    with pytest.raises(JointMapError) as e:
+        load_bone_map(p)
+    assert str(e.value).startswith(f"{p}: {problem}"), str(e.value)
+
+
+def test_bone_map_prefixes_may_be_one_prefix(tmp_path):
+    """"prefixes": "mixamorig:" is that one prefix (it was split into its letters, each tried as a prefix)."""
+    one = load_bone_map(write_map(tmp_path, mixamo_with(_set("prefixes", value="mixamorig:"))))
+    assert one.prefixes == ("mixamorig:",)
+    names = mixamo_rig().names
+    assert one.resolve(names) == load_bone_map("mixamo").resolve(names)

@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import KinectSynthError
-from .jointmap import MAIN_CHILD, PRESET_DIR, JointMapError, _read_json, preset_names, swing
+from .jointmap import MAIN_CHILD, PRESET_DIR, JointMapError, _field, _read_json, _shown, preset_names, swing
 from .naming import (ENGINE_MIRROR, JOINT_INDEX, JOINTS, canonical_bone_name, mirror_bone_name)
 from .rotations import heading_of, matrix_to_quat, yaw_matrix
 
@@ -157,24 +157,58 @@ class BoneMap:
 
     @classmethod
     def from_dict(cls, d: dict, path: str = "") -> "BoneMap":
-        where = path or d.get("name", "bone map")
+        """A bone map from its JSON form (a file's contents; ``path`` the file).
+
+        The one check of a bone map: each error names the file (else the map's name), the field and what is
+        wrong (``<file>: 'bones'.'Head' must be an engine joint (a string), got ["head"]``).
+        """
+        path = str(path)
+        if not isinstance(d, dict):
+            raise JointMapError(f"{path or 'bone map'}: a bone map is a JSON object "
+                                f'({{"name": ..., "bones": {{target bone: engine joint}}, ...}}), got {_shown(d)}')
+        where = path or (f"bone map {d['name']!r}" if d.get("name") else "bone map")
+        kind = d.get("kind", "target")
+        if kind == "source":
+            raise JointMapError(f"{where}: this is a joint map for a mocap library (kind \"source\"), not a bone map "
+                                f"of a character (kind \"target\")")
+        if kind != "target":
+            raise JointMapError(f"{where}: 'kind' must be \"target\" for a bone map, got {_shown(kind)}")
+        name = d.get("name") or Path(path).stem
+        for key, value in (("name", name), ("description", d.get("description", ""))):
+            if not isinstance(value, str):
+                raise JointMapError(f"{where}: {key!r} must be a string, got {_shown(value)}")
         bones = d.get("bones")
         if not isinstance(bones, dict) or not bones:
-            raise JointMapError(f"{where}: a bone map needs a 'bones' object (target bone -> engine joint)")
+            raise JointMapError(f"{where}: a bone map needs a 'bones' object (target bone -> engine joint), "
+                                f"got {_shown(bones)}")
+        for b, j in bones.items():
+            if not isinstance(j, str):
+                raise JointMapError(f"{where}: {_field('bones', b)} must be an engine joint (a string), "
+                                    f"got {_shown(j)}")
+        mirror = d.get("mirror", False)
+        if not isinstance(mirror, bool):
+            raise JointMapError(f"{where}: 'mirror' must be true or false, got {_shown(mirror)}")
         bones = dict(bones)
-        if d.get("mirror"):
+        if mirror:
             for b, j in list(bones.items()):
                 mb, mj = mirror_bone_name(b), ENGINE_MIRROR[j] if j in ENGINE_MIRROR else j
                 if mb != b:
                     bones.setdefault(mb, mj)
         bad = sorted({j for j in bones.values() if j not in JOINT_INDEX})
         if bad:
-            raise JointMapError(f"{where}: unknown engine joints {', '.join(bad)}")
-        copies = d.get("copies") or {}
+            raise JointMapError(f"{where}: 'bones': unknown engine joints {', '.join(map(repr, bad))}; engine joints "
+                                f"are {', '.join(JOINTS)}")
+        copies = d.get("copies")
+        if copies is None:
+            copies = {}
         if not isinstance(copies, dict):
-            raise JointMapError(f"{where}: 'copies' must be an object (bone -> the mapped bone it copies)")
+            raise JointMapError(f"{where}: 'copies' must be an object (bone -> the mapped bone it copies), "
+                                f"got {_shown(copies)}")
+        for c, src in copies.items():
+            if not isinstance(src, str):
+                raise JointMapError(f"{where}: {_field('copies', c)} must be a bone name (a string), got {_shown(src)}")
         copies = dict(copies)
-        if d.get("mirror"):
+        if mirror:
             for c, src in list(copies.items()):
                 mc = mirror_bone_name(c)
                 if mc != c:
@@ -186,14 +220,24 @@ class BoneMap:
                 raise JointMapError(f"{where}: {c!r} copies {src!r}, which is not a mapped bone of 'bones'")
         if "root" not in bones.values():
             raise JointMapError(f"{where}: some bone must follow the engine root")
-        root_motion = str(d.get("root_motion", "none")).lower()
-        if root_motion not in ROOT_MOTION_MODES:
-            raise JointMapError(f"{where}: root_motion must be one of {', '.join(ROOT_MOTION_MODES)}, "
-                                f"not {d.get('root_motion')!r}")
-        if root_motion != "none" and not d.get("root_bone"):
-            raise JointMapError(f"{where}: root_motion {root_motion!r} needs a 'root_bone' (the ground-level bone)")
-        return cls(d.get("name") or Path(path).stem, bones, tuple(d.get("prefixes", [""])), d.get("root_bone"),
-                   d.get("description", ""), root_motion, copies)
+        prefixes = d.get("prefixes", [""])
+        if isinstance(prefixes, str):  # one prefix ("mixamorig:"), not its letters
+            prefixes = [prefixes]
+        if not isinstance(prefixes, list) or not prefixes or not all(isinstance(x, str) for x in prefixes):
+            raise JointMapError(f"{where}: 'prefixes' must be a list of bone name prefixes tried in order "
+                                f'(such as ["mixamorig:", ""]; "" for the bare names), got {_shown(prefixes)}')
+        root_bone = d.get("root_bone")
+        if root_bone is not None and not (isinstance(root_bone, str) and root_bone):
+            raise JointMapError(f"{where}: 'root_bone' must be a bone name (a string) or null, got {_shown(root_bone)}")
+        root_motion = d.get("root_motion")
+        root_motion = "none" if root_motion is None else root_motion
+        if not (isinstance(root_motion, str) and root_motion.lower() in ROOT_MOTION_MODES):
+            raise JointMapError(f"{where}: 'root_motion' must be one of {', '.join(ROOT_MOTION_MODES)}, "
+                                f"got {_shown(d.get('root_motion'))}")
+        root_motion = root_motion.lower()
+        if root_motion != "none" and not root_bone:
+            raise JointMapError(f"{where}: 'root_motion' {root_motion!r} needs a 'root_bone' (the ground-level bone)")
+        return cls(name, bones, tuple(prefixes), root_bone, d.get("description", ""), root_motion, copies)
 
     def resolve_root_bone(self, bone_names) -> str | None:
         """The armature's bone for :attr:`root_bone` (exact, with a prefix, or by canonical name), or None."""
