@@ -21,6 +21,8 @@ failed (or nothing to save), 2 bad arguments.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 import time
 from pathlib import Path
@@ -38,6 +40,60 @@ def smooth_strength(text):
         return check_smooth_strength(text)
     except KinectSynthError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def scene_fps(text):
+    """argparse type: a scene frame rate (1-1000 frames a second)."""
+    try:
+        fps = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 1.0 <= fps <= 1000.0:  # NaN fails too
+        raise argparse.ArgumentTypeError(f"{text}: a frame rate is between 1 and 1000 frames a second")
+    return fps
+
+
+def check_output(path: Path) -> None:
+    """The .blend can be written where asked: checked before any work, so no bake is lost at the end."""
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    if path.is_dir():
+        raise KinectSynthError(f"--output {path}: is a folder; give the .blend file to write")
+    folder = path.resolve().parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise KinectSynthError(f"--output {path}: cannot make the folder {folder}: {e.strerror or e}") from None
+    if not os.access(folder, os.W_OK):
+        raise KinectSynthError(f"--output {path}: the folder {folder} is not writable")
+
+
+@contextlib.contextmanager
+def load_blend(bpy, path: Path, what: str, link: bool):
+    """``with bpy.data.libraries.load(...)`` of a .blend given on the command line, with a clear error."""
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    if not path.is_file():
+        raise KinectSynthError(f"{path}: {what} file does not exist")
+    lib = bpy.data.libraries.load(str(path), link=link)
+    try:
+        data = lib.__enter__()
+    except OSError as e:  # Blender opens the file here
+        raise KinectSynthError(f"{path}: {what} file is not a .blend Blender can open ({e})") from None
+    try:
+        yield data
+    except BaseException:
+        if not lib.__exit__(*sys.exc_info()):
+            raise
+    else:
+        lib.__exit__(None, None, None)
+
+
+def log_warnings(log, tag, warnings, most: int = 10) -> None:
+    for w in warnings[:most]:
+        log(f"{tag}: warning: {w}")
+    if len(warnings) > most:
+        log(f"{tag}: ... and {len(warnings) - most} more warning(s)")
 
 
 def parse(argv):
@@ -60,7 +116,7 @@ def parse(argv):
     ap.add_argument("--joints", default="auto",
                     help="control joints: auto (all 20 for a recording, the paper's six for a mocap clip), "
                          "six, all, or a comma list of Kinect joints")
-    ap.add_argument("--fps", type=float, default=30.0, help="scene frame rate; takes are resampled to it")
+    ap.add_argument("--fps", type=scene_fps, default=30.0, help="scene frame rate; takes are resampled to it")
     ap.add_argument("--noise-cm", type=float, default=0.0, help="stand-in performer: sensor noise (cm)")
     ap.add_argument("--frame-start", type=int, default=1)
     ap.add_argument("--no-smooth", action="store_true",
@@ -93,9 +149,7 @@ def load_target_rig(bpy, args):
     """Link the character's armature from --target-rig and make a library override to key."""
     from kinect_synth_addon.core.errors import KinectSynthError
 
-    if not args.target_rig.is_file():
-        raise KinectSynthError(f"{args.target_rig}: target rig file does not exist")
-    with bpy.data.libraries.load(str(args.target_rig), link=True) as (src, dst):
+    with load_blend(bpy, args.target_rig, "target rig", link=True) as (src, dst):
         dst.objects = [n for n in src.objects if args.target_object in (None, n)]
     arms = [o for o in dst.objects if o is not None and o.type == "ARMATURE"]
     if not arms:
@@ -145,9 +199,7 @@ def load_rig(bpy, args):
 
     if args.rig is None:
         return rig.build_rig(bpy.context)
-    if not args.rig.is_file():
-        raise KinectSynthError(f"{args.rig}: rig file does not exist")
-    with bpy.data.libraries.load(str(args.rig), link=False) as (src, dst):
+    with load_blend(bpy, args.rig, "rig", link=False) as (src, dst):
         dst.objects = list(src.objects)
     arms = [o for o in dst.objects if o is not None and o.type == "ARMATURE"]
     if args.rig_object:
@@ -161,13 +213,20 @@ def load_rig(bpy, args):
 
 
 def run(argv=None) -> int:
+    def log(msg):
+        print(msg, flush=True)
+
+    try:
+        import scipy  # noqa: F401  (the engine's; Blender itself ships only numpy)
+    except ImportError:
+        log("batch_bake: error: scipy cannot be imported in this Python. In Blender, install the Kinect Synth "
+            "extension first (it bundles scipy: README, 'Install in Blender'); or run `python "
+            "scripts/batch_bake.py ...` with the bpy module (`bash scripts/setup.sh` makes ./.venv)")
+        return 1
     try:
         args = parse(script_args(argv))
     except SystemExit as e:
         return 2 if e.code else 0
-
-    def log(msg):
-        print(msg, flush=True)
 
     import bpy
 
@@ -181,6 +240,7 @@ def run(argv=None) -> int:
     scene.render.fps = max(1, int(round(fps)))
     scene.render.fps_base = scene.render.fps / fps
     try:
+        check_output(args.output)
         if args.target_rig is not None:
             from kinect_synth_addon.blender.retarget_bake import plan_target
 
@@ -199,17 +259,19 @@ def run(argv=None) -> int:
         return 1
 
     db = None
-    failed, baked = [], []
+    failed, baked, warned = [], [], []
     t_all = time.perf_counter()
     for i, f in enumerate(files, 1):
         tag = f"[{i}/{len(files)}] {f.name}"
         t0 = time.perf_counter()
         try:
+            pipeline.check_input(f, args.mode)  # before the database: a wrong input is said at once
             needs_db = not (args.mode == "clip" and pipeline.is_mocap(f))
             if needs_db and db is None:
                 log("loading the motion database ...")
                 db = pipeline.load_database(args.db, args.db_cache)
                 log(f"database: {db.summary()}")
+                log_warnings(log, "database", db.meta.get("warnings", []))
             motion = pipeline.take_from_file(f, mode=args.mode, db=db, joints=args.joints, method=args.method,
                                              noise_cm=args.noise_cm, smooth=not args.no_smooth,
                                              smooth_strength=args.smooth_strength, quality=args.quality)
@@ -244,15 +306,20 @@ def run(argv=None) -> int:
         names = " and ".join(repr(r.action.name) for r in results)
         log(f"{tag}: Action {names}, frames {res.frame_start}-{res.frame_end}, "
             f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time)")
+        warnings = motion.meta.get("warnings", [])
+        if warnings:  # e.g. a bad frame: the take holds what came before it
+            warned.append(f)
+            log_warnings(log, tag, warnings)
 
     if baked:
         scene.frame_start = min(r.frame_start for r in baked)
         scene.frame_end = max(r.frame_end for r in baked)
-        args.output.parent.mkdir(parents=True, exist_ok=True)
         bpy.ops.wm.save_as_mainfile(filepath=str(args.output.resolve()), compress=True)
         log(f"saved {args.output} with {len(baked)} Action(s) in {time.perf_counter() - t_all:.1f} s")
     else:
         log("batch_bake: nothing baked, no file written")
+    if warned:
+        log(f"batch_bake: {len(warned)} take(s) baked with warnings (see above): " + ", ".join(f.name for f in warned))
     if failed:
         log(f"batch_bake: {len(failed)} of {len(files)} input(s) failed: " + ", ".join(f.name for f, _ in failed))
         return 1

@@ -244,3 +244,31 @@ def test_the_panels_bake_synthesizes_in_a_worker_thread(addon, default_db):
     bpy.data.objects.remove(obj)
     with pytest.raises(KinectSynthError, match=f"{name}.*removed"):
         operators.bake_finish(req, motion)
+
+
+def test_the_panels_bake_keeps_a_take_with_a_bad_frame_and_warns(addon, default_db, tmp_path, capfd):
+    """A recording with a bad line bakes what came before it; the report is a warning naming the line."""
+    from kinect_synth_addon.blender import pipeline, prefs
+    from kinect_synth_addon.sources.ksynth_format import save_recording
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    bpy = addon
+    good = load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt"))
+    lines = save_recording(good, tmp_path / "take.csv").read_text().splitlines(keepends=True)
+    first = next(i for i, s in enumerate(lines) if s[:1].isdigit())
+    lines[first + 60] = "0.5,oops\n"  # frame 61 of 545
+    bad = tmp_path / "take_bad.csv"
+    bad.write_text("".join(lines))
+    scene = bpy.context.scene
+    bpy.ops.ksynth.add_rig()
+    s = scene.kinect_synth
+    s.source_path, s.bake_quality, s.action_name = str(bad), "DRAFT", "kept"
+    pipeline.keep_database(default_db, prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context))
+    capfd.readouterr()
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    out = capfd.readouterr()
+    assert f"take_bad.csv:{first + 61}:" in out.out + out.err and "kept the 60 frames" in out.out + out.err
+    action = bpy.data.actions["kept"]
+    kept_s = good.timestamps[59] - good.timestamps[0]  # 60 frames of a 7.5 fps recording, at the scene's rate
+    fps = scene.render.fps / scene.render.fps_base
+    assert abs((action.frame_range[1] - action.frame_range[0]) / fps - kept_s) < 2.0 / fps

@@ -149,3 +149,84 @@ def test_a_draft_bake_solves_the_take_once(tmp_path):
     assert not np.allclose(final.rotvecs, draft.rotvecs, atol=1e-3)
     with pytest.raises(KinectSynthError, match="bake quality 'best': choose from final, draft"):
         pipeline.take_from_file(src, db=db, quality="best")
+
+
+def test_a_bad_frame_keeps_the_take_before_it(tmp_path):
+    """A recording with a bad line in the middle bakes the frames before it, and says so (the file and
+    line, in the take's warnings and in the batch's log); a take with nothing to keep is still an error."""
+    from kinect_synth_addon.blender import pipeline
+    from kinect_synth_addon.core.errors import KinectSynthError
+    from kinect_synth_addon.sources.recordings import load_recording
+    from kinect_synth_addon.sources.ksynth_format import save_recording
+
+    from engine_data import hdm05_files
+
+    good = load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt"))
+    rec = save_recording(good, tmp_path / "take.csv")
+    lines = rec.read_text().splitlines(keepends=True)
+    first = next(i for i, s in enumerate(lines) if s[:1].isdigit())  # the first frame's line
+    bad_line = first + 101  # frame 101 (lines count from 1)
+    lines[bad_line - 1] = lines[bad_line - 1].replace(",", ",abc,", 1)
+    bad = tmp_path / "take_bad.csv"
+    bad.write_text("".join(lines))
+    with pytest.raises(KinectSynthError, match=f"take_bad.csv:{bad_line}:"):
+        load_recording(bad)  # the reader alone refuses it ...
+    seq = pipeline.load_signal(bad)  # ... the bake keeps the 100 frames before it, on the 30 fps timeline
+    kept = good.timestamps[99] - good.timestamps[0]
+    assert abs(seq.timestamps[-1] - seq.timestamps[0] - kept) < 1 / 30 + 1e-9
+    assert any(f"take_bad.csv:{bad_line}:" in w and "kept the 100 frames" in w for w in seq.meta["warnings"])
+
+    untracked = tmp_path / "untracked.csv"
+    nan = good.positions.copy()
+    nan[:] = np.nan
+    from kinect_synth_addon.core.signal import SkeletonSequence
+
+    save_recording(SkeletonSequence(good.timestamps[:20], nan[:20], np.zeros((20, nan.shape[1])), good.joint_names,
+                                    "", good.fps, {}), untracked)
+    with pytest.raises(KinectSynthError, match="untracked.csv: no joint is tracked in any of its 20 frames"):
+        pipeline.load_signal(untracked)
+
+    db_src = hdm05_files(("bd",), per_pattern=1)
+    out = tmp_path / "out.blend"
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(bad), str(untracked),
+                        "--output", str(out), "--db", *map(str, db_src), "--db-cache", str(tmp_path / "cache"),
+                        "--quality", "draft"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 1, log  # the untracked take failed
+    assert "[1/2] take_bad.csv: Action 'take_bad', frames 1-" in log
+    assert f"[1/2] take_bad.csv: warning: {bad}:{bad_line}:" in log
+    assert "1 take(s) baked with warnings (see above): take_bad.csv" in log
+    assert "[2/2] untracked.csv: FAILED" in log and "no joint is tracked" in log
+    assert out.is_file()
+
+
+def test_batch_bake_checks_its_arguments_before_any_work(tmp_path):
+    """A frame rate out of range, an output that cannot be written, a rig that is not a .blend and a
+    recording in clip mode are each said at once: no database is loaded, nothing is written."""
+    rec = require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    env = dict(os.environ, HOME=str(tmp_path))
+
+    def run(*args):
+        r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(rec), *args],
+                           capture_output=True, text=True, env=env, timeout=300)
+        return r.returncode, r.stdout + r.stderr
+
+    out = str(tmp_path / "o.blend")
+    for fps in ("0", "nan", "5000"):
+        rc, log = run("--output", out, "--fps", fps)
+        assert rc == 2 and f"argument --fps: {fps}: a frame rate is between 1 and 1000" in log, log
+    (tmp_path / "file").write_text("not a folder")
+    rc, log = run("--output", str(tmp_path / "file" / "o.blend"))
+    assert rc == 1 and "--output" in log and "cannot make the folder" in log and "database" not in log, log
+    rc, log = run("--output", str(tmp_path))
+    assert rc == 1 and "is a folder; give the .blend file to write" in log, log
+    junk = tmp_path / "rig.blend"
+    junk.write_text("not a blend file")
+    for opt, what in (("--rig", "rig"), ("--target-rig", "target rig")):
+        rc, log = run("--output", out, opt, str(junk))
+        assert rc == 1 and f"{junk}: {what} file is not a .blend Blender can open" in log, log
+        assert "Traceback" not in log
+    rc, log = run("--output", out, "--mode", "clip")
+    assert rc == 1 and "mode 'clip' needs a mocap clip" in log and "database" not in log, log
+    assert not (tmp_path / "o.blend").exists()

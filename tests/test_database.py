@@ -169,3 +169,12 @@ def test_default_database_loads(default_db):
     db = default_db
     assert db.n_clips > 200 and len(db) > 10000
     assert not db.meta["warnings"]
+
+
+def test_no_readable_file_says_why(files, tmp_path):
+    (tmp_path / "HDM_bd.asf").write_bytes((files[0].parent / "HDM_bd.asf").read_bytes())
+    bad = tmp_path / "HDM_bd_broken_001_120.amc"
+    bad.write_text(":FULLY-SPECIFIED\n:DEGREES\n1\nroot 1 2 3 4 5 6\nnosuchbone 1 2 3\n")
+    with pytest.raises(KinectSynthError, match=r"none of the 1 motion file\(s\) .* could be read: .*"
+                                               r"HDM_bd_broken_001_120.amc:5"):
+        MotionDatabase.build([tmp_path])

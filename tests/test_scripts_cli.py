@@ -23,9 +23,10 @@ exec(code, {"__file__": path, "__name__": "__main__"})
 """
 
 
-def as_blender(script, *args, cwd):
-    return subprocess.run([sys.executable, "-c", AS_BLENDER, str(ROOT / "scripts" / script), *args],
-                          capture_output=True, text=True, cwd=cwd, timeout=120)
+def as_blender(script, *args, cwd, without=()):
+    hide = "".join(f"sys.modules[{m!r}] = None\n" for m in without)  # a module this Python lacks
+    return subprocess.run([sys.executable, "-c", "import sys\n" + hide + AS_BLENDER, str(ROOT / "scripts" / script),
+                           *args], capture_output=True, text=True, cwd=cwd, timeout=120)
 
 
 @pytest.mark.parametrize("script, option", [("batch_bake.py", "--target-rig"), ("make_sample_rig.py", "--no-body"),
@@ -42,6 +43,17 @@ def test_batch_bake_ignores_blenders_own_arguments(tmp_path):
     assert r.returncode == 2
     assert "the following arguments are required: --output" in r.stderr
     assert "--background" not in r.stderr and "Traceback" not in r.stderr
+
+
+def test_batch_bake_in_a_blender_without_scipy_says_what_to_do(tmp_path):
+    # Blender bundles numpy, not scipy: the extension's wheels bring it
+    rec = tmp_path / "take.txt"
+    rec.write_text("1 2 3\n")
+    r = as_blender("batch_bake.py", "--input", str(rec), "--output", str(tmp_path / "o.blend"), cwd=tmp_path,
+                   without=("scipy",))
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "scipy cannot be imported" in r.stdout and "install the Kinect Synth extension" in r.stdout
+    assert "Traceback" not in r.stderr
 
 
 def test_a_call_from_python_passes_its_arguments_as_they_are():

@@ -207,7 +207,7 @@ class KSYNTH_OT_build_database(_JobOperator, bpy.types.Operator):
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         DB_JOB.db, DB_JOB.progress, DB_JOB.message = db, 1.0, db.summary()
-        self.report({"INFO"}, f"database: {db.summary()}")
+        self.report(*_with_warnings(f"database: {db.summary()}", db.meta.get("warnings", [])))
         return {"FINISHED"}
 
     def invoke(self, context, event):
@@ -223,7 +223,8 @@ class KSYNTH_OT_build_database(_JobOperator, bpy.types.Operator):
         return self._begin_modal(context)
 
     def finish(self, context):
-        self.report({"INFO"}, f"database: {DB_JOB.message}")
+        warnings = DB_JOB.db.meta.get("warnings", []) if DB_JOB.db is not None else []
+        self.report(*_with_warnings(f"database: {DB_JOB.message}", warnings))
         return {"FINISHED"}
 
 
@@ -233,6 +234,14 @@ class KSYNTH_OT_cancel_database(_CancelJob, bpy.types.Operator):
     bl_idname = "ksynth.cancel_database"
     bl_label = "Cancel"
     job = DB_JOB
+
+
+def _with_warnings(msg: str, warnings) -> tuple:
+    """A report's (level, text): a warning with the first of them and how many more, else info."""
+    if not warnings:
+        return {"INFO"}, msg
+    more = f" (and {len(warnings) - 1} more warning(s))" if len(warnings) > 1 else ""
+    return {"WARNING"}, f"{msg}; warning: {warnings[0]}{more}"
 
 
 def _database(context, settings, progress=None):
@@ -306,10 +315,11 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
     def poll(cls, context):
         return not BAKE_JOB.running
 
-    def _report_done(self, results):
+    def _report_done(self, results, motion):
         res = results[-1]
         names = " and ".join(repr(r.action.name) for r in results)
-        self.report({"INFO"}, f"baked {names}: frames {res.frame_start}-{res.frame_end}, {res.n_curves} curves")
+        msg = f"baked {names}: frames {res.frame_start}-{res.frame_end}, {res.n_curves} curves"
+        self.report(*_with_warnings(msg, motion.meta.get("warnings", [])))
         return {"FINISHED"}
 
     def execute(self, context):  # synchronous (scripts, background)
@@ -324,7 +334,7 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
             return {"CANCELLED"}
         finally:
             wm.progress_end()
-        return self._report_done(results)
+        return self._report_done(results, motion)
 
     def invoke(self, context, event):
         if context.window is None or bpy.app.background:
@@ -348,7 +358,7 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
         except KinectSynthError as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
-        return self._report_done(results)
+        return self._report_done(results, BAKE_JOB.result)
 
 
 class KSYNTH_OT_cancel_bake(_CancelJob, bpy.types.Operator):

@@ -93,7 +93,11 @@ def performer_signal(motion, noise_cm: float = 0.0, dropout: float = 0.0, seed: 
 
 
 def load_signal(path, noise_cm: float = 0.0, dropout: float = 0.0, seed: int = 0):
-    """A sensor-like signal from any input: a recording, or a mocap clip as stand-in performer."""
+    """A sensor-like signal from any input: a recording, or a mocap clip as stand-in performer.
+
+    A recording with a bad frame keeps the frames before it (what the sensor recorded is not
+    lost); the problem is in ``meta["warnings"]``, with every other warning of the reader.  No
+    frame before it, or no joint tracked in any frame, is an error naming the file."""
     path = Path(path)
     if not path.is_file():
         raise KinectSynthError(f"{path}: no such file")
@@ -101,11 +105,31 @@ def load_signal(path, noise_cm: float = 0.0, dropout: float = 0.0, seed: int = 0
         from ..core.motion import load_motion
 
         return performer_signal(load_motion(path), noise_cm=noise_cm, dropout=dropout, seed=seed)
-    from ..core.control import resample_signal
-    from ..sources.recordings import load_recording
+    import numpy as np
 
+    from ..core.control import resample_signal
+    from ..sources.recordings import RecordingError, load_recording
+
+    seq = load_recording(path, on_error="keep")
+    if len(seq) == 0:  # nothing to keep: the reader's own error (file:line: problem)
+        load_recording(path)
+        raise RecordingError(path, "no frame could be read")
+    if not np.any(np.asarray(seq.confidence) > 0):
+        raise RecordingError(path, f"no joint is tracked in any of its {len(seq)} frames: nothing to synthesize from")
     # a recording's own timing (skipped frames, 15 fps sensors) onto the engine's 30 fps timeline
-    return resample_signal(load_recording(path), 30.0)
+    return resample_signal(seq, 30.0)
+
+
+def check_input(path, mode: str = "auto") -> Path:
+    """An input's checks that need no database: the file is there, the mode is known and fits it."""
+    path = Path(path)
+    if mode not in MODES:
+        raise KinectSynthError(f"unknown mode {mode!r}; choose from {', '.join(MODES)}")
+    if not path.is_file():
+        raise KinectSynthError(f"{path}: no such file")
+    if mode == "clip" and not is_mocap(path):
+        raise KinectSynthError(f"{path}: mode 'clip' needs a mocap clip (.bvh or .amc)")
+    return path
 
 
 def make_synthesizer(db, joints="auto", method: str = "local", performer=None, **options):
@@ -155,16 +179,10 @@ def take_from_file(path, mode: str = "auto", db=None, joints="auto", method: str
     """
     from ..core.synthesis import bake_quality_options, check_smooth_strength
 
-    path = Path(path)
+    path = check_input(path, mode)
     smooth_strength = check_smooth_strength(smooth_strength)
     options = bake_quality_options(quality)
-    if mode not in MODES:
-        raise KinectSynthError(f"unknown mode {mode!r}; choose from {', '.join(MODES)}")
-    if not path.is_file():
-        raise KinectSynthError(f"{path}: no such file")
     if mode == "clip":
-        if not is_mocap(path):
-            raise KinectSynthError(f"{path}: mode 'clip' needs a mocap clip (.bvh or .amc)")
         from ..core.motion import load_motion
 
         m = load_motion(path)
@@ -185,4 +203,5 @@ def take_from_file(path, mode: str = "auto", db=None, joints="auto", method: str
     m = synth.run(seq, progress=progress, cancel=cancel, smooth=smooth)
     m.name = path.stem
     m.source = str(path)
+    m.meta["warnings"] = list(seq.meta.get("warnings", []))  # the reader's (a bad frame, a truncated tail)
     return m

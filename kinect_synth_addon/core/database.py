@@ -299,6 +299,10 @@ class MotionDatabase:
                 warnings.append(str(e))
             if progress:
                 progress(0.6 * (i + 1) / len(files), f"loaded {i + 1}/{len(files)}: {p.name}")
+        if not motions:
+            more = f" (and {len(warnings) - 1} more)" if len(warnings) > 1 else ""
+            raise KinectSynthError(f"none of the {len(files)} motion file(s) in the database sources could be "
+                                   f"read: {warnings[0]}{more}")
         db = cls.from_motions(motions, fps=fps, progress=progress, cancel=cancel)
         db.meta.update({
             "warnings": warnings,
