@@ -345,6 +345,8 @@ def _bad_cases(lines):
         "frame time must be a positive number", None
     yield "nan_frame_time", "\n".join(lines[:mi + 2] + ["Frame Time: nan"] + lines[mi + 3:]), mi + 3, \
         "frame time must be a positive number", None
+    yield "absurd_frame_time", "\n".join(lines[:mi + 2] + ["Frame Time: 1e300"] + lines[mi + 3:]), mi + 3, \
+        "frame time 1e300 s is not a frame rate between 0.1 and 10000 fps", None
     yield "no_frame_time", "\n".join(lines[:mi + 2]), mi + 2, "lacks 'Frames:' or 'Frame Time:'", None
     k = next(i for i, l in enumerate(lines) if "CHANNELS 3" in l)
     yield "fractional_channel_count", "\n".join(lines[:k] + [lines[k].replace("CHANNELS 3", "CHANNELS 2.5")]
@@ -367,7 +369,7 @@ def _bad_cases(lines):
 
 CASE_NAMES = ["fewer_frames", "cut_mid_frame", "cut_mid_hierarchy", "missing_value", "extra_value", "non_numeric",
               "nan_value", "missing_motion", "frames_not_a_number", "zero_frames", "negative_frames",
-              "zero_frame_time", "nan_frame_time", "no_frame_time", "fractional_channel_count", "unknown_channel",
+              "zero_frame_time", "nan_frame_time", "absurd_frame_time", "no_frame_time", "fractional_channel_count", "unknown_channel",
               "non_numeric_offset", "duplicate_joint", "second_root", "empty", "text_garbage", "no_root"]
 
 

@@ -131,6 +131,20 @@ def test_resample_signal_keeps_real_timing():
     bad = SkeletonSequence(np.array([0.0, 0.1, 0.1]), np.zeros((3, 20, 3)), np.ones((3, 20)), source="x.csv")
     with pytest.raises(KinectSynthError, match="x.csv.*frame 2"):
         resample_signal(bad)
+    # a clock that jumps by years (a bad timestamp, not a pause) ends the take there: the frames before
+    # it are kept, with a warning naming the frame, and no array the size of the jump is made
+    ts = seq.timestamps.copy()
+    ts[300:] += 1e12
+    jump = resample_signal(SkeletonSequence(ts, seq.positions, seq.confidence, seq.joint_names, "y.txt", seq.fps,
+                                            {"warnings": []}), 30.0)
+    assert abs(jump.timestamps[-1] - seq.timestamps[299]) < 1 / 30 and len(jump) < len(out)
+    assert jump.meta["warnings"] == [f"y.txt: frame 300: the clock jumps {ts[300] - ts[299]:.4g} s (more than "
+                                     f"3600 s: a bad timestamp); kept the 300 frames before it"]
+    np.testing.assert_array_equal(jump.positions, out.positions[:len(jump)])
+    # hours between frames, each jump under the limit, add up to more frames than any take holds
+    long = SkeletonSequence(np.arange(1000) * 3000.0, np.zeros((1000, 20, 3)), np.ones((1000, 20)), source="z.csv")
+    with pytest.raises(KinectSynthError, match="z.csv: 2.997e\\+06 s of recording is more than 10000000 frames"):
+        resample_signal(long, 30.0)
 
 
 def test_virtual_markers_bring_the_body_to_a_real_sensor(default_db):

@@ -128,4 +128,25 @@ def test_repeated_timestamps_dropped(lines, tmp_path):
     bad = lines[:20] + [lines[19]] + lines[20:40]
     seq = load_kinect_v2_csv(_write(tmp_path, bad))
     assert len(seq) == 40 and np.all(np.diff(seq.timestamps) > 0)
-    assert any("does not increase" in w for w in seq.meta["warnings"])
+    assert any("1 frame(s) whose timestamp breaks the clock's order dropped (line 21)" in w
+               for w in seq.meta["warnings"])
+
+
+def test_one_bad_timestamp_costs_only_its_frame(lines, tmp_path):
+    """A timestamp far in the future in the middle (every later frame then looks 'earlier') or far in
+    the past: only that frame is dropped, and the warning names its line."""
+    good = load_kinect_v2_csv(_write(tmp_path, lines))
+    for tick in ("900000000000000000", "1"):
+        bad = list(lines)
+        cells = bad[30].split(",")
+        cells[0] = tick
+        bad[30] = ",".join(cells)
+        seq = load_kinect_v2_csv(_write(tmp_path, bad))
+        assert len(seq) == len(good) - 1, tick
+        np.testing.assert_array_equal(np.delete(good.meta["sensor_timestamps"], 30), seq.meta["sensor_timestamps"])
+        assert any("dropped (line 31)" in w for w in seq.meta["warnings"]), seq.meta["warnings"]
+    cells = lines[30].split(",")
+    cells[0] = "1e30"  # beyond an int64 clock: a clear error at its line, not a cast warning
+    with pytest.raises(MotionFileError, match="beyond any sensor clock") as ei:
+        load_kinect_v2_csv(_write(tmp_path, lines[:30] + [",".join(cells)] + lines[31:]))
+    assert ei.value.line == 31 and len(ei.value.partial) == 30

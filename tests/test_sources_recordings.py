@@ -53,6 +53,19 @@ def test_our_format_is_told_apart_from_kinect_v2_csv(tmp_path, data_root):
     assert detect_format(p).name == "kinect-synth-csv"
 
 
+def test_a_byte_order_mark_is_no_other_format(tmp_path, data_root):
+    """A file saved by an editor that writes a UTF-8 BOM is detected and read as without it."""
+    files = _real_files()
+    seq = load_recording(data_root / "kinect" / "kinect-v2-labanotation" / "Ges02_balancinghands.csv")
+    ours = save_recording(seq, tmp_path / "take.csv"), save_recording(seq, tmp_path / "take.json")
+    for src in (files["utkinect"][0], files["msr-action3d"][0], files["kinect-v2-csv"][0], *ours):
+        bom = tmp_path / ("bom_" + src.name.replace("joints_", "j_").replace("_skeleton3D", ""))  # no name hint
+        bom.write_bytes(b"\xef\xbb\xbf" + src.read_bytes())
+        assert detect_format(bom).name == detect_format(src).name, src.name
+        a, b = load_recording(bom), load_recording(src)
+        assert len(a) == len(b) and np.array_equal(np.nan_to_num(a.positions), np.nan_to_num(b.positions))
+
+
 def test_unknown_and_unreadable_files(tmp_path, data_root):
     readme = data_root / "kinect" / "kinect-v2-labanotation" / "KinectReader-README.md"
     with pytest.raises(MotionFileError, match="unknown recording format") as ei:

@@ -94,6 +94,22 @@ def test_action_labels(data_root):
     assert "actions" not in load_utkinect(folder / "joints_s01_e01.txt", labels=None).meta
 
 
+def test_a_bad_label_file_beside_a_take_does_not_stop_it(data_root, tmp_path):
+    """The labels are optional: a broken label file found beside the take is a warning, the take loads;
+    one named by the caller is still an error."""
+    src = data_root / "kinect" / "utkinect" / "joints_s01_e01.txt"
+    (tmp_path / src.name).write_bytes(src.read_bytes())
+    good = load_utkinect(src, labels=None)
+    for content in (b"s01_e01\nwalk: 252 390\npickUp: abc 20\n", b"\x00\x01binary"):
+        labels = tmp_path / "actionLabel.txt"
+        labels.write_bytes(content)
+        seq = load_utkinect(tmp_path / src.name)
+        assert len(seq) == len(good) and "actions" not in seq.meta
+        assert any(w.startswith("action labels not read: ") and "actionLabel.txt" in w for w in seq.meta["warnings"])
+        with pytest.raises(KinectSynthError, match="actionLabel.txt"):
+            load_utkinect(tmp_path / src.name, labels=labels)
+
+
 # --- bad input: corrupted copies of a real take -----------------------------
 
 @pytest.fixture

@@ -174,6 +174,9 @@ def parse_bvh(path) -> Bvh:
                 frame_time = float(val)
                 if not np.isfinite(frame_time) or frame_time <= 0:
                     raise MotionFileError(path, f"frame time must be a positive number, got {val.strip()!r}", i)
+                if not 1e-4 <= frame_time <= 10.0:
+                    raise MotionFileError(path, f"frame time {val.strip()} s is not a frame rate between 0.1 and "
+                                                f"10000 fps", i)
             else:
                 raise MotionFileError(path, f"expected 'Frames:' and 'Frame Time:', got {s[:40]!r}", i)
         except ValueError:

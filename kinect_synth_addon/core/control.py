@@ -495,6 +495,12 @@ def level_to_floor(seq: SkeletonSequence, db=None) -> SkeletonSequence:
                             seq.joint_names, seq.source, seq.fps, meta)
 
 
+# A recording's clock that jumps further than this between two frames has a bad timestamp (a sensor
+# pause is seconds or minutes); and no take is longer than MAX_FRAMES (a day at 30 fps is 2.6 million).
+MAX_CLOCK_JUMP_S = 3600.0
+MAX_FRAMES = 10_000_000
+
+
 def resample_signal(seq: SkeletonSequence, fps: float = 30.0, max_gap: float = 0.5) -> SkeletonSequence:
     """The signal on a uniform timeline (the engine's frame rate), by its timestamps.
 
@@ -502,13 +508,32 @@ def resample_signal(seq: SkeletonSequence, fps: float = 30.0, max_gap: float = 0
     instant when both are tracked and at most ``max_gap`` seconds apart;
     otherwise the joint is missing there.  Recordings with skipped frames
     (UTKinect keeps only tracked frames) keep their real timing this way.
+    A clock jump over :data:`MAX_CLOCK_JUMP_S` ends the take there, with a warning.
     """
     ts = np.asarray(seq.timestamps, dtype=np.float64)
     if len(ts) < 2:
         return seq
+    name = seq.source or "signal"
+    if not np.isfinite(ts).all():
+        raise KinectSynthError(f"{name}: frame {int(np.flatnonzero(~np.isfinite(ts))[0])}: the time is not finite")
     if np.any(np.diff(ts) <= 0):
         bad = int(np.flatnonzero(np.diff(ts) <= 0)[0]) + 1
-        raise KinectSynthError(f"{seq.source or 'signal'}: timestamps do not increase at frame {bad}")
+        raise KinectSynthError(f"{name}: timestamps do not increase at frame {bad}")
+    meta = dict(seq.meta)
+    jumps = np.flatnonzero(np.diff(ts) > MAX_CLOCK_JUMP_S)
+    if len(jumps):  # a bad timestamp, not a pause: keep the frames before it (a take loses nothing it had)
+        j = int(jumps[0]) + 1
+        meta["warnings"] = list(meta.get("warnings", [])) + [
+            f"{name}: frame {j}: the clock jumps {ts[j] - ts[j - 1]:.4g} s (more than {MAX_CLOCK_JUMP_S:g} s: a bad "
+            f"timestamp); kept the {j} frames before it"]
+        seq = SkeletonSequence(ts[:j], seq.positions[:j], seq.confidence[:j], seq.joint_names, seq.source, seq.fps,
+                               meta)
+        ts = ts[:j]
+        if j < 2:
+            return seq
+    if (ts[-1] - ts[0]) * fps > MAX_FRAMES:
+        raise KinectSynthError(f"{name}: {ts[-1] - ts[0]:.4g} s of recording is more than {MAX_FRAMES} frames at "
+                               f"{fps:g} fps")
     out_t = ts[0] + np.arange(int(np.floor((ts[-1] - ts[0]) * fps + 1e-9)) + 1) / fps
     i1 = np.clip(np.searchsorted(ts, out_t, side="left"), 1, len(ts) - 1)
     i0 = i1 - 1
@@ -523,6 +548,5 @@ def resample_signal(seq: SkeletonSequence, fps: float = 30.0, max_gap: float = 0
     ok = (conf > 0) & (span <= max_gap)[:, None] & np.isfinite(P).all(axis=2)
     conf = np.where(ok, conf, 0.0)
     P = np.where(ok[..., None], P, np.nan)
-    meta = dict(seq.meta)
     meta["resampled_from"] = {"frames": len(ts), "fps": float(fps)}
     return SkeletonSequence(out_t, P, conf, seq.joint_names, seq.source, float(fps), meta)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import KinectSynthError
 from .rotations import slerp_rotvecs
 from .skeleton import N_JOINTS, Skeleton
 
@@ -45,6 +46,11 @@ class Motion:
         """The clip at another frame rate (slerp between neighbouring frames)."""
         if abs(fps - self.fps) < 1e-9 or len(self) < 2:
             return self
+        if not (np.isfinite(fps) and fps > 0 and np.isfinite(self.fps) and self.fps > 0):
+            raise KinectSynthError(f"{self.name or 'motion'}: cannot resample {self.fps:g} fps to {fps:g} fps")
+        if (len(self) - 1) * fps / self.fps > 10_000_000:
+            raise KinectSynthError(f"{self.name or 'motion'}: {len(self)} frames at {self.fps:g} fps would be more "
+                                   f"than 10 million at {fps:g} fps")
         n_out = int(np.floor((len(self) - 1) * fps / self.fps)) + 1
         t = np.arange(n_out) * (self.fps / fps)
         i0 = np.minimum(np.floor(t).astype(np.int64), len(self) - 1)

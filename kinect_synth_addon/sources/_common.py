@@ -20,6 +20,7 @@ Error policy of every reader (see ``recordings.py``):
 
 from __future__ import annotations
 
+import bisect
 import os
 from pathlib import Path
 from typing import Callable, Optional
@@ -199,6 +200,32 @@ def finish(path, n_frames: int, build: Callable[[], SkeletonSequence], truncated
         seq.meta["truncated"] = True
         seq.meta["warnings"].append(truncated)
     return seq
+
+
+def increasing_frames(ticks) -> np.ndarray:
+    """(T,) bool: the most frames whose clock increases strictly, in order (a longest increasing
+    subsequence), so that one bad timestamp, too late or too early, costs only its own frame; of
+    frames with the same tick, the first."""
+    ticks = np.asarray(ticks)
+    T = len(ticks)
+    tails, tail_at = [], []  # tails[k]: the least last tick of an increasing run of k + 1 frames (its frame)
+    prev = np.full(T, -1, dtype=np.int64)
+    for i, v in enumerate(ticks.tolist()):
+        k = bisect.bisect_left(tails, v)
+        if k < len(tails) and tails[k] == v:  # a repeated tick: the first frame holding it stays
+            continue
+        if k == len(tails):
+            tails.append(v)
+            tail_at.append(i)
+        else:
+            tails[k], tail_at[k] = v, i
+        prev[i] = tail_at[k - 1] if k else -1
+    keep = np.zeros(T, dtype=bool)
+    i = tail_at[-1] if tail_at else -1
+    while i >= 0:
+        keep[i] = True
+        i = int(prev[i])
+    return keep
 
 
 def estimate_fps(timestamps: np.ndarray, default: float) -> float:

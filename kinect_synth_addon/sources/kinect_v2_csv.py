@@ -28,7 +28,8 @@ import numpy as np
 from ..core.naming import KINECT_V1_JOINTS, KINECT_V2_JOINTS, KINECT_V2_TO_V1, KINECT_V2_UNMAPPED
 from ..core.signal import INFERRED, NOT_TRACKED, TRACKED, SkeletonSequence
 from ._common import (MAX_ABS_DEFAULT, TableFault, add_invalid_warning, check_on_error,
-                      estimate_fps, finish, handle_fault, invalidate, read_text, split_table)
+                      estimate_fps, finish, handle_fault, increasing_frames, invalidate, read_text,
+                      split_table)
 from .camera_space import camera_to_blender
 
 FORMAT = "kinect-v2-csv"
@@ -69,11 +70,12 @@ def _build(path, values, linenos, max_abs, mirror) -> SkeletonSequence:
     ticks = values[:, 0].astype(np.int64) if T else np.zeros(0, dtype=np.int64)
     keep = np.ones(T, dtype=bool)
     if T > 1:
-        # drop frames that do not advance the clock
-        run_max = np.maximum.accumulate(ticks)
-        keep[1:] = ticks[1:] > run_max[:-1]
+        # drop the fewest frames that leave the clock increasing (one bad timestamp costs one frame)
+        keep = increasing_frames(ticks)
         if (~keep).any():
-            meta["warnings"].append(f"{int((~keep).sum())} frames with a timestamp that does not increase dropped")
+            lines = ", ".join(str(int(n)) for n in linenos[~keep][:5]) + (", ..." if (~keep).sum() > 5 else "")
+            meta["warnings"].append(f"{os.fspath(path)}: {int((~keep).sum())} frame(s) whose timestamp breaks the "
+                                    f"clock's order dropped (line {lines})")
     values, linenos, ticks = values[keep], linenos[keep], ticks[keep]
     T = len(values)
     j = values[:, 1:].reshape(T, N_V2, 4)
@@ -110,10 +112,12 @@ def load_kinect_v2_csv(path, max_abs: float = MAX_ABS_DEFAULT, on_error: str = "
         values, linenos, truncated = split_table(text, NCOLS, sep=",", drop_trailing_empty=True)
         if len(values):
             ts = values[:, 0]
-            bad = np.flatnonzero(ts != np.round(ts))
+            bad = np.flatnonzero((ts != np.round(ts)) | (np.abs(ts) > 2.0 ** 62))
             if len(bad):
                 k = int(bad[0])
-                raise TableFault(int(linenos[k]), f"timestamp {ts[k]!r} is not an integer", values[:k], linenos[:k])
+                integer = bool(np.isfinite(ts[k]) and ts[k] == np.round(ts[k]))
+                what = "is beyond any sensor clock" if integer else "is not an integer"
+                raise TableFault(int(linenos[k]), f"timestamp {ts[k]!r} {what}", values[:k], linenos[:k])
             states = values[:, 4::4]
             bad_rows = np.flatnonzero(~np.isin(states, (0.0, 1.0, 2.0)).all(1))
             if len(bad_rows):

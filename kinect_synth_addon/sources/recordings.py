@@ -148,6 +148,8 @@ def detect_format(path) -> FormatSpec:
     """
     path = Path(path)
     head = _head(path)
+    if head.startswith(b"\xef\xbb\xbf"):  # a UTF-8 byte order mark (Windows editors): the readers drop it too
+        head = head[3:]
     if not head.strip():
         raise RecordingError(path, "file is empty")
     specs = formats()

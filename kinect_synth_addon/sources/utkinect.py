@@ -159,7 +159,13 @@ def load_utkinect(path, duplicates: str = "first", max_abs: float = MAX_ABS_DEFA
             label_path = Path(labels)
         take = take_name(path)
         if label_path is not None and take:
-            table = load_action_labels(label_path)
+            try:
+                table = load_action_labels(label_path)
+            except KinectSynthError as e:
+                if labels != "auto":  # asked for by name: its fault is the caller's to see
+                    raise
+                seq.meta["warnings"].append(f"action labels not read: {e}")  # optional: the take still loads
+                return seq
             seq.meta["actions"] = [
                 dict(seg, start=seg["start_frame"] / CLOCK_FPS, end=seg["end_frame"] / CLOCK_FPS)
                 for seg in table.get(take, [])
