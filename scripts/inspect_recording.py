@@ -49,8 +49,21 @@ def _jsonable(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def _finite(o):
+    """The report with NaN and infinities as null: strict JSON, which has no NaN."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, (np.ndarray, np.generic)):
+        return _finite(o.tolist())
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    return o
+
+
 def _pct(x: float) -> str:
-    return f"{100.0 * x:5.1f}%"
+    return f"{100.0 * x + 0.0:5.1f}%"  # + 0.0: no "-0.0%"
 
 
 def _generic(key, value, indent="") -> list:
@@ -107,7 +120,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(info, indent=2, default=_jsonable))
+        print(json.dumps(_finite(info), indent=2, default=_jsonable, allow_nan=False))
     else:
         print(format_text(info))
     return 0

@@ -174,6 +174,25 @@ def test_inspect_script_json_and_text(data_root):
     assert r.returncode == 2 and "unknown recording format" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_inspect_script_json_is_strict_for_a_take_with_nothing_tracked(tmp_path, data_root):
+    """A figure that has no value (where the body faces, in a take with no joint tracked) is null:
+    JSON has no NaN."""
+    from kinect_synth_addon.core.signal import SkeletonSequence
+
+    seq = load_recording(data_root / "kinect" / "utkinect" / "joints_s01_e01.txt")
+    T, J = 20, len(seq.joint_names)
+    empty = save_recording(SkeletonSequence(seq.timestamps[:T], np.full((T, J, 3), np.nan), np.zeros((T, J)),
+                                            seq.joint_names, "", seq.fps, {}), tmp_path / "untracked.csv")
+    r = _run(empty, "--json")
+    assert r.returncode == 0, r.stderr
+
+    def no_nan(c):
+        raise AssertionError(f"{c} in the JSON")
+
+    info = json.loads(r.stdout, parse_constant=no_nan)
+    assert info["frames"] == T and info["orientation"]["depth"] is None
+
+
 def test_inspect_script_on_truncated_take(tmp_path, data_root):
     seq = load_recording(data_root / "kinect" / "kinect-v2-labanotation" / "Ges03_drawlines.csv")
     p = save_recording(seq, tmp_path / "take.json")
