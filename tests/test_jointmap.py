@@ -89,6 +89,9 @@ def test_bandai_rest_axes_found_from_a_standing_frame():
     assert worst < 35
     for name, axes in rest.items():
         np.testing.assert_allclose(axes_rotation(axes), jm.rest[name], err_msg=name)
+    # the map as a file, as the README's recipe has it (and as load_motion takes it)
+    assert jm.path.endswith("bandai.json")
+    assert suggest_rest(bvh, jm.path, frame=0)[0].keys() == suggest_rest(bvh, jm, frame=0)[0].keys()
 
 
 def test_daz_clips_map_exactly():

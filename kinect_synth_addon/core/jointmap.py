@@ -642,7 +642,7 @@ def source_positions(bvh, jmap: JointMap | str, units: str | None = None) -> tup
 
 # --- writing presets for a new library ----------------------------------------
 
-def suggest_rest(bvh, jmap: JointMap, frame: int = 0) -> tuple[dict, float]:
+def suggest_rest(bvh, jmap: JointMap | str, frame: int = 0) -> tuple[dict, float]:
     """Estimate a library's T-pose axes from a frame where the performer stands with arms down.
 
     Each mapped joint's global rotation at ``frame`` is swung so its bone
@@ -655,6 +655,7 @@ def suggest_rest(bvh, jmap: JointMap, frame: int = 0) -> tuple[dict, float]:
     """
     from .skeleton import default_skeleton
 
+    jmap = load_joint_map(jmap)  # a map, a preset's name or a map file, as load_motion takes it
     index = _source_index(bvh, jmap)
     A = world_to_engine(jmap.up, jmap.forward)
     G, P = source_globals(bvh)
