@@ -335,11 +335,15 @@ def _amc_cases(lines):
     yield "header_only", "\n".join(lines[:first]) + "\n", None, "no frames", 0
     yield "text_garbage", "This is not motion capture.\nJust words.\n", 1, "expected a frame number", 0
     yield "huge_frame_number", edit(f5, "9" * 30), f5 + 1, "implausible frame number", 4
+    yield "frame_number_back", edit(f5, "3"), f5 + 1, "frame number 3 follows frame 4 (expected 5)", 4
+    yield "frame_number_repeated", edit(f5, "4"), f5 + 1, "frame number 4 follows frame 4", 4
+    yield "frame_number_skips", edit(f5, "30"), f5 + 1, "frame number 30 follows frame 4", 4
 
 
 AMC_CASES = ["unknown_joint", "too_many_dof", "too_few_dof", "non_numeric", "nan", "duplicate_joint",
              "truncated_mid_frame", "truncated_mid_line", "missing_joint_in_frame", "joint_before_first_frame",
-             "empty", "header_only", "text_garbage", "huge_frame_number"]
+             "empty", "header_only", "text_garbage", "huge_frame_number", "frame_number_back", "frame_number_repeated",
+             "frame_number_skips"]
 
 
 @pytest.mark.parametrize("case", AMC_CASES)

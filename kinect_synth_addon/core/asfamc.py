@@ -304,6 +304,9 @@ def parse_amc(path, asf: Asf):
             close_frame()
             if len(line) > 12:
                 raise fault(f"implausible frame number {line[:40]!r}", lineno)
+            if frames and int(line) != frames[-1] + 1:  # the frames' times: one after another, none missing
+                raise fault(f"frame number {int(line)} follows frame {frames[-1]} (expected {frames[-1] + 1})",
+                            lineno)
             frames.append(int(line))
             current = set()
             frame_line = lineno
