@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ (blender -P does not add it)
-from _common import script_args  # noqa: E402  (sets the import path)
+from _common import output_problem, script_args  # noqa: E402  (sets the import path)
 
 
 def smooth_strength(text):
@@ -57,15 +56,9 @@ def check_output(path: Path) -> None:
     """The .blend can be written where asked: checked before any work, so no bake is lost at the end."""
     from kinect_synth_addon.core.errors import KinectSynthError
 
-    if path.is_dir():
-        raise KinectSynthError(f"--output {path}: is a folder; give the .blend file to write")
-    folder = path.resolve().parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise KinectSynthError(f"--output {path}: cannot make the folder {folder}: {e.strerror or e}") from None
-    if not os.access(folder, os.W_OK):
-        raise KinectSynthError(f"--output {path}: the folder {folder} is not writable")
+    problem = output_problem(path)
+    if problem:
+        raise KinectSynthError(f"--output {path}: {problem}")
 
 
 @contextlib.contextmanager
@@ -314,6 +307,7 @@ def run(argv=None) -> int:
     if baked:
         scene.frame_start = min(r.frame_start for r in baked)
         scene.frame_end = max(r.frame_end for r in baked)
+        args.output.resolve().parent.mkdir(parents=True, exist_ok=True)
         bpy.ops.wm.save_as_mainfile(filepath=str(args.output.resolve()), compress=True)
         log(f"saved {args.output} with {len(baked)} Action(s) in {time.perf_counter() - t_all:.1f} s")
     else:

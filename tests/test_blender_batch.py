@@ -218,9 +218,9 @@ def test_batch_bake_checks_its_arguments_before_any_work(tmp_path):
         assert rc == 2 and f"argument --fps: {fps}: a frame rate is between 1 and 1000" in log, log
     (tmp_path / "file").write_text("not a folder")
     rc, log = run("--output", str(tmp_path / "file" / "o.blend"))
-    assert rc == 1 and "--output" in log and "cannot make the folder" in log and "database" not in log, log
+    assert rc == 1 and "cannot be made:" in log and "is a file, not a folder" in log and "database" not in log, log
     rc, log = run("--output", str(tmp_path))
-    assert rc == 1 and "is a folder; give the .blend file to write" in log, log
+    assert rc == 1 and f"--output {tmp_path}: a folder, not a file" in log, log
     junk = tmp_path / "rig.blend"
     junk.write_text("not a blend file")
     for opt, what in (("--rig", "rig"), ("--target-rig", "target rig")):
