@@ -127,6 +127,34 @@ def test_bake_onto_a_linked_character_with_library_override(scene, bpy, tmp_path
     np.testing.assert_allclose(np.array(o.pose.bones["DEF-spine.006"].head), head, atol=1e-5)
 
 
+def test_a_plain_linked_engine_rig_is_refused_by_bake_and_live(addon, tmp_path):
+    """The sample rig linked from a library (no override) has the engine's bone names, so the bake would
+    take the direct path: it must still be refused (its keys would be lost on save), as Live must."""
+    from kinect_synth_addon.blender import live
+    from kinect_synth_addon.blender.rig import build_rig
+
+    bpy = addon
+    build_rig(bpy.context, name="Puppet")
+    lib = tmp_path / "puppet.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(lib))
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    with bpy.data.libraries.load(str(lib), link=True) as (src, dst):
+        dst.objects = ["Puppet"]
+    linked = dst.objects[0]
+    bpy.context.scene.collection.objects.link(linked)
+    assert linked.library is not None and linked.override_library is None
+    s = bpy.context.scene.kinect_synth
+    s.target = linked
+    s.source_path = str(require_data(*CMU_WALK))
+    s.clip_mode, s.frame_end = "clip", 20
+    n_actions = len(bpy.data.actions)
+    with pytest.raises(RuntimeError, match=r"library override first \(Object > Library Override > Make\)"):
+        bpy.ops.ksynth.bake()
+    assert len(bpy.data.actions) == n_actions and linked.animation_data is None
+    with pytest.raises(KinectSynthError, match="library override"):
+        live.LiveSession(None, None, linked.name)
+
+
 def test_unknown_armature_is_refused(scene, bpy):
     from kinect_synth_addon.blender.retarget_bake import bake_retargeted, plan_target
     from kinect_synth_addon.core.jointmap import JointMapError

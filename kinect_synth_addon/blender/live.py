@@ -63,6 +63,9 @@ class LiveSession:
         self.world_space = world_space
 
         obj = self._target()
+        from .retarget_bake import check_animatable
+
+        check_animatable(obj)  # a linked rig shows the take but loses its keys on save
         self.binding = bind_armature(obj)
         prepare_pose_bones(obj, self.binding)
         names = list(obj.pose.bones.keys())

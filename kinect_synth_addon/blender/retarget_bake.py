@@ -55,6 +55,7 @@ def read_target(obj) -> TargetSkeleton:
 
 
 def check_animatable(obj):
+    """A plain linked object cannot hold keys of this file (they would be lost on save): refuse it."""
     if obj.library is not None and obj.override_library is None:
         raise KinectSynthError(
             f"{obj.name!r} is linked from {obj.library.filepath!r} and cannot be keyed: make a library override "
@@ -198,6 +199,9 @@ def has_engine_bones(obj) -> bool:
 def take_target(obj, bone_map="AUTO", root_motion="AUTO", onto="AUTO") -> TargetPlan | None:
     """How :func:`bake_take` will key ``obj``: None straight onto an engine-named rig's bones, else the
     retarget's :class:`TargetPlan`; raises what would stop the bake (the panel checks it before it starts)."""
+    if obj is None or obj.type != "ARMATURE":
+        raise KinectSynthError("the target must be an armature object")
+    check_animatable(obj)  # first: an engine-named linked rig takes the direct path, which checks nothing
     if bone_map == "ENGINE" and not has_engine_bones(obj):
         raise KinectSynthError(f"{obj.name!r} does not have the engine's joint names: pick a bone map")
     if has_engine_bones(obj) and bone_map in ("AUTO", "ENGINE", "", None):
