@@ -272,3 +272,55 @@ def test_the_panels_bake_keeps_a_take_with_a_bad_frame_and_warns(addon, default_
     kept_s = good.timestamps[59] - good.timestamps[0]  # 60 frames of a 7.5 fps recording, at the scene's rate
     fps = scene.render.fps / scene.render.fps_base
     assert abs((action.frame_range[1] - action.frame_range[0]) / fps - kept_s) < 2.0 / fps
+
+
+def test_bake_keeps_the_hand_keyed_action_it_replaces(addon, tmp_path, capfd):
+    """An Action keyed by hand (one user: the rig) is stashed in the NLA as Blender's own stash does
+    (muted, so the take shows), the report says so, and it survives a save and reopen; the bake's own
+    takes (fake users) are not stashed again."""
+    bpy = addon
+    bpy.ops.ksynth.add_rig()
+    s = bpy.context.scene.kinect_synth
+    rig = s.target
+    rig.pose.bones["lhumerus"].rotation_mode = "QUATERNION"
+    rig.pose.bones["lhumerus"].rotation_quaternion = (0.9, 0.3, 0.2, 0.1)
+    rig.pose.bones["lhumerus"].keyframe_insert("rotation_quaternion", frame=1)
+    blocking = rig.animation_data.action
+    blocking.name = "Blocking"
+    assert blocking.users == 1 and not blocking.use_fake_user
+    old_slot = rig.animation_data.action_slot if bpy.app.version >= (4, 4, 0) else None
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
+    s.clip_mode, s.frame_end, s.action_name = "clip", 20, "take"
+    capfd.readouterr()
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    out = capfd.readouterr()
+    assert "the previous Action 'Blocking' is kept in the NLA stash" in out.out + out.err
+    ad = rig.animation_data
+    assert ad.action.name == "take"
+    tracks = list(ad.nla_tracks)
+    assert [t.name for t in tracks] == ["[Action Stash]"] and tracks[0].mute
+    strip = tracks[0].strips[0]
+    assert strip.action == blocking
+    if old_slot is not None:
+        assert strip.action_slot == old_slot
+    s.action_name = "take2"  # a take replacing a take: it has a fake user already, nothing more is stashed
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    assert len(ad.nla_tracks) == 1 and "take" in bpy.data.actions
+    bpy.context.scene.frame_set(1)
+    q_take = np.array(rig.pose.bones["lhumerus"].rotation_quaternion)
+
+    name = rig.name
+    path = tmp_path / "shot.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    blocking = bpy.data.actions.get("Blocking")
+    assert blocking is not None and blocking.users == 1
+    rig = bpy.data.objects[name]
+    strip = rig.animation_data.nla_tracks["[Action Stash]"].strips[0]
+    assert strip.action == blocking and rig.animation_data.action.name == "take2"
+    w = {fc.array_index: fc.keyframe_points[0].co[1] for fc in action_fcurves(blocking)}
+    assert w[1] == pytest.approx(0.3, abs=1e-6)  # the hand-set key
+    bpy.context.scene.frame_set(1)  # the stash is muted: the rig shows the take
+    np.testing.assert_allclose(np.array(rig.pose.bones["lhumerus"].rotation_quaternion), q_take, atol=1e-6)

@@ -54,11 +54,15 @@ class ActionChannels:
             return self.fcurves.new(data_path, index=index, group_name=group)
         return self.fcurves.new(data_path, index=index, action_group=group)  # pragma: no cover
 
-    def assign(self, obj):
+    def assign(self, obj) -> str | None:
+        """Make the Action the object's active one; the Action it replaces is kept (:func:`keep_action`).
+        Returns what became of that one, for the report (None: there was none to keep)."""
         ad = obj.animation_data or obj.animation_data_create()
+        kept = keep_action(ad, self.action)
         ad.action = self.action
         if LAYERED and self.slot is not None and ad.action_slot != self.slot:
             ad.action_slot = self.slot
+        return kept
 
 
 def action_fcurves(action, obj=None):
@@ -74,6 +78,49 @@ def action_fcurves(action, obj=None):
                 if bag is not None:
                     out.extend(bag.fcurves)
     return out
+
+
+STASH_TRACK = "[Action Stash]"  # the name Blender's own stash gives its NLA tracks
+
+
+def keep_action(ad, new_action) -> str | None:
+    """Keep the active Action of ``ad`` before ``new_action`` replaces it, as Blender does when a new Action
+    is made in the Action Editor: stashed in the NLA (a muted, locked track named "[Action Stash]" above the
+    other stash tracks, its strip on the slot the object used), so a hand-keyed Action whose only user is
+    this object is not gone after the next save.  Not needed (None) when there is no Action, it is the new
+    one, has a fake user (every Kinect Synth take has one), comes from a library, or is in this NLA
+    already.  Where the NLA cannot take it, it gets a fake user instead.  Returns what was done, for the
+    report."""
+    old = ad.action
+    if old is None or old == new_action or old.use_fake_user or old.library is not None:
+        return None
+    if any(strip.action == old for track in ad.nla_tracks for strip in track.strips):
+        return None
+    slot = getattr(ad, "action_slot", None)
+    track = None
+    try:
+        prev = None
+        for t in ad.nla_tracks:
+            if STASH_TRACK in t.name:
+                prev = t
+        track = ad.nla_tracks.new(prev=prev)
+        track.name = STASH_TRACK  # Blender makes it unique (".001") as it does for its own stash
+        strip = track.strips.new(old.name, int(old.frame_range[0]), old)
+        if slot is not None and getattr(strip, "action_slot", slot) != slot:
+            strip.action_slot = slot
+        strip.use_sync_length = True
+        strip.select = False
+        track.mute = True  # it must not change what the new Action shows
+        track.lock = True
+        return f"the previous Action {old.name!r} is kept in the NLA stash"
+    except (RuntimeError, TypeError, AttributeError):
+        if track is not None:
+            try:
+                ad.nla_tracks.remove(track)
+            except (RuntimeError, ReferenceError):
+                pass
+        old.use_fake_user = True
+        return f"the previous Action {old.name!r} is kept (with a fake user)"
 
 
 def write_keys(channels: ActionChannels, curves, frames: np.ndarray):
@@ -95,6 +142,7 @@ class BakeResult:
     frame_start: int
     frame_end: int
     n_curves: int
+    kept: str | None = None  # what became of the Action this one replaced (see keep_action)
 
 
 def bake_poses(obj, root_pos, rotvecs, action_name: str, frame_start: int = 1, *, binding: RigBinding | None = None,
@@ -124,9 +172,8 @@ def bake_poses(obj, root_pos, rotvecs, action_name: str, frame_start: int = 1, *
     action["kinect_synth_source"] = source
     for k, v in (meta or {}).items():
         action[f"kinect_synth_{k}"] = v
-    if assign:
-        channels.assign(obj)
-    return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves))
+    kept = channels.assign(obj) if assign else None
+    return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves), kept)
 
 
 def bake_motion(obj, motion, action_name: str | None = None, frame_start: int = 1, fps: float | None = None,

@@ -279,7 +279,8 @@ class LiveSession:
             try:
                 self.result = self.bake_recorded()
                 parts.append(f"take {self.result.action.name!r}: {len(self.recorded)} frames recorded, "
-                             f"keys {self.result.frame_start}-{self.result.frame_end}")
+                             f"keys {self.result.frame_start}-{self.result.frame_end}"
+                             + (f"; {self.result.kept}" if self.result.kept else ""))
             except KinectSynthError as e:
                 parts.append(f"take not written: {e}")
                 self.error = self.error or str(e)

@@ -319,6 +319,7 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
         res = results[-1]
         names = " and ".join(repr(r.action.name) for r in results)
         msg = f"baked {names}: frames {res.frame_start}-{res.frame_end}, {res.n_curves} curves"
+        msg += "".join(f"; {r.kept}" for r in results if r.kept)
         self.report(*_with_warnings(msg, motion.meta.get("warnings", [])))
         return {"FINISHED"}
 

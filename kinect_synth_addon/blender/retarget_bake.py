@@ -184,9 +184,8 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
     action["kinect_synth_bone_map"] = bm.name
     action["kinect_synth_scale"] = float(res.scale)
     action["kinect_synth_root_motion"] = res.root_motion + (f":{res.motion_bone}" if res.motion_bone else "")
-    if assign:
-        channels.assign(obj)
-    return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves))
+    kept = channels.assign(obj) if assign else None
+    return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves), kept)
 
 
 def has_engine_bones(obj) -> bool:
@@ -910,9 +909,8 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
     action["kinect_synth_scale"] = float(res.scale)
     action["kinect_synth_rigify_controls"] = True
     action["kinect_synth_root_motion"] = root_motion + (f":{RIGIFY_ROOT}" if fixed else "")
-    if assign:
-        channels.assign(obj)
-    return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves))
+    kept = channels.assign(obj) if assign else None
+    return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves), kept)
 
 
 def BoneMap_with_prefix(bm, prefix):
