@@ -324,3 +324,30 @@ def test_bake_keeps_the_hand_keyed_action_it_replaces(addon, tmp_path, capfd):
     assert w[1] == pytest.approx(0.3, abs=1e-6)  # the hand-set key
     bpy.context.scene.frame_set(1)  # the stash is muted: the rig shows the take
     np.testing.assert_allclose(np.array(rig.pose.bones["lhumerus"].rotation_quaternion), q_take, atol=1e-6)
+
+
+def test_a_deleted_target_is_not_baked(addon):
+    """Deleting the armature leaves it alive in the Target field (a user): Bake refuses it, and so does the
+    end of a panel bake whose armature was deleted meanwhile; nothing is keyed."""
+    from kinect_synth_addon.blender import operators
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    bpy = addon
+    bpy.ops.ksynth.add_rig()
+    s = bpy.context.scene.kinect_synth
+    rig = s.target
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
+    s.clip_mode, s.frame_end = "clip", 10
+    req = operators.bake_request(bpy.context)
+    motion = operators.bake_motion(req)
+    for o in bpy.context.scene.objects:
+        o.select_set(o == rig)
+    bpy.context.view_layer.objects.active = rig
+    assert bpy.ops.object.delete() == {"FINISHED"}
+    assert s.target == rig and rig.users > 0 and not rig.users_scene  # alive, in no scene
+    n_actions = len(bpy.data.actions)
+    with pytest.raises(RuntimeError, match=f"the target armature '{rig.name}' is not in this scene"):
+        bpy.ops.ksynth.bake()
+    with pytest.raises(KinectSynthError, match="is not in this scene"):
+        operators.bake_finish(req, motion)
+    assert len(bpy.data.actions) == n_actions and rig.animation_data is None

@@ -23,7 +23,16 @@ def _target(context, settings):
         obj = context.active_object
     if obj is None:
         raise KinectSynthError("no target armature: pick one in the Target panel or add the sample rig")
+    _check_in_scene(obj, context.scene)
     return obj
+
+
+def _check_in_scene(obj, scene):
+    """A deleted armature lives on while the Target field holds it: never key an object the scene lacks."""
+    if scene is None or scene not in obj.users_scene:
+        where = f" {scene.name!r}" if scene is not None else ""
+        raise KinectSynthError(f"the target armature {obj.name!r} is not in this scene{where}: pick one in the "
+                               f"Target panel")
 
 
 def _source_file(settings) -> Path:
@@ -260,7 +269,8 @@ def bake_request(context) -> dict:
     from .retarget_bake import take_target
 
     take_target(obj, s.bone_map, s.root_motion, s.bake_onto)  # a map that does not fit stops it here, not after
-    return {"target": obj.as_pointer(), "target_name": obj.name, "path": path, "mode": mode,
+    return {"target": obj.as_pointer(), "target_name": obj.name, "scene": context.scene.as_pointer(), "path": path,
+            "mode": mode,
             "db_sources": db_sources(context, s) if mode != "clip" else None, "cache": cache_path(context),
             "joints": s.joint_set, "method": s.method, "noise_cm": s.noise_cm, "smooth": s.smooth,
             "smooth_strength": s.smooth_strength, "quality": s.bake_quality.lower(),
@@ -296,6 +306,7 @@ def bake_finish(req: dict, motion):
     obj = next((o for o in bpy.data.objects if o.as_pointer() == req["target"]), None)
     if obj is None:
         raise KinectSynthError(f"the target armature {req['target_name']!r} was removed during the bake")
+    _check_in_scene(obj, next((sc for sc in bpy.data.scenes if sc.as_pointer() == req["scene"]), None))
     return bake_take(obj, motion, req["action_name"], req["frame_start"], fps=req["fps"],
                      world_space=req["world_space"], bone_map=req["bone_map"], foot_lock=req["foot_lock"],
                      root_motion=req["root_motion"], onto=req["onto"])
