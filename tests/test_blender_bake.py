@@ -351,3 +351,24 @@ def test_a_deleted_target_is_not_baked(addon):
     with pytest.raises(KinectSynthError, match="is not in this scene"):
         operators.bake_finish(req, motion)
     assert len(bpy.data.actions) == n_actions and rig.animation_data is None
+
+
+def test_bake_refuses_the_depth_sensor_source(addon):
+    """With Depth Sensor as the source the file field is hidden: Bake must not bake the file it still holds."""
+    from kinect_synth_addon.blender import operators
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    bpy = addon
+    bpy.ops.ksynth.add_rig()
+    s = bpy.context.scene.kinect_synth
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
+    s.clip_mode, s.frame_end = "clip", 10
+    s.source_kind = "SENSOR"
+    assert bpy.ops.ksynth.bake.poll() is False
+    with pytest.raises(RuntimeError, match="Bake works on a file; record a live take with Start/Stop"):
+        bpy.ops.ksynth.bake()
+    with pytest.raises(KinectSynthError, match="Bake works on a file"):
+        operators.bake_request(bpy.context)
+    assert s.target.animation_data is None
+    s.source_kind = "FILE"
+    assert bpy.ops.ksynth.bake.poll() is True and bpy.ops.ksynth.bake() == {"FINISHED"}

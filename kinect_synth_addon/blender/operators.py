@@ -258,9 +258,14 @@ def _database(context, settings, progress=None):
 
 
 # ---------------------------------------------------------------------- bake
+SENSOR_BAKE = "Bake works on a file; record a live take with Start/Stop"
+
+
 def bake_request(context) -> dict:
     """Everything a bake needs from the scene, read on the main thread (the worker never touches bpy)."""
     s = _settings(context)
+    if s.source_kind == "SENSOR":  # the file field is hidden then: never bake what it still holds
+        raise KinectSynthError(SENSOR_BAKE)
     obj = _target(context, s)
     path = _source_file(s)
     mode = s.clip_mode if pipeline.is_mocap(path) else "synth"
@@ -324,6 +329,10 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
+        scene = getattr(context, "scene", None)
+        if scene is not None and scene.kinect_synth.source_kind == "SENSOR":
+            cls.poll_message_set(SENSOR_BAKE)
+            return False
         return not BAKE_JOB.running
 
     def _report_done(self, results, motion):

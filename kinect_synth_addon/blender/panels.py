@@ -5,7 +5,7 @@ from __future__ import annotations
 import bpy
 
 from . import live, pipeline
-from .operators import BAKE_JOB, DB_JOB
+from .operators import BAKE_JOB, DB_JOB, SENSOR_BAKE
 
 
 def _job_progress(layout, job, cancel_op):
@@ -137,8 +137,10 @@ class KSYNTH_PT_bake(_Base, bpy.types.Panel):
         if BAKE_JOB.running:
             _job_progress(layout, BAKE_JOB, "ksynth.cancel_bake")
         else:
-            layout.operator("ksynth.bake", icon="ACTION")
-            if BAKE_JOB.error:
+            layout.operator("ksynth.bake", icon="ACTION")  # greyed out for a sensor (its poll says why)
+            if s.source_kind == "SENSOR":
+                layout.label(text=SENSOR_BAKE, icon="INFO")
+            elif BAKE_JOB.error:
                 layout.label(text=BAKE_JOB.error, icon="ERROR")
 
 

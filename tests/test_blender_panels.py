@@ -1,0 +1,65 @@
+"""The sidebar panels (kinect_synth_addon/blender/panels.py) drawn into a recording layout, with the bpy module.
+
+The bpy module draws no UI, so each panel's ``draw`` is called with a stand-in
+``layout`` that records what it was asked to show (labels, properties,
+operators, and whether the row was greyed out).
+"""
+
+import pytest
+
+
+class Layout:
+    """A UILayout stand-in: every row, column or split is another Layout; items are recorded on the root."""
+
+    def __init__(self, root=None, enabled=True):
+        self._root = root or self
+        self.items = [] if root is None else None
+        self.enabled = enabled
+        self.active = True
+        self.use_property_split = self.use_property_decorate = False
+        self.scale_y = 1.0
+
+    def _sub(self, *args, **kw):
+        return Layout(self._root, self.enabled)
+
+    row = column = split = box = _sub
+
+    def label(self, text="", icon="NONE", **kw):
+        self._root.items.append(("label", text, icon))
+
+    def prop(self, data, name, **kw):
+        self._root.items.append(("prop", name, kw.get("text")))
+
+    def operator(self, idname, text=None, icon="NONE", **kw):
+        self._root.items.append(("operator", idname, self.enabled))
+        return type("OperatorProperties", (), {})()
+
+    def progress(self, **kw):
+        self._root.items.append(("progress", kw.get("text"), None))
+
+    def labels(self):
+        return [text for kind, text, _ in self.items if kind == "label"]
+
+    def operators(self):
+        return [idname for kind, idname, _ in self.items if kind == "operator"]
+
+
+def draw(panel_cls, context):
+    layout = Layout()
+    panel = type("Panel", (), {"layout": layout, "settings_layout": panel_cls.settings_layout})()
+    panel_cls.draw(panel, context)
+    return layout
+
+
+def test_bake_panel_offers_no_bake_for_the_depth_sensor(addon):
+    from kinect_synth_addon.blender import panels
+
+    bpy = addon
+    s = bpy.context.scene.kinect_synth
+    layout = draw(panels.KSYNTH_PT_bake, bpy.context)
+    assert "ksynth.bake" in layout.operators()
+    assert not any("Bake works on a file" in t for t in layout.labels())
+    s.source_kind = "SENSOR"
+    layout = draw(panels.KSYNTH_PT_bake, bpy.context)
+    assert "Bake works on a file; record a live take with Start/Stop" in layout.labels()
+    assert bpy.ops.ksynth.bake.poll() is False  # the button Blender draws is greyed, its tooltip the reason
