@@ -229,3 +229,47 @@ def test_stop_operator_and_esc_path_leave_the_scene_consistent(bpy, engine):
         assert bpy.ops.ksynth.live_stop.poll() is False
     finally:
         kinect_synth_addon.unregister()
+
+
+def test_a_take_whose_bake_fails_keeps_its_sensor_frames_on_disk(bpy, engine, tmp_path):
+    """Every sensor frame of a recorded take goes to a take file as it is read; when writing the Action
+    fails with an unexpected error the session still ends (the UI can start again), the message gives the
+    error and names the file, and the file holds every frame read, readable by Bake."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    n = 90
+    src = FakeSensor(seq.__class__(seq.timestamps[:n], seq.positions[:n], seq.confidence[:n], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, speed=4.0)
+    raw = tmp_path / "takes" / "hero_take.csv"
+    session = live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj.name, record=True,
+                               action_name="doomed", raw_path=raw)
+
+    def broken_bake():
+        raise TypeError("unsupported operand type(s) for +: 'NoneType' and 'int'")
+
+    session.bake_recorded = broken_bake  # a bug in the Action writer, not a KinectSynthError
+    live.begin(session, use_timer=True)
+    _drive(session)
+    assert session.finished and live.current() is None and live.last_message() == session.message
+    assert not bpy.app.timers.is_registered(session.timer_function)
+    assert "take not written: TypeError: unsupported operand" in session.message
+    assert f"{n} sensor frames saved in {raw}" in session.message
+    assert "doomed" not in bpy.data.actions
+    kept = load_recording(raw)
+    assert len(kept) == n and kept.joint_names == tuple(seq.joint_names)
+    np.testing.assert_allclose(kept.positions, np.where(seq.confidence[:n, :, None] > 0, seq.positions[:n], np.nan),
+                               atol=1e-6, equal_nan=True)
+    assert pipeline.load_signal(raw).positions.shape[1] == len(seq.joint_names)  # what Bake reads
+
+    # a take that bakes names its file too, and its Action says where its frames are
+    src = FakeSensor(seq.__class__(seq.timestamps[:30], seq.positions[:30], seq.confidence[:30], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, speed=4.0)
+    raw2 = tmp_path / "takes" / "second.csv"
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj.name,
+                                          action_name="kept", raw_path=raw2), use_timer=True)
+    _drive(session)
+    assert session.error is None and f"30 sensor frames saved in {raw2}" in session.message
+    assert bpy.data.actions["kept"]["kinect_synth_recording"] == str(raw2)

@@ -15,8 +15,12 @@
 
 Stop (or Esc, or an error in the worker, or the source running out) ends the
 session and writes the recorded frames as an Action in bulk; frames recorded
-before an error are kept.  The session holds bpy objects only by name, and a
-``load_pre`` handler stops it before another file replaces the scene.
+before an error are kept.  With ``raw_path`` the worker also writes every
+sensor frame it reads to a Kinect Synth take file (flushed frame by frame), so
+the take survives whatever happens to the Action: a failed bake, a file
+loaded mid-take, a crash; Bake can solve that file again onto any character.
+The session holds bpy objects only by name, and a ``load_pre`` handler stops
+it before another file replaces the scene.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -51,7 +56,8 @@ class LiveSession:
     """One take: source -> worker thread (synthesis) -> main-thread consumer -> armature (+ recorded take)."""
 
     def __init__(self, source, step, target_name: str, record: bool = True, action_name: str = "KinectSynthLive",
-                 frame_start: int = 1, fps: float | None = None, world_space: bool = False, scene_name: str | None = None):
+                 frame_start: int = 1, fps: float | None = None, world_space: bool = False, scene_name: str | None = None,
+                 raw_path=None):
         self.source = source
         self.step = step  # frame -> object with root_pos, rotvecs (core.synthesis.Pose)
         self.target_name = target_name
@@ -61,6 +67,10 @@ class LiveSession:
         self.frame_start = frame_start
         self.fps = fps
         self.world_space = world_space
+        self.raw_path = Path(raw_path) if raw_path is not None and record else None  # the sensor frames' file
+        self.raw_frames = 0
+        self.raw_error: str | None = None
+        self._raw = None  # its SkeletonWriter, opened on the first frame (the frame's joints), worker thread only
 
         obj = self._target()
         from .retarget_bake import check_animatable
@@ -125,6 +135,7 @@ class LiveSession:
                     time.sleep(0.001)
                     continue
                 received = time.perf_counter()
+                self._write_raw(frame)
                 self._received[float(frame.timestamp)] = received
                 pose = self.step(frame)
                 self.synth_ms.append((time.perf_counter() - received) * 1000.0)
@@ -144,6 +155,34 @@ class LiveSession:
                 self.source.close()
             except Exception as e:
                 self.error = self.error or f"closing the source: {e}"
+            self._close_raw()
+
+    def _write_raw(self, frame):
+        """The sensor frame into the take file (worker thread); a failing disk ends the file, not the take."""
+        if self.raw_path is None or self.raw_error is not None:
+            return
+        try:
+            if self._raw is None:
+                from ..sources.ksynth_format import SkeletonWriter
+
+                self.raw_path.parent.mkdir(parents=True, exist_ok=True)
+                self._raw = SkeletonWriter(self.raw_path, fps=getattr(self.source, "fps", None) or 30.0,
+                                           joints=frame.joint_names,
+                                           meta={"source": getattr(self.source, "name", "live")})
+            if float(frame.timestamp) > self._raw.last_t:  # the format wants increasing times
+                self._raw.write(frame)
+                self.raw_frames += 1
+        except Exception as e:
+            self.raw_error = f"{type(e).__name__}: {e}"
+            self._close_raw()
+
+    def _close_raw(self):
+        raw, self._raw = self._raw, None
+        if raw is not None:
+            try:
+                raw.close()
+            except Exception as e:
+                self.raw_error = self.raw_error or f"{type(e).__name__}: {e}"
 
     def _post(self, pose, frame, received):
         ts = getattr(pose, "timestamp", None)
@@ -261,7 +300,10 @@ class LiveSession:
             return None
 
     def stop(self, bake: bool = True):
-        """End the take (idempotent): stop the worker, then write the recorded frames as an Action."""
+        """End the take (idempotent): stop the worker, then write the recorded frames as an Action.
+
+        Never raises: whatever goes wrong is in :attr:`error` and :attr:`message`, the session is ended
+        (the UI can start another) and the sensor frames' file, when there is one, is named."""
         if self.finished:
             return self.result
         self._stop.set()
@@ -269,30 +311,48 @@ class LiveSession:
             self._thread.join(timeout=5.0)
         self.running = False
         self.finished = True
-        if self._timer_registered and bpy.app.timers.is_registered(self.timer_function):
-            bpy.app.timers.unregister(self.timer_function)
-        self._timer_registered = False
         parts = []
-        if self.error:
-            parts.append(f"stopped on error: {self.error}")
-        if bake and self.record and self.recorded:
+        try:
+            if self._timer_registered and bpy.app.timers.is_registered(self.timer_function):
+                bpy.app.timers.unregister(self.timer_function)
+            self._timer_registered = False
+            if self.error:
+                parts.append(f"stopped on error: {self.error}")
+            if bake and self.record and self.recorded:
+                try:
+                    self.result = self.bake_recorded()
+                    parts.append(f"take {self.result.action.name!r}: {len(self.recorded)} frames recorded, "
+                                 f"keys {self.result.frame_start}-{self.result.frame_end}"
+                                 + (f"; {self.result.kept}" if self.result.kept else ""))
+                except Exception as e:  # a KinectSynthError, or a bug: either way the frames are not lost
+                    err = str(e) if isinstance(e, KinectSynthError) else f"{type(e).__name__}: {e}"
+                    parts.append(f"take not written: {err}")
+                    self.error = self.error or err
+            elif self.record and self.recorded:  # another file is being loaded: no scene to key
+                parts.append(f"{len(self.recorded)} frames recorded, not written")
+            elif self.record:
+                parts.append("no frames recorded")
+        except Exception as e:
+            parts.append(f"{type(e).__name__}: {e}")
+            self.error = self.error or parts[-1]
+        finally:
+            parts.extend(self._raw_note())
+            self.message = "; ".join(parts) or "stopped"
+            global _SESSION
+            if _SESSION is self:
+                _SESSION = None
+                _LAST_MESSAGE[0] = self.message
             try:
-                self.result = self.bake_recorded()
-                parts.append(f"take {self.result.action.name!r}: {len(self.recorded)} frames recorded, "
-                             f"keys {self.result.frame_start}-{self.result.frame_end}"
-                             + (f"; {self.result.kept}" if self.result.kept else ""))
-            except KinectSynthError as e:
-                parts.append(f"take not written: {e}")
-                self.error = self.error or str(e)
-        elif self.record:
-            parts.append("no frames recorded")
-        self.message = "; ".join(parts) or "stopped"
-        self._redraw(force=True)
-        global _SESSION
-        if _SESSION is self:
-            _SESSION = None
-            _LAST_MESSAGE[0] = self.message
+                self._redraw(force=True)
+            except Exception:  # no window manager (quitting): nothing to redraw
+                pass
         return self.result
+
+    def _raw_note(self):
+        if self.raw_path is None or not self.raw_frames:
+            return [f"sensor frames not saved: {self.raw_error}"] if self.raw_error else []
+        note = f"{self.raw_frames} sensor frames saved in {self.raw_path}"
+        return [note + (f" (then: {self.raw_error})" if self.raw_error else "")]
 
     def bake_recorded(self):
         from .bake import bake_poses
@@ -307,7 +367,8 @@ class LiveSession:
         root, rv = resample_timed(ts, root, rv, fps)
         return bake_poses(self._target(), root, rv, self.action_name, self.frame_start, binding=self.binding,
                           world_space=self.world_space, source=getattr(self.source, "name", "live"),
-                          meta={"frames_recorded": len(rec), "fps": float(fps)})
+                          meta={"frames_recorded": len(rec), "fps": float(fps),
+                                **({"recording": str(self.raw_path)} if self.raw_path is not None else {})})
 
 
 # ---------------------------------------------------------------------- the one session of the UI

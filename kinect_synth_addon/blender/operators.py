@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import bpy
@@ -10,7 +11,7 @@ from bpy.props import BoolProperty
 
 from ..core.errors import KinectSynthError
 from . import live, pipeline
-from .prefs import cache_path, db_sources, get_prefs
+from .prefs import cache_path, db_sources, get_prefs, recordings_path
 
 
 def _settings(context):
@@ -432,8 +433,12 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         step = pipeline.make_live_step(db, s.joint_set, s.method, lag=s.live_lag, sensor=sensor)
         source = make_live_source(context, s)
         name = s.action_name.replace("{name}", "live") if s.action_name.strip() else "KinectSynthLive"
+        raw = None
+        if s.record and s.source_kind == "SENSOR":  # a file source is its own recording
+            raw = recordings_path(context) / f"{bpy.path.clean_name(name)}_{time.strftime('%Y%m%d-%H%M%S')}.csv"
         return live.LiveSession(source, step, obj.name, record=s.record, action_name=name,
-                                frame_start=s.frame_start, world_space=s.world_space, scene_name=context.scene.name)
+                                frame_start=s.frame_start, world_space=s.world_space, scene_name=context.scene.name,
+                                raw_path=raw)
 
     def execute(self, context):  # no window: drive the consumer from bpy.app.timers
         try:

@@ -20,7 +20,8 @@ class KSYNTH_AP_preferences(bpy.types.AddonPreferences):
         description="Default database sources: a folder of .bvh/.amc clips (several separated by ';')",
     )
     recordings_dir: StringProperty(name="Recordings Folder", subtype="DIR_PATH",
-                                   description="Where the file browser starts for recordings")
+                                   description="Where Live saves the sensor frames of every recorded take "
+                                               "(empty: the extension's user folder)")
     cache_dir: StringProperty(name="Cache Folder", subtype="DIR_PATH",
                               description="Database cache (empty: the extension's user folder)")
     openni_redist: StringProperty(name="OpenNI2 Redist", subtype="DIR_PATH",
@@ -75,3 +76,16 @@ def cache_path(context=None) -> Path:
     from ..core.paths import cache_dir
 
     return cache_dir()
+
+
+def recordings_path(context=None) -> Path:
+    """Where Live saves a recorded take's sensor frames: the preference, else the extension's user folder,
+    else the core's cache folder (a checkout).  Made by the take's writer when it has a frame."""
+    p = get_prefs(context)
+    if p is not None and p.recordings_dir.strip():
+        return Path(bpy.path.abspath(p.recordings_dir.strip()))
+    if ADDON_ID.startswith("bl_ext."):
+        return Path(bpy.utils.extension_path_user(ADDON_ID, path="recordings", create=False))
+    from ..core.paths import cache_dir
+
+    return cache_dir() / "recordings"
