@@ -372,3 +372,84 @@ def test_bake_refuses_the_depth_sensor_source(addon):
     assert s.target.animation_data is None
     s.source_kind = "FILE"
     assert bpy.ops.ksynth.bake.poll() is True and bpy.ops.ksynth.bake() == {"FINISHED"}
+
+
+def test_an_unexpected_error_is_one_line_in_the_ui_not_a_traceback(addon, tmp_path, monkeypatch):
+    """An error that is not a KinectSynthError (here a real one: the cache folder under a plain file) is
+    reported as its type and message by Bake, Build and Start, with nothing left running."""
+    from kinect_synth_addon.blender import live, operators
+
+    bpy = addon
+    blocker = tmp_path / "not_a_folder"
+    blocker.write_text("")
+    monkeypatch.setenv("KINECT_SYNTH_CACHE", str(blocker / "cache"))
+    bpy.ops.ksynth.add_rig()
+    s = bpy.context.scene.kinect_synth
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
+    s.clip_mode, s.frame_end = "clip", 10
+    for op in (bpy.ops.ksynth.bake, bpy.ops.ksynth.build_database, bpy.ops.ksynth.live_start):
+        with pytest.raises(RuntimeError) as err:
+            op()
+        text = str(err.value)
+        assert "NotADirectoryError: " in text and "not_a_folder" in text, text
+        assert "Traceback" not in text and len(text.strip().splitlines()) == 1, text
+    assert not operators.BAKE_JOB.running and not operators.DB_JOB.running and live.current() is None
+    assert s.target.animation_data is None
+
+
+class _ModalStandIn:
+    """What Blender hands a modal operator's methods: reports, a timer, the job (calls the class's own code)."""
+
+    def __init__(self, cls, bpy):
+        self.cls, self.reports = cls, []
+        self.job = getattr(cls, "job", None)
+        self._timer = bpy.context.window_manager.event_timer_add(0.1, window=bpy.context.window)
+
+    def report(self, level, msg):
+        self.reports.append((set(level), msg))
+
+    def __getattr__(self, name):  # the operator's own methods, bound to this stand-in
+        return getattr(self.cls, name).__get__(self)
+
+
+def test_a_cancelled_modal_bake_stops_its_worker_and_timer(addon, default_db, tmp_path):
+    """Blender calls cancel() on a running modal operator when a file is loaded or the window closes: the
+    bake's worker is cancelled and its timer removed; the load_pre handler cancels a running bake too."""
+    from kinect_synth_addon.blender import operators, pipeline, prefs
+
+    bpy = addon
+    bpy.ops.ksynth.add_rig()
+    s = bpy.context.scene.kinect_synth
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "49_18.amc"))
+    s.clip_mode, s.bake_quality = "synth", "FINAL"
+    pipeline.keep_database(default_db, prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context))
+    job = operators.BAKE_JOB
+    for how in ("cancel", "load"):
+        req = operators.bake_request(bpy.context)
+        job.start(lambda cb, cancelled: operators.bake_motion(req, progress=cb, cancel=cancelled))
+        op = _ModalStandIn(operators.KSYNTH_OT_bake, bpy)
+        if how == "cancel":
+            operators.KSYNTH_OT_bake.cancel(op, bpy.context)
+            assert op._timer is None
+        else:
+            path = tmp_path / "other.blend"
+            bpy.ops.wm.save_as_mainfile(filepath=str(path))
+            bpy.ops.wm.open_mainfile(filepath=str(path))  # load_pre
+        assert job.wait(60), how
+        assert job.result is None and "cancelled" in job.error, (how, job.error)
+
+
+def test_a_modal_operator_that_fails_ends_cleanly(addon):
+    """An unexpected error inside the modal loop (here finishing a database build) is reported in one line,
+    the timer removed and the job stopped."""
+    from kinect_synth_addon.blender import operators
+
+    bpy = addon
+    op = _ModalStandIn(operators.KSYNTH_OT_build_database, bpy)
+    job = operators.DB_JOB
+    assert not job.running
+    job.error, job.result = None, object()  # a build that "ended" with no database: AttributeError in finish()
+    res = operators.KSYNTH_OT_build_database.modal(op, bpy.context, type("Event", (), {"type": "TIMER"})())
+    assert res == {"CANCELLED"} and op._timer is None
+    assert op.reports[-1][0] == {"ERROR"} and op.reports[-1][1].startswith("AttributeError: ")
+    job.result = None

@@ -273,3 +273,43 @@ def test_a_take_whose_bake_fails_keeps_its_sensor_frames_on_disk(bpy, engine, tm
     _drive(session)
     assert session.error is None and f"30 sensor frames saved in {raw2}" in session.message
     assert bpy.data.actions["kept"]["kinect_synth_recording"] == str(raw2)
+
+
+def test_a_take_ended_by_blender_keeps_what_was_recorded(bpy, engine, tmp_path):
+    """Blender cancels the running Start operator (window closed): the take is written and its timer removed.
+    A file loaded mid-take (load_pre) cannot get the Action, but the sensor frames' file is kept and named."""
+    from kinect_synth_addon.blender import live, operators, pipeline
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    standin = type("Op", (), {})()
+    standin._timer = bpy.context.window_manager.event_timer_add(0.1, window=bpy.context.window)
+    standin._end_modal = operators.KSYNTH_OT_live_start._end_modal.__get__(standin)
+    session = live.begin(live.LiveSession(FakeSensor(seq, fps=30.0, speed=4.0),
+                                          pipeline.make_synthesizer(db, "six", "nn").step, obj.name,
+                                          action_name="cancelled_take"), use_timer=False)
+    while len(session.recorded) < 20:
+        session.tick()
+        time.sleep(0.01)
+    operators.KSYNTH_OT_live_start.cancel(standin, bpy.context)
+    assert standin._timer is None and session.finished and live.current() is None
+    assert "cancelled_take" in bpy.data.actions and "frames recorded" in session.message
+
+    raw = tmp_path / "mid_take.csv"
+    session = live.begin(live.LiveSession(FakeSensor(seq, fps=30.0, speed=4.0),
+                                          pipeline.make_synthesizer(db, "six", "nn").step, obj.name,
+                                          action_name="lost_take", raw_path=raw), use_timer=False)
+    while len(session.recorded) < 20:
+        session.tick()
+        time.sleep(0.01)
+    path = tmp_path / "next_shot.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    live.register()  # the add-on's load_pre handler
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(path))  # load_pre ends the take
+    finally:
+        live.unregister()
+    assert session.finished and live.current() is None and "lost_take" not in bpy.data.actions
+    assert "frames recorded, not written" in live.last_message() and str(raw) in live.last_message()
+    assert len(load_recording(raw)) == session.raw_frames >= 20

@@ -403,10 +403,14 @@ def end(bake: bool = True):
 
 @persistent
 def _on_load_pre(*_args):
-    # the scene is about to be replaced: the take cannot be written into it any more
+    # the scene is about to be replaced: the take cannot be written into it any more (its sensor frames'
+    # file is kept), and a panel bake's result has nowhere to go (its armature is found by address)
     s = _SESSION
     if s is not None:
         s.stop(bake=False)
+    from .operators import BAKE_JOB
+
+    BAKE_JOB.cancel.set()
 
 
 def register():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+import traceback
 from pathlib import Path
 
 import bpy
@@ -49,6 +50,20 @@ def _scene_fps(scene) -> float:
     return scene.render.fps / scene.render.fps_base
 
 
+def error_text(e: BaseException) -> str:
+    """One line for the UI: a KinectSynthError as it is, anything else (a bug, an OS error) with its type;
+    the traceback of the latter goes to the console only, for a bug report."""
+    if isinstance(e, KinectSynthError):
+        return str(e)
+    traceback.print_exc()
+    return f"{type(e).__name__}: {e}"
+
+
+def _fail(op, e: BaseException):
+    op.report({"ERROR"}, error_text(e))
+    return {"CANCELLED"}
+
+
 # ---------------------------------------------------------------------- rig
 class KSYNTH_OT_add_rig(bpy.types.Operator):
     """Add the sample 87-DOF armature (CMU topology, the engine's rest pose) with simple body shapes"""
@@ -64,9 +79,8 @@ class KSYNTH_OT_add_rig(bpy.types.Operator):
 
         try:
             obj = build_rig(context, with_body=self.body, collection=context.collection)
-        except KinectSynthError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+        except Exception as e:
+            return _fail(self, e)
         obj.location = context.scene.cursor.location
         for o in context.selected_objects:
             o.select_set(False)
@@ -113,10 +127,8 @@ class WorkerJob:
                 self.result = work(cb, self.cancel.is_set)
                 self.progress = 1.0
                 self.message = done_message(self.result) if done_message else "done"
-            except KinectSynthError as e:
-                self.error = str(e)
             except Exception as e:  # reported in the UI, never a traceback at the user
-                self.error = f"{type(e).__name__}: {e}"
+                self.error = error_text(e)
 
         self.thread = threading.Thread(target=run, name=f"kinect-synth-{self.name}", daemon=True)
         self.thread.start()
@@ -170,18 +182,33 @@ class _JobOperator:
         wm.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
+    def _end_modal(self, context):
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+
     def modal(self, context, event):
-        if event.type == "ESC":
+        try:
+            if event.type == "ESC":
+                self.job.cancel.set()
+            if event.type == "TIMER":
+                _redraw(context)
+                if not self.job.running:
+                    self._end_modal(context)
+                    if self.job.error:
+                        self.report({"WARNING"} if self.job.cancel.is_set() else {"ERROR"}, self.job.error)
+                        return {"CANCELLED"}
+                    return self.finish(context)
+            return {"PASS_THROUGH"}
+        except Exception as e:  # never leave a timer or a worker behind
             self.job.cancel.set()
-        if event.type == "TIMER":
-            _redraw(context)
-            if not self.job.running:
-                context.window_manager.event_timer_remove(self._timer)
-                if self.job.error:
-                    self.report({"WARNING"} if self.job.cancel.is_set() else {"ERROR"}, self.job.error)
-                    return {"CANCELLED"}
-                return self.finish(context)
-        return {"PASS_THROUGH"}
+            self._end_modal(context)
+            return _fail(self, e)
+
+    def cancel(self, context):
+        """Blender ends the operator (a file is loaded, the window closes): stop its work with it."""
+        self.job.cancel.set()
+        self._end_modal(context)
 
 
 class _CancelJob:
@@ -213,9 +240,8 @@ class KSYNTH_OT_build_database(_JobOperator, bpy.types.Operator):
         try:
             srcs, cache = self._args(context)
             db = pipeline.load_database(srcs, cache, rebuild=self.rebuild)
-        except KinectSynthError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+        except Exception as e:
+            return _fail(self, e)
         DB_JOB.db, DB_JOB.progress, DB_JOB.message = db, 1.0, db.summary()
         self.report(*_with_warnings(f"database: {db.summary()}", db.meta.get("warnings", [])))
         return {"FINISHED"}
@@ -226,15 +252,17 @@ class KSYNTH_OT_build_database(_JobOperator, bpy.types.Operator):
             return {"CANCELLED"}
         try:
             srcs, cache = self._args(context)
-        except KinectSynthError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
-        DB_JOB.start(srcs, cache, self.rebuild)
+            DB_JOB.start(srcs, cache, self.rebuild)
+        except Exception as e:
+            return _fail(self, e)
         return self._begin_modal(context)
 
     def finish(self, context):
-        warnings = DB_JOB.db.meta.get("warnings", []) if DB_JOB.db is not None else []
-        self.report(*_with_warnings(f"database: {DB_JOB.message}", warnings))
+        try:
+            warnings = DB_JOB.db.meta.get("warnings", []) if DB_JOB.db is not None else []
+            self.report(*_with_warnings(f"database: {DB_JOB.message}", warnings))
+        except Exception as e:
+            return _fail(self, e)
         return {"FINISHED"}
 
 
@@ -351,12 +379,11 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
             req = bake_request(context)
             motion = bake_motion(req, progress=lambda f, msg="": wm.progress_update(int(100 * f)))
             results = bake_finish(req, motion)
-        except KinectSynthError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+            return self._report_done(results, motion)
+        except Exception as e:
+            return _fail(self, e)
         finally:
             wm.progress_end()
-        return self._report_done(results, motion)
 
     def invoke(self, context, event):
         if context.window is None or bpy.app.background:
@@ -369,18 +396,16 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
             req = self._req
             BAKE_JOB.start(lambda cb, cancelled: bake_motion(req, progress=cb, cancel=cancelled),
                            done_message=lambda m: f"{len(m)} frames synthesized")
-        except KinectSynthError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+        except Exception as e:
+            return _fail(self, e)
         return self._begin_modal(context)
 
     def finish(self, context):
         try:
             results = bake_finish(self._req, BAKE_JOB.result)
-        except KinectSynthError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
-        return self._report_done(results, BAKE_JOB.result)
+            return self._report_done(results, BAKE_JOB.result)
+        except Exception as e:
+            return _fail(self, e)
 
 
 class KSYNTH_OT_cancel_bake(_CancelJob, bpy.types.Operator):
@@ -443,9 +468,8 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
     def execute(self, context):  # no window: drive the consumer from bpy.app.timers
         try:
             live.begin(self._session(context), use_timer=True)
-        except KinectSynthError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+        except Exception as e:
+            return _fail(self, e)
         return {"FINISHED"}
 
     def invoke(self, context, event):
@@ -453,26 +477,41 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
             return self.execute(context)
         try:
             live.begin(self._session(context), use_timer=False)
-        except KinectSynthError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+        except Exception as e:
+            return _fail(self, e)
         wm = context.window_manager
         self._timer = wm.event_timer_add(live.TIMER_INTERVAL, window=context.window)
         wm.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
+    def _end_modal(self, context):
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+
     def modal(self, context, event):
         session = live.current()
-        if event.type == "ESC" and event.value == "PRESS" and session is not None:
+        try:
+            if event.type == "ESC" and event.value == "PRESS" and session is not None:
+                session.stop()
+            elif event.type == "TIMER" and session is not None:
+                session.tick()
+        except Exception as e:  # the take ends cleanly, with what was recorded
+            session.error = session.error or error_text(e)
             session.stop()
-        elif event.type == "TIMER" and session is not None:
-            session.tick()
         if session is None or session.finished:
-            context.window_manager.event_timer_remove(self._timer)
+            self._end_modal(context)
             msg = (session.message if session is not None else live.last_message()) or "live capture stopped"
             self.report({"ERROR"} if session is not None and session.error else {"INFO"}, msg)
             return {"FINISHED"}
         return {"PASS_THROUGH"}
+
+    def cancel(self, context):
+        """Blender ends the operator (the window closes, a file is loaded): end the take, keeping it."""
+        self._end_modal(context)
+        session = live.current()
+        if session is not None:
+            session.stop()
 
 
 class KSYNTH_OT_live_stop(bpy.types.Operator):
@@ -489,7 +528,7 @@ class KSYNTH_OT_live_stop(bpy.types.Operator):
 
     def execute(self, context):
         session = live.current()
-        session.stop()
+        session.stop()  # never raises: problems are in its message
         self.report({"ERROR"} if session.error else {"INFO"}, session.message)
         return {"FINISHED"}
 
