@@ -136,3 +136,42 @@ def test_install_enable_unregister(built_zip, tmp_path):
     assert out["cache"].startswith(str(home)) and "kinect_synth" in out["cache"]
     assert out["add_rig"] == ["FINISHED"] and out["bones"] == 29
     assert out["disabled"] and out["panels_after"] == [] and not out["scene_prop_after"]
+
+
+def test_unregister_stops_the_workers_and_frees_the_database(bpy, tmp_path):
+    """Disabling the add-on cancels a database build and a bake that are running (their threads end before
+    unregister returns) and drops the databases kept in memory."""
+    import time
+
+    import kinect_synth_addon
+    from conftest import require_data
+    from kinect_synth_addon.blender import operators, pipeline
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    kinect_synth_addon.register()
+    registered = True
+    try:
+        cmu = require_data("mocap", "cmu", "asfamc")
+        db = pipeline.load_database([cmu], tmp_path / "cache")
+        assert pipeline.loaded_database([cmu], tmp_path / "cache") is db
+        operators.DB_JOB.start([cmu], tmp_path / "cache2", True)  # a rebuild: many seconds of work
+        bpy.ops.ksynth.add_rig()
+        s = bpy.context.scene.kinect_synth
+        s.source_path, s.clip_mode = str(require_data("mocap", "cmu", "asfamc", "49_18.amc")), "synth"
+        s.db_sources = str(cmu)
+        req = operators.bake_request(bpy.context)
+        req["cache"] = tmp_path / "cache"
+        operators.BAKE_JOB.start(lambda cb, cancelled: operators.bake_motion(req, progress=cb, cancel=cancelled))
+        time.sleep(0.5)
+        assert operators.DB_JOB.running and operators.BAKE_JOB.running
+        t0 = time.perf_counter()
+        kinect_synth_addon.unregister()
+        registered = False
+        assert time.perf_counter() - t0 < 10.0
+        assert not operators.DB_JOB.running and not operators.BAKE_JOB.running
+        assert "cancelled" in operators.DB_JOB.error and "cancelled" in operators.BAKE_JOB.error
+        assert operators.DB_JOB.db is None and operators.BAKE_JOB.result is None
+        assert pipeline.loaded_database([cmu], tmp_path / "cache") is None and not pipeline._DB_CACHE
+    finally:
+        if registered:
+            kinect_synth_addon.unregister()

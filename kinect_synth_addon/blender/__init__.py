@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import live, operators, panels, prefs, props
+from . import live, operators, panels, pipeline, prefs, props
 
 classes = (
     *props.classes,
@@ -27,7 +27,11 @@ def register():
 
 
 def unregister():
-    live.unregister()
+    live.unregister()  # ends a running take (keeping it) and removes the load_pre handler
+    stuck = operators.shutdown()  # a database build or a bake must not go on in a disabled add-on
+    if stuck:
+        print(f"Kinect Synth: the {' and the '.join(stuck)} did not stop in time; it ends on its own")
+    pipeline.forget_databases()
     bpy.types.VIEW3D_MT_armature_add.remove(operators.menu_add_rig)
     props.unregister_props()
     for cls in reversed(classes):

@@ -419,6 +419,6 @@ def register():
 
 
 def unregister():
-    end(bake=False)
+    end()  # the add-on is disabled mid-take: the scene is still there, keep the take
     if _on_load_pre in bpy.app.handlers.load_pre:
         bpy.app.handlers.load_pre.remove(_on_load_pre)

@@ -164,6 +164,18 @@ DB_JOB = DatabaseJob()
 BAKE_JOB = WorkerJob("bake")
 
 
+def shutdown(timeout: float = 5.0) -> list[str]:
+    """For unregister: cancel the worker jobs and wait for them (no thread outlives the add-on), and drop
+    their results.  Returns the names of jobs still running after ``timeout`` seconds each."""
+    jobs = (BAKE_JOB, DB_JOB)
+    for job in jobs:
+        job.cancel.set()
+    stuck = [job.name for job in jobs if not job.wait(timeout)]
+    for job in jobs:
+        job.result = None
+    return stuck
+
+
 def _redraw(context):
     for area in context.screen.areas if context.screen else ():
         if area.type == "VIEW_3D":

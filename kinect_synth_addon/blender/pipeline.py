@@ -61,6 +61,12 @@ def keep_database(db, sources=None, cache=None) -> None:
         _DB_CACHE[key] = db
 
 
+def forget_databases() -> None:
+    """Drop every database kept in memory (unregister: a disabled add-on holds no memory)."""
+    with _DB_LOCK:
+        _DB_CACHE.clear()
+
+
 def loaded_database(sources=None, cache=None):
     """The database if it is in memory already, else None (for status lines)."""
     try:
