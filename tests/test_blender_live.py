@@ -109,6 +109,14 @@ def test_live_take_is_shown_recorded_and_baked(bpy, engine):
     src = FakeSensor(seq.__class__(seq.timestamps[:n], seq.positions[:n], seq.confidence[:n], seq.joint_names,
                                    seq.source, seq.fps), fps=30.0, speed=4.0)
     session = live.LiveSession(src, step, obj.name, record=True, action_name="live_take")
+    shown = []  # what the armature showed after each applied pose (once written, it shows the take)
+    apply = session._apply
+
+    def apply_and_look(item):
+        apply(item)
+        shown.append(np.array([obj.pose.bones[j].rotation_quaternion for j in JOINTS]))
+
+    session._apply = apply_and_look
     live.begin(session, use_timer=True)
     assert bpy.app.timers.is_registered(session.timer_function)
     assert live.current() is session and "fps" in session.status()
@@ -124,8 +132,7 @@ def test_live_take_is_shown_recorded_and_baked(bpy, engine):
     from kinect_synth_addon.blender.rig import bind_armature
 
     b = bind_armature(obj)
-    q = np.array([obj.pose.bones[j].rotation_quaternion for j in JOINTS])
-    R = np.einsum("jab,jbc,jdc->jad", b.rest, quat_to_matrix(q), b.rest)
+    R = np.einsum("jab,jbc,jdc->jad", b.rest, quat_to_matrix(shown[-1]), b.rest)
     np.testing.assert_allclose(R, rotvec_to_matrix(step.poses[-1][2]), atol=1e-5)
 
     # the take: every synthesized frame, keyed on every scene frame (30 fps = the sensor rate)
@@ -313,3 +320,25 @@ def test_a_take_ended_by_blender_keeps_what_was_recorded(bpy, engine, tmp_path):
     assert session.finished and live.current() is None and "lost_take" not in bpy.data.actions
     assert "frames recorded, not written" in live.last_message() and str(raw) in live.last_message()
     assert len(load_recording(raw)) == session.raw_frames >= 20
+
+
+def test_a_written_take_is_one_undo_step(bpy, engine):
+    """The take's Action is written from a timer, outside any operator's undo step: the session pushes one,
+    so Ctrl+Z takes the take back and Ctrl+Shift+Z brings it again."""
+    from kinect_synth_addon.blender import live, pipeline
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    name = obj.name
+    assert bpy.ops.ed.undo_push(message="before the take") == {"FINISHED"}
+    src = FakeSensor(seq.__class__(seq.timestamps[:30], seq.positions[:30], seq.confidence[:30], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, speed=4.0)
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, name,
+                                          action_name="undoable"), use_timer=True)
+    _drive(session)
+    assert "undoable" in bpy.data.actions and session.error is None
+    assert bpy.ops.ed.undo() == {"FINISHED"}
+    assert "undoable" not in bpy.data.actions and bpy.data.objects[name].animation_data is None
+    assert bpy.ops.ed.redo() == {"FINISHED"}
+    assert "undoable" in bpy.data.actions
+    assert bpy.data.objects[name].animation_data.action.name == "undoable"

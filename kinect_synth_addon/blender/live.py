@@ -321,6 +321,7 @@ class LiveSession:
             if bake and self.record and self.recorded:
                 try:
                     self.result = self.bake_recorded()
+                    push_undo(f"Kinect Synth: live take {self.result.action.name!r}")
                     parts.append(f"take {self.result.action.name!r}: {len(self.recorded)} frames recorded, "
                                  f"keys {self.result.frame_start}-{self.result.frame_end}"
                                  + (f"; {self.result.kept}" if self.result.kept else ""))
@@ -369,6 +370,23 @@ class LiveSession:
                           world_space=self.world_space, source=getattr(self.source, "name", "live"),
                           meta={"frames_recorded": len(rec), "fps": float(fps),
                                 **({"recording": str(self.raw_path)} if self.raw_path is not None else {})})
+
+
+def push_undo(message: str) -> bool:
+    """An undo step for an Action written outside an operator's own step (a take ends from a timer, the Start
+    operator's modal loop or Stop): Ctrl+Z takes the whole take back.  Only where Blender has a window to
+    push it from: ``blender --background`` has no undo stack.  True if a step was pushed."""
+    wm = getattr(bpy.context, "window_manager", None)
+    windows = list(getattr(wm, "windows", None) or ())
+    if not windows:
+        return False
+    try:
+        if bpy.context.window is None:  # a bpy.app.timers function
+            with bpy.context.temp_override(window=windows[0]):
+                return bpy.ops.ed.undo_push(message=message) == {"FINISHED"}
+        return bpy.ops.ed.undo_push(message=message) == {"FINISHED"}
+    except (RuntimeError, TypeError, AttributeError):  # a context that cannot push: no step, no harm
+        return False
 
 
 # ---------------------------------------------------------------------- the one session of the UI

@@ -454,6 +454,7 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
 
     bl_idname = "ksynth.live_start"
     bl_label = "Start"
+    bl_options = {"REGISTER"}  # the take's Action gets its own undo step when it is written (live.push_undo)
 
     _timer = None
 
@@ -531,7 +532,9 @@ class KSYNTH_OT_live_stop(bpy.types.Operator):
 
     bl_idname = "ksynth.live_stop"
     bl_label = "Stop"
-    bl_options = {"REGISTER", "UNDO"}
+    # no UNDO here: however a take ends (Stop, Esc, the source running out, an error), the session pushes
+    # one undo step for its Action (live.push_undo); an UNDO flag would add a second, identical step
+    bl_options = {"REGISTER"}
 
     @classmethod
     def poll(cls, context):
