@@ -342,3 +342,20 @@ def test_a_written_take_is_one_undo_step(bpy, engine):
     assert bpy.ops.ed.redo() == {"FINISHED"}
     assert "undoable" in bpy.data.actions
     assert bpy.data.objects[name].animation_data.action.name == "undoable"
+
+
+def test_live_on_a_character_rig_says_to_bake_onto_it(bpy):
+    """Live poses the engine's bones directly (no Bone Map): on a Rigify-named character its error says
+    what to do instead."""
+    from kinect_synth_addon.blender import live
+    from test_blender_retarget import build_armature
+    from test_retarget import rigify_rig
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    hero = build_armature(bpy, rigify_rig(), "Hero")
+    assert not live.drives(hero)
+    with pytest.raises(KinectSynthError, match=r"'Hero' is a Rigify rig: Live drives only the Kinect Synth rig "
+                                               r"\(the Bone Map is for Bake\)\. Add Kinect Synth Rig") as err:
+        live.LiveSession(None, None, hero.name)
+    assert "Bake its recording onto it" in str(err.value)
+    assert live.drives(_new_scene(bpy))

@@ -63,3 +63,17 @@ def test_bake_panel_offers_no_bake_for_the_depth_sensor(addon):
     layout = draw(panels.KSYNTH_PT_bake, bpy.context)
     assert "Bake works on a file; record a live take with Start/Stop" in layout.labels()
     assert bpy.ops.ksynth.bake.poll() is False  # the button Blender draws is greyed, its tooltip the reason
+
+
+def test_live_panel_says_live_drives_only_the_kinect_synth_rig(addon):
+    from kinect_synth_addon.blender import panels
+    from test_blender_retarget import build_armature
+    from test_retarget import rigify_rig
+
+    bpy = addon
+    hint = "Live drives the Kinect Synth rig; bake onto your character with Bake"
+    bpy.ops.ksynth.add_rig()
+    assert hint not in draw(panels.KSYNTH_PT_live, bpy.context).labels()
+    s = bpy.context.scene.kinect_synth
+    s.target = build_armature(bpy, rigify_rig(), "Hero")
+    assert hint in draw(panels.KSYNTH_PT_live, bpy.context).labels()

@@ -73,10 +73,7 @@ class LiveSession:
         self._raw = None  # its SkeletonWriter, opened on the first frame (the frame's joints), worker thread only
 
         obj = self._target()
-        from .retarget_bake import check_animatable
-
-        check_animatable(obj)  # a linked rig shows the take but loses its keys on save
-        self.binding = bind_armature(obj)
+        self.binding = check_target(obj)
         prepare_pose_bones(obj, self.binding)
         names = list(obj.pose.bones.keys())
         self._order = np.array([names.index(n) for n in self.binding.bone_names])
@@ -370,6 +367,45 @@ class LiveSession:
                           world_space=self.world_space, source=getattr(self.source, "name", "live"),
                           meta={"frames_recorded": len(rec), "fps": float(fps),
                                 **({"recording": str(self.raw_path)} if self.raw_path is not None else {})})
+
+
+LIVE_HINT = "Live drives the Kinect Synth rig; bake onto your character with Bake"
+
+
+def drives(obj) -> bool:
+    """True for an armature Live can pose: the engine's bone names (the sample rig) or the CMU BVH names.
+    Live poses bones directly, 30 times a second: it does not retarget (the Target's Bone Map is Bake's)."""
+    from .convert import resolve_bone_names
+
+    return obj is not None and obj.type == "ARMATURE" and not resolve_bone_names(obj.data.bones.keys())[1]
+
+
+def check_target(obj):
+    """The armature's binding for Live, or the error that says what to do (the operator checks this before
+    it loads the database)."""
+    from .retarget_bake import check_animatable
+
+    check_animatable(obj)  # a linked rig would show the take and lose its keys on save
+    try:
+        return bind_armature(obj)
+    except KinectSynthError as e:
+        raise KinectSynthError(not_a_live_rig(obj, e)) from None
+
+
+def not_a_live_rig(obj, err) -> str:
+    """What to do when Live is pointed at a character of its own (a Rigify, Mixamo or Unreal rig)."""
+    if obj is None or obj.type != "ARMATURE":
+        return str(err)
+    from ..core.retarget import detect_bone_map
+
+    try:
+        kind = f"a {detect_bone_map(obj.data.bones.keys())[0].name.title()} rig"
+    except KinectSynthError:
+        kind = "an armature without the engine's bone names"
+    return (f"{obj.name!r} is {kind}: Live drives only the Kinect Synth rig (the Bone Map is for Bake). Add "
+            f"Kinect Synth Rig and set it as the Target to perform live; to put a take on {obj.name!r}, Bake "
+            f"its recording onto it (a Depth Sensor take's frames are saved in the Recordings Folder of the "
+            f"add-on's Preferences)")
 
 
 def push_undo(message: str) -> bool:

@@ -466,6 +466,7 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
     def _session(self, context):
         s = _settings(context)
         obj = _target(context, s)
+        live.check_target(obj)  # before the database is loaded: a rig Live cannot drive is said at once
         db = _database(context, s)
         sensor = s.source_kind != "FILE" or not pipeline.is_mocap(s.source_path)
         step = pipeline.make_live_step(db, s.joint_set, s.method, lag=s.live_lag, sensor=sensor)

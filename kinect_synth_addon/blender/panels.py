@@ -112,6 +112,11 @@ class KSYNTH_PT_live(_Base, bpy.types.Panel):
         row.prop(s, "record", toggle=True, icon="REC")
         layout.prop(s, "realtime")
         layout.prop(s, "live_lag")
+        target = s.target
+        if target is None and context.active_object is not None and context.active_object.type == "ARMATURE":
+            target = context.active_object
+        if target is not None and not live.drives(target):  # Live does not use the Bone Map
+            layout.label(text=live.LIVE_HINT, icon="INFO")
         text = session.status() if running else live.last_message() or "stopped"
         layout.label(text=text, icon="INFO")
 
