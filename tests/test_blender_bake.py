@@ -453,3 +453,23 @@ def test_a_modal_operator_that_fails_ends_cleanly(addon):
     assert res == {"CANCELLED"} and op._timer is None
     assert op.reports[-1][0] == {"ERROR"} and op.reports[-1][1].startswith("AttributeError: ")
     job.result = None
+
+
+def test_no_default_data_points_at_the_preferences(addon, tmp_path, monkeypatch):
+    """An installed extension has no data folder: the error says where to set the database in Blender
+    (not only the environment variable and a script the zip does not hold)."""
+    from kinect_synth_addon.blender import prefs
+
+    bpy = addon
+    clip = require_data("mocap", "cmu", "asfamc", "49_18.amc")
+    bpy.ops.ksynth.add_rig()
+    s = bpy.context.scene.kinect_synth
+    s.source_path, s.clip_mode = str(clip), "synth"
+    for data in (tmp_path / "nowhere", tmp_path):  # no data folder; one without mocap clips
+        monkeypatch.setenv("KINECT_SYNTH_DATA", str(data))
+        for op in (bpy.ops.ksynth.bake, bpy.ops.ksynth.build_database):
+            with pytest.raises(RuntimeError, match=r"set Mocap Folder in the add-on's Preferences .*Sources in "
+                                                   r"the Database panel"):
+                op()
+    s.db_sources = str(clip.parent)  # the Sources field is the way out
+    assert prefs.db_sources(bpy.context, s) == [clip.parent]

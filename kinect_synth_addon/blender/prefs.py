@@ -7,6 +7,8 @@ from pathlib import Path
 import bpy
 from bpy.props import StringProperty
 
+from ..core.errors import KinectSynthError
+
 # The add-on's root package: "bl_ext.<repo>.kinect_synth" when installed as an
 # extension, "kinect_synth_addon" from a checkout.
 ADDON_ID = __package__.rpartition(".")[0]
@@ -55,13 +57,26 @@ def _split(text: str):
     return [Path(bpy.path.abspath(s.strip())) for s in (text or "").split(";") if s.strip()]
 
 
+DATA_HINT = ("in Blender: set Mocap Folder in the add-on's Preferences (Edit > Preferences > Add-ons > Kinect "
+             "Synth), or Sources in the Database panel, to a folder of .bvh/.amc clips")
+
+
 def db_sources(context, settings):
-    """Database sources: the scene's setting, else the preference, else None (the core's default)."""
+    """Database sources: the scene's setting, else the preference, else the core's default (the data folder's
+    clips).  An installed extension has no data folder: its error then says where to set one in Blender
+    (the core's own message speaks to scripts)."""
     srcs = _split(settings.db_sources)
     if not srcs:
         p = get_prefs(context)
         srcs = _split(p.mocap_dir) if p is not None else []
-    return srcs or None
+    if srcs:
+        return srcs
+    from ..core.database import default_sources
+
+    try:
+        return default_sources()
+    except KinectSynthError as e:
+        raise type(e)(f"{e}; {DATA_HINT}") from None
 
 
 def cache_path(context=None) -> Path:
