@@ -63,7 +63,7 @@ def test_zip_layout_and_validation(built_zip):
     m = tomllib.loads(zipfile.ZipFile(built_zip).read("blender_manifest.toml").decode())
     assert m["id"] == "kinect_synth" and m["type"] == "add-on" and m["blender_version_min"] == "4.2.0"
     assert m["license"] == ["SPDX:GPL-3.0-or-later"]
-    assert set(m["permissions"]) == {"files"}
+    assert set(m["permissions"]) == {"files", "camera"}  # live capture reads a depth sensor
     assert m["platforms"] == [host_platform()]
     assert sorted(m["wheels"]) == sorted("./" + w for w in wheels)
     # Blender's validator, run again on the zip as it will be distributed
