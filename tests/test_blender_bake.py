@@ -1,6 +1,8 @@
 """Baking (kinect_synth_addon/blender/bake.py + convert.py) with the bpy module, on real clips."""
 
 
+import time
+
 import numpy as np
 import pytest
 
@@ -473,3 +475,38 @@ def test_no_default_data_points_at_the_preferences(addon, tmp_path, monkeypatch)
                 op()
     s.db_sources = str(clip.parent)  # the Sources field is the way out
     assert prefs.db_sources(bpy.context, s) == [clip.parent]
+
+
+def test_a_panel_bake_shows_its_progress_in_the_status_bar(addon, default_db):
+    """The modal bake writes its progress to the status bar while the worker runs, and clears it at the end."""
+    from kinect_synth_addon.blender import operators, pipeline, prefs
+
+    bpy = addon
+    bpy.ops.ksynth.add_rig()
+    s = bpy.context.scene.kinect_synth
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "49_18.amc"))
+    s.clip_mode, s.bake_quality, s.action_name = "synth", "DRAFT", "status"
+    pipeline.keep_database(default_db, prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context))
+
+    class Context:  # the real context, with a status bar that remembers what it was told
+        def __init__(self):
+            self.status = []
+            self.workspace = type("StatusBar", (), {"status_text_set": lambda _, text: self.status.append(text)})()
+
+        def __getattr__(self, name):
+            return getattr(bpy.context, name)
+
+    ctx = Context()
+    op = _ModalStandIn(operators.KSYNTH_OT_bake, bpy)
+    op._req = operators.bake_request(bpy.context)
+    req = op._req
+    operators.BAKE_JOB.start(lambda cb, cancelled: operators.bake_motion(req, progress=cb, cancel=cancelled))
+    timer = type("Event", (), {"type": "TIMER"})()
+    result = {"PASS_THROUGH"}
+    while result == {"PASS_THROUGH"}:
+        result = operators.KSYNTH_OT_bake.modal(op, ctx, timer)
+        time.sleep(0.05)
+    assert result == {"FINISHED"} and "status" in bpy.data.actions
+    shown = [t for t in ctx.status if t]
+    assert shown and all(t.startswith("Kinect Synth bake: ") and t.endswith("(Esc cancels)") for t in shown)
+    assert ctx.status[-1] is None  # cleared

@@ -5,8 +5,6 @@ The bpy module draws no UI, so each panel's ``draw`` is called with a stand-in
 operators, and whether the row was greyed out).
 """
 
-import pytest
-
 
 class Layout:
     """A UILayout stand-in: every row, column or split is another Layout; items are recorded on the root."""
@@ -77,3 +75,28 @@ def test_live_panel_says_live_drives_only_the_kinect_synth_rig(addon):
     s = bpy.context.scene.kinect_synth
     s.target = build_armature(bpy, rigify_rig(), "Hero")
     assert hint in draw(panels.KSYNTH_PT_live, bpy.context).labels()
+
+
+def test_database_panel_draw_makes_no_folder(addon, tmp_path, monkeypatch):
+    """A panel is drawn on every redraw: naming the cache folder must not create it."""
+    from kinect_synth_addon.blender import panels
+
+    bpy = addon
+    cache = tmp_path / "not_yet"
+    monkeypatch.setenv("KINECT_SYNTH_CACHE", str(cache))
+    layout = draw(panels.KSYNTH_PT_database, bpy.context)
+    assert f"Cache: {cache}" in layout.labels()
+    assert not cache.exists()
+
+
+def test_settings_say_what_they_are(addon):
+    """Every setting and every choice of every enum has a tooltip; the noise says its unit."""
+    from kinect_synth_addon.blender import props
+
+    for p in props.KSYNTH_PG_settings.bl_rna.properties:
+        if p.identifier in ("rna_type", "name"):
+            continue
+        assert p.description, p.identifier
+        if p.type == "ENUM":
+            assert all(item.description for item in p.enum_items), p.identifier
+    assert "cm" in props.KSYNTH_PG_settings.bl_rna.properties["noise_cm"].name

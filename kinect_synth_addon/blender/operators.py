@@ -182,6 +182,13 @@ def _redraw(context):
             area.tag_redraw()
 
 
+def _status(context, text):
+    """The job's progress in the status bar too (the panel may be closed or scrolled away); None clears it."""
+    workspace = getattr(context, "workspace", None)
+    if workspace is not None:
+        workspace.status_text_set(text)
+
+
 class _JobOperator:
     """Shared modal loop: poll the job on a timer, Esc cancels it, finish on the main thread."""
 
@@ -198,6 +205,7 @@ class _JobOperator:
         if self._timer is not None:
             context.window_manager.event_timer_remove(self._timer)
             self._timer = None
+        _status(context, None)
 
     def modal(self, context, event):
         try:
@@ -205,6 +213,9 @@ class _JobOperator:
                 self.job.cancel.set()
             if event.type == "TIMER":
                 _redraw(context)
+                job = self.job
+                _status(context, f"Kinect Synth {job.name}: {100 * job.progress:.0f}%"
+                                 + (f", {job.message}" if job.message else "") + " (Esc cancels)")
                 if not self.job.running:
                     self._end_modal(context)
                     if self.job.error:

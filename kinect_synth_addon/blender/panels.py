@@ -66,8 +66,8 @@ class KSYNTH_PT_database(_Base, bpy.types.Panel):
         from .prefs import cache_path
 
         try:
-            layout.label(text=f"Cache: {cache_path(context)}", icon="FILE_CACHE")
-        except Exception:
+            layout.label(text=f"Cache: {cache_path(context, create=False)}", icon="FILE_CACHE")
+        except Exception:  # a draw must never fail
             pass
         if DB_JOB.running:
             _job_progress(layout, DB_JOB, "ksynth.cancel_database")

@@ -79,18 +79,20 @@ def db_sources(context, settings):
         raise type(e)(f"{e}; {DATA_HINT}") from None
 
 
-def cache_path(context=None) -> Path:
-    """Database cache folder: the preference, else the extension's user folder, else the core's cache."""
+def cache_path(context=None, create: bool = True) -> Path:
+    """Database cache folder: the preference, else the extension's user folder, else the core's cache.
+    Made when missing, unless ``create`` is False (a panel's draw names it and touches nothing)."""
     p = get_prefs(context)
     if p is not None and p.cache_dir.strip():
         path = Path(bpy.path.abspath(p.cache_dir.strip()))
-        path.mkdir(parents=True, exist_ok=True)
+        if create:
+            path.mkdir(parents=True, exist_ok=True)
         return path
     if ADDON_ID.startswith("bl_ext."):
-        return Path(bpy.utils.extension_path_user(ADDON_ID, path="cache", create=True))
+        return Path(bpy.utils.extension_path_user(ADDON_ID, path="cache", create=create))
     from ..core.paths import cache_dir
 
-    return cache_dir()
+    return cache_dir(create=create)
 
 
 def recordings_path(context=None) -> Path:

@@ -19,6 +19,7 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
             ("SENSOR", "Depth Sensor", "An OpenNI2 depth sensor (skeletons need NiTE2, see Preferences)"),
         ),
         default="FILE",
+        description="Where the performer comes from: a file (Bake or Live) or a depth sensor (Live only)",
     )
     source_path: StringProperty(
         name="File", subtype="FILE_PATH",
@@ -32,8 +33,9 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
             ("clip", "Poses As Is", "Take the clip's own poses (a plain mocap import onto the rig)"),
         ),
         default="synth",
+        description="What a BVH or ASF/AMC clip is used for",
     )
-    noise_cm: FloatProperty(name="Noise", description="Stand-in performer: sensor-like jitter (cm)",
+    noise_cm: FloatProperty(name="Noise (cm)", description="Stand-in performer: sensor-like jitter, in centimetres",
                             default=0.0, min=0.0, soft_max=5.0, unit="NONE")
     joint_set: EnumProperty(
         name="Joints",
@@ -41,6 +43,7 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
                ("six", "Six (paper)", "Head, hip centre, hands and feet"),
                ("all", "All 20", "Every Kinect v1 joint the source gives")),
         default="auto",
+        description="The sensor joints the synthesis follows",
     )
     method: EnumProperty(
         name="Method",
@@ -48,6 +51,7 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
                ("lwr", "Weighted Neighbours", "Kernel-weighted mean of the nearest database poses"),
                ("nn", "Nearest Pose", "The nearest database pose (fastest)")),
         default="local",
+        description="How a pose is made from the database poses nearest the sensor joints",
     )
     # -- Database
     db_sources: StringProperty(

@@ -30,9 +30,11 @@ def data_dir(required: bool = False) -> Path:
     return path
 
 
-def cache_dir() -> Path:
-    """Folder for derived files (database caches).  Created on demand."""
+def cache_dir(create: bool = True) -> Path:
+    """Folder for derived files (database caches).  Created on demand (``create=False``: only named, e.g.
+    for a panel that shows it)."""
     env = os.environ.get(ENV_CACHE)
     path = Path(env).expanduser() if env else Path.home() / ".cache" / "kinect_synth"
-    path.mkdir(parents=True, exist_ok=True)
+    if create:
+        path.mkdir(parents=True, exist_ok=True)
     return path
