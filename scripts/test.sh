@@ -4,6 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=$(bash scripts/setup.sh | tail -n 1)
+# the other Blender releases the manifest claims, for tests/test_blender_versions.py
+export KINECT_SYNTH_BPY_PYTHONS=${KINECT_SYNTH_BPY_PYTHONS:-$(bash scripts/setup_bpy_versions.sh | tail -n 1)}
 export KINECT_SYNTH_DATA=${KINECT_SYNTH_DATA:-$(cd .. && pwd)/shared/data}
 set +e
 "$PY" -m pytest -q -p no:cacheprovider tests "$@"

@@ -8,7 +8,9 @@ of times faster than ``keyframe_insert`` per frame.
 Blender changed where F-curves live:
 * 4.2-4.3: ``action.fcurves`` (``fcurves.new(path, index=, action_group=)``);
 * 4.4+: slotted (layered) Actions: the curves sit in the channelbag of a slot
-  on a keyframe strip; 5.0 removed ``action.fcurves``.
+  on a keyframe strip; 5.0 removed ``action.fcurves``.  4.4-4.5's
+  ``channelbag.fcurves.new(path, index=)`` takes no group (5.0's takes
+  ``group_name=``): the group is made in ``channelbag.groups`` and set.
 :class:`ActionChannels` hides the difference.
 """
 
@@ -25,6 +27,7 @@ from .convert import RigBinding, channel_array, pose_channels
 from .rig import bind_armature, prepare_pose_bones
 
 LAYERED = bpy.app.version >= (4, 4, 0)
+GROUP_NAME_ARG = bpy.app.version >= (5, 0, 0)  # channelbag.fcurves.new(..., group_name=)
 
 
 class ActionChannels:
@@ -50,9 +53,14 @@ class ActionChannels:
             self.fcurves = action.fcurves
 
     def new_fcurve(self, data_path: str, index: int, group: str):
-        if LAYERED:
+        if not LAYERED:
+            return self.fcurves.new(data_path, index=index, action_group=group)
+        if GROUP_NAME_ARG:
             return self.fcurves.new(data_path, index=index, group_name=group)
-        return self.fcurves.new(data_path, index=index, action_group=group)  # pragma: no cover
+        fc = self.fcurves.new(data_path, index=index)  # 4.4-4.5
+        groups = self._bag.groups
+        fc.group = groups.get(group) or groups.new(group)
+        return fc
 
     def assign(self, obj) -> str | None:
         """Make the Action the object's active one; the Action it replaces is kept (:func:`keep_action`).
@@ -165,10 +173,14 @@ def bake_poses(obj, root_pos, rotvecs, action_name: str, frame_start: int = 1, *
     frames = frame_start + np.arange(len(rotvecs), dtype=np.float64)
 
     action = bpy.data.actions.new(action_name)
+    try:
+        channels = ActionChannels(action, obj)
+        curves = channel_array(binding, quats, loc)
+        write_keys(channels, curves, frames)
+    except BaseException:  # no half-written Action left behind
+        bpy.data.actions.remove(action)
+        raise
     action.use_fake_user = fake_user
-    channels = ActionChannels(action, obj)
-    curves = channel_array(binding, quats, loc)
-    write_keys(channels, curves, frames)
     action["kinect_synth_source"] = source
     for k, v in (meta or {}).items():
         action[f"kinect_synth_{k}"] = v
