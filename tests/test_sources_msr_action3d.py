@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from conftest import require_data
-from kinect_synth_addon.core.errors import MotionFileError
+from kinect_synth_addon.core.errors import KinectSynthError, MotionFileError
 from kinect_synth_addon.core.naming import KINECT_V1_JOINTS, MSR_ACTION3D_TO_KINECT_V1
 from kinect_synth_addon.sources.camera_space import orientation_facts
 from kinect_synth_addon.sources.msr_action3d import load_msr_action3d
@@ -83,7 +83,7 @@ def test_empty_frames_and_confidence(data_root):
         assert np.allclose(seq.positions[good, v1], raw[good, k][:, [0, 2, 1]] * [-1, 1, 1])
     raw_mode = load_msr_action3d(path, confidence="raw")
     assert np.array_equal(raw_mode.confidence > 0, seq.meta["raw_confidence"] > 0)
-    with pytest.raises(ValueError):
+    with pytest.raises(KinectSynthError, match="confidence must be one of .* got 'best'"):
         load_msr_action3d(path, confidence="best")
 
 

@@ -64,8 +64,10 @@ def test_duplicate_policies(data_root):
     assert np.allclose(first.positions[i, :, 2], cam_a[:, 1])
     assert np.allclose(last.positions[i, :, 2], cam_b[:, 1])
     assert np.allclose(avg.positions[i, :, 2], 0.5 * (cam_a[:, 1] + cam_b[:, 1]))
-    with pytest.raises(ValueError):
+    with pytest.raises(KinectSynthError, match="duplicates must be one of .* got 'median'"):
         load_utkinect(path, duplicates="median")
+    with pytest.raises(KinectSynthError, match="on_error must be one of .* got 'skip'"):
+        load_utkinect(path, on_error="skip")
 
 
 def test_action_labels(data_root):

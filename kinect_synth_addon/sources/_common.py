@@ -27,7 +27,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ..core.errors import MotionFileError
+from ..core.errors import KinectSynthError, MotionFileError
 from ..core.naming import KINECT_V1_JOINTS
 from ..core.signal import SkeletonSequence
 
@@ -56,7 +56,7 @@ class TableFault(Exception):
 
 def check_on_error(on_error: str) -> None:
     if on_error not in ON_ERROR:
-        raise ValueError(f"on_error must be one of {ON_ERROR}, got {on_error!r}")
+        raise KinectSynthError(f"on_error must be one of {ON_ERROR}, got {on_error!r}")
 
 
 def read_text(path) -> str:

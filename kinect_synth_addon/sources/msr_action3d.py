@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.errors import KinectSynthError
 from ..core.naming import KINECT_V1_JOINTS, MSR_ACTION3D_TO_KINECT_V1
 from ..core.signal import INFERRED, SkeletonSequence
 from ._common import (MAX_ABS_DEFAULT, RecordingError, TableFault, add_invalid_warning, check_on_error,
@@ -114,7 +115,7 @@ def load_msr_action3d(path, confidence: str = "floor", max_abs: float = MAX_ABS_
     """Read an MSR Action3D ``*_skeleton3D.txt`` file (see the module docstring)."""
     check_on_error(on_error)
     if confidence not in CONFIDENCE_MODES:
-        raise ValueError(f"confidence must be one of {CONFIDENCE_MODES}, got {confidence!r}")
+        raise KinectSynthError(f"confidence must be one of {CONFIDENCE_MODES}, got {confidence!r}")
     text = read_text(path)
 
     def build(values, linenos):

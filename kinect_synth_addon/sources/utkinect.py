@@ -125,7 +125,7 @@ def load_utkinect(path, duplicates: str = "first", max_abs: float = MAX_ABS_DEFA
     """
     check_on_error(on_error)
     if duplicates not in DUPLICATES:
-        raise ValueError(f"duplicates must be one of {DUPLICATES}, got {duplicates!r}")
+        raise KinectSynthError(f"duplicates must be one of {DUPLICATES}, got {duplicates!r}")
     text = read_text(path)
 
     def build(values, linenos):
