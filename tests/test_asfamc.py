@@ -369,6 +369,20 @@ def test_bad_amc_raises_motion_file_error_with_file_line_problem(walk_paths, tmp
         assert e.partial is None
 
 
+def test_an_asf_direction_is_taken_as_a_unit_vector(walk_paths, tmp_path):
+    """The format's direction is a unit vector; the bone's size is its length.  One written longer
+    (here 10x) gives the same skeleton, not a ten-times-longer shin."""
+    amc, asf = walk_paths
+    lines = asf.read_text(encoding="latin-1").splitlines()
+    k = next(i for i, l in enumerate(lines) if l.split()[:2] == ["name", "ltibia"])
+    d = next(i for i in range(k, len(lines)) if lines[i].split()[:1] == ["direction"])
+    vals = [10 * float(v) for v in lines[d].split()[1:4]]
+    lines[d] = "     direction " + " ".join(f"{v:.9g}" for v in vals)
+    p = tmp_path / "35.asf"
+    p.write_text("\n".join(lines) + "\n", encoding="latin-1")
+    np.testing.assert_allclose(load_amc(amc, p).skeleton.offsets, load_amc(amc, asf).skeleton.offsets, atol=1e-6)
+
+
 def _asf_cases(text):
     lines = text.splitlines()
 
@@ -385,8 +399,10 @@ def _asf_cases(text):
     yield "length_without_value", edit(k, "     length"), k + 1, "length needs 1 number"
     yield "length_not_a_number", edit(k, "     length seven"), k + 1, "non-numeric value in length"
     yield "negative_length", edit(k, "     length -2"), k + 1, "negative bone length"
+    yield "absurd_length", edit(k, "     length 1e30"), k + 1, "bone length 1e+30 is not a body's"
     k = at("direction", at("name ltibia"))
     yield "direction_two_numbers", edit(k, "     direction 0 1"), k + 1, "direction needs 3 numbers"
+    yield "direction_zero", edit(k, "     direction 0 0 0"), k + 1, "bone 'ltibia': direction 0 0 0 points nowhere"
     k = at("axis", at("name ltibia"))
     yield "axis_bad_order", edit(k, "     axis 0 0 20 XYW"), k + 1, "permutation of XYZ"
     k = at("dof", at("name ltibia"))
@@ -407,7 +423,7 @@ def _asf_cases(text):
 
 
 ASF_CASES = ["name_without_value", "length_without_value", "length_not_a_number", "negative_length",
-             "direction_two_numbers", "axis_bad_order", "unknown_dof", "bone_not_closed", "root_position_short",
+             "absurd_length", "direction_two_numbers", "direction_zero", "axis_bad_order", "unknown_dof", "bone_not_closed", "root_position_short",
              "root_order_unknown", "units_zero", "hierarchy_unknown_bone", "bone_not_attached", "empty"]
 
 

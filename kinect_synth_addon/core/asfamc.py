@@ -154,11 +154,19 @@ def parse_asf(path) -> Asf:
                         raise MotionFileError(path, "'name' without a bone name", lineno)
                     bone["name"] = tok[1]
                 elif key == "direction":
-                    bone["direction"] = _floats(tok[1:], path, lineno, "direction", 3)
+                    d = _floats(tok[1:], path, lineno, "direction", 3)
+                    norm = float(np.linalg.norm(d))
+                    if not norm > 1e-9:
+                        raise MotionFileError(path, f"bone {bone.get('name', '?')!r}: direction 0 0 0 points nowhere",
+                                              lineno)
+                    # a unit vector by the format (the bone's size is 'length''s): rounding kept as written
+                    bone["direction"] = d if abs(norm - 1.0) < 1e-3 else d / norm
                 elif key == "length":
                     bone["length"] = float(_floats(tok[1:], path, lineno, "length", 1)[0])
                     if bone["length"] < 0:
                         raise MotionFileError(path, f"negative bone length {bone['length']:g}", lineno)
+                    if bone["length"] > 1e4:  # file units: CMU's longest bone is under 20
+                        raise MotionFileError(path, f"bone length {bone['length']:g} is not a body's", lineno)
                 elif key == "axis":
                     if len(tok) < 4:
                         raise MotionFileError(path, "axis needs 3 angles and an order", lineno)
