@@ -323,6 +323,8 @@ def _amc_cases(lines):
     yield "non_numeric", edit(k, f"{name} {vals[0]} x{vals[1]} " + " ".join(vals[2:])), k + 1, \
         "non-numeric value", 4
     yield "nan", edit(k, f"{name} nan " + " ".join(vals[1:])), k + 1, "non-finite value", 4
+    yield "absurd_value", edit(k, f"{name} 1e30 " + " ".join(vals[1:])), k + 1, \
+        f"value 1e+30 for joint {name!r} in frame 5 is beyond any body or angle", 4
     yield "duplicate_joint", "\n".join(lines[:k + 1] + lines[k:]), k + 2, "appears twice in frame 5", 4
     yield "truncated_mid_frame", "\n".join(lines[:f5 + 10]) + "\n", f5 + 1, "frame 5 is incomplete", 4
     j = next(i for i in range(f5 + 6, f5 + per) if len(lines[i].split()) >= 3)
@@ -342,8 +344,8 @@ def _amc_cases(lines):
 
 AMC_CASES = ["unknown_joint", "too_many_dof", "too_few_dof", "non_numeric", "nan", "duplicate_joint",
              "truncated_mid_frame", "truncated_mid_line", "missing_joint_in_frame", "joint_before_first_frame",
-             "empty", "header_only", "text_garbage", "huge_frame_number", "frame_number_back", "frame_number_repeated",
-             "frame_number_skips"]
+             "empty", "header_only", "text_garbage", "huge_frame_number", "absurd_value", "frame_number_back",
+             "frame_number_repeated", "frame_number_skips"]
 
 
 @pytest.mark.parametrize("case", AMC_CASES)

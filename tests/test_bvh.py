@@ -336,6 +336,8 @@ def _bad_cases(lines):
     yield "non_numeric", frame_line(7, " ".join(vals[:10] + ["1.2.3"] + vals[11:])), first + 8, \
         "non-numeric value '1.2.3' in frame 8", 7
     yield "nan_value", frame_line(7, " ".join(vals[:10] + ["nan"] + vals[11:])), first + 8, "non-finite", 7
+    yield "absurd_value", frame_line(7, " ".join(vals[:1] + ["1e30"] + vals[2:])), first + 8, \
+        "value 1e30 in frame 8 is beyond any body or angle", 7
     yield "missing_motion", "\n".join(lines[:mi]) + "\n", mi, "no MOTION section", None
     yield "frames_not_a_number", "\n".join(lines[:mi + 1] + ["Frames: many"] + lines[mi + 2:]), mi + 2, \
         "bad number", None
@@ -356,6 +358,8 @@ def _bad_cases(lines):
     k = next(i for i, l in enumerate(lines) if "OFFSET" in l and i > 5)
     yield "non_numeric_offset", "\n".join(lines[:k] + [lines[k].replace("OFFSET ", "OFFSET x")] + lines[k + 1:]), \
         k + 1, "non-numeric OFFSET value", None
+    yield "absurd_offset", "\n".join(lines[:k] + [lines[k].replace("OFFSET ", "OFFSET 1e30 ", 1).rsplit(" ", 1)[0]]
+                                      + lines[k + 1:]), k + 1, "OFFSET value 1e30 is beyond any body", None
     k = next(i for i, l in enumerate(lines) if "JOINT LeftLeg" in l)
     yield "duplicate_joint", "\n".join(lines[:k] + [l.replace("LeftLeg", "LeftUpLeg")
                                                     for l in lines[k:k + 1]] + lines[k + 1:]), k + 1, \
@@ -369,8 +373,8 @@ def _bad_cases(lines):
 
 CASE_NAMES = ["fewer_frames", "cut_mid_frame", "cut_mid_hierarchy", "missing_value", "extra_value", "non_numeric",
               "nan_value", "missing_motion", "frames_not_a_number", "zero_frames", "negative_frames",
-              "zero_frame_time", "nan_frame_time", "absurd_frame_time", "no_frame_time", "fractional_channel_count", "unknown_channel",
-              "non_numeric_offset", "duplicate_joint", "second_root", "empty", "text_garbage", "no_root"]
+              "zero_frame_time", "nan_frame_time", "absurd_frame_time", "absurd_value", "absurd_offset",
+              "no_frame_time", "fractional_channel_count", "unknown_channel", "non_numeric_offset", "duplicate_joint", "second_root", "empty", "text_garbage", "no_root"]
 
 
 @pytest.mark.parametrize("case", CASE_NAMES)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import MotionFileError
-from .motion import Motion, read_text_file
+from .motion import MAX_ABS_VALUE, Motion, read_text_file
 from .naming import FOLDED_ASF_BONES, JOINTS, PARENT_NAMES
 from .rotations import Y_UP_TO_Z_UP, euler_to_matrix, matrix_to_rotvec
 from .skeleton import N_JOINTS, Skeleton
@@ -339,6 +339,9 @@ def parse_amc(path, asf: Asf):
                         lineno) from None
         if not math.isfinite(sum(vals)):  # a NaN or inf anywhere (or values near 1e308: garbage too)
             raise fault(f"non-finite value for joint {name!r} in frame {frames[-1]}", lineno)
+        if max(map(abs, vals)) > MAX_ABS_VALUE:
+            raise fault(f"value {max(vals, key=abs):g} for joint {name!r} in frame {frames[-1]} is beyond any "
+                        f"body or angle (over {MAX_ABS_VALUE:g})", lineno)
         values[name].append(vals)
         current.add(name)
     close_frame()

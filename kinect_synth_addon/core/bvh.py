@@ -15,7 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import MotionFileError
-from .motion import Motion, read_text_file
+from .motion import MAX_ABS_VALUE, Motion, read_text_file
 from .naming import CMU_BVH_TO_ASF, FOLDED_ASF_BONES, JOINTS, PARENT_NAMES
 from .rotations import Y_UP_TO_Z_UP, euler_to_matrix, matrix_to_rotvec
 from .skeleton import N_JOINTS, Skeleton, default_skeleton
@@ -88,6 +88,8 @@ class _Tokens:
             raise MotionFileError(self.path, f"non-numeric {what}: {t!r}", line) from None
         if not np.isfinite(v):
             raise MotionFileError(self.path, f"non-finite {what}: {t!r}", line)
+        if abs(v) > MAX_ABS_VALUE:
+            raise MotionFileError(self.path, f"{what} {t} is beyond any body (over {MAX_ABS_VALUE:g})", line)
         return v, line
 
 
@@ -208,6 +210,10 @@ def parse_bvh(path) -> Bvh:
             raise fault(f"non-numeric value {bad[:40]!r} in frame {f + 1}", lineno, f) from None
         if not np.all(np.isfinite(values[f])):
             raise fault(f"non-finite value in frame {f + 1}", lineno, f)
+        if np.abs(values[f]).max(initial=0.0) > MAX_ABS_VALUE:
+            bad = tok[int(np.argmax(np.abs(values[f])))]
+            raise fault(f"value {bad[:40]} in frame {f + 1} is beyond any body or angle (over {MAX_ABS_VALUE:g})",
+                        lineno, f)
     if len(data) < n_frames:
         last = data[-1][0] if data else i
         raise fault(f"file truncated: header says {n_frames} frames, found {len(data)}", last, n_read)

@@ -63,6 +63,11 @@ class Motion:
         return Motion(self.skeleton, fps, root, rv, self.name, self.source, dict(self.meta))
 
 
+# No offset, position (any unit: 1e6 cm is 10 km) or angle (degrees: thousands of turns) in a real
+# motion file (BVH, AMC) comes near this; a value beyond it is corruption, not motion.
+MAX_ABS_VALUE = 1e6
+
+
 def read_text_file(path, kind: str) -> str:
     """The text of a motion file: UTF-8 (a leading BOM dropped) or Latin-1.
 
