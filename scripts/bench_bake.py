@@ -37,15 +37,18 @@ from _common import script_args  # noqa: E402  (sets the import path)
 def main(argv=None) -> int:
     argv = script_args(argv)
     ap = argparse.ArgumentParser(prog="bench_bake.py", description="Benchmark baking and the live consumer")
-    ap.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000])
+    ap.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000],
+                    help="section 1: take lengths (frames) keyed in bulk")
     ap.add_argument("--insert-max", type=int, default=10000,
                     help="largest N also timed with keyframe_insert (10k takes minutes: it grows quadratically)")
-    ap.add_argument("--live-frames", type=int, default=2000)
+    ap.add_argument("--live-frames", type=int, default=2000, help="section 2: live frames applied on the main thread")
     ap.add_argument("--recording", type=Path, default=None,
                     help="recording for the end-to-end batch figure (default: UTKinect s01_e01 from the data folder)")
     ap.add_argument("--db", type=Path, nargs="+", default=None, help="database sources (default: data folder mocap)")
-    ap.add_argument("--method", default="local")
-    ap.add_argument("--sections", type=int, nargs="+", default=[1, 2, 3, 4], help="which figures to print")
+    ap.add_argument("--method", choices=("local", "lwr", "nn"), default="local", help="section 3: synthesis method")
+    ap.add_argument("--sections", type=int, nargs="+", choices=(1, 2, 3, 4), default=[1, 2, 3, 4],
+                    help="which figures: 1 bulk keys against keyframe_insert, 2 the live main thread per frame, "
+                         "3 a batch bake end to end (Final, Draft, one core), 4 onto a Rigify rig's controls")
     ap.add_argument("--rigify-frames", type=int, default=150, help="frames of the take baked onto the Rigify rig")
     ap.add_argument("--rigify-runs", type=int, default=3, help="runs per Rigify figure (the median is printed)")
     args = ap.parse_args(argv)

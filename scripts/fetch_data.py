@@ -101,7 +101,7 @@ def main(argv=None) -> int:
         print(f"warning: {warning}", file=sys.stderr)
     print(f"fetched {len(report.fetched)}, present {len(report.present)}, "
           f"failed {len(report.failed)}; data in {dest}")
-    if Path(dest).resolve() != data_dir().resolve():
+    if Path(dest).resolve() != data_dir().resolve() and (report.fetched or report.present):
         print(f"use it with: export {ENV_DATA}={Path(dest).resolve()}")
     if report.failed:
         for _, err in report.failed:

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Describe a skeleton recording: format, frames, duration, rate, joints, tracking.
+"""Describe a recording: format, frames, duration, rate, joints and tracking (or an .oni's streams).
 
     python scripts/inspect_recording.py PATH [--json] [--format NAME]
 
