@@ -6,7 +6,9 @@ import re
 import numpy as np
 import pytest
 
+import map_files
 from conftest import require_data
+from map_files import preset_json, preset_with, set_field
 from kinect_synth_addon.core.bvh import UNIT_SCALES, load_bvh, parse_bvh
 from kinect_synth_addon.core.errors import KinectSynthError, MotionFileError
 from kinect_synth_addon.core.jointmap import (JointMap, JointMapError, axes_rotation, detect_joint_map, load_joint_map, map_bvh,
@@ -279,16 +281,11 @@ BANDAI_WALK = BANDAI1 + ("dataset-1_walk_normal_001.bvh",)
 
 
 def preset_file_dict(name, kind="source"):
-    """A real preset file's JSON, as a user would copy it to start a map of their own."""
-    from kinect_synth_addon.core.jointmap import preset_path
-
-    return json.loads(preset_path(name, kind).read_text(encoding="utf-8"))
+    return preset_json(name, kind)
 
 
 def write_map(tmp_path, content, name="my_map.json"):
-    p = tmp_path / name
-    p.write_bytes(content if isinstance(content, bytes) else json.dumps(content, indent=2).encode("utf-8"))
-    return p
+    return map_files.write_map(tmp_path, content, name)
 
 
 def test_joint_map_file_with_a_byte_order_mark_loads(tmp_path):
@@ -315,17 +312,10 @@ def test_joint_map_file_not_utf8_names_the_file_and_line(tmp_path):
 
 
 def bandai_with(change):
-    d = preset_file_dict("bandai")
-    change(d)
-    return d
+    return preset_with("bandai", "source", change)
 
 
-def _set(*keys, value):
-    def change(d):
-        for k in keys[:-1]:
-            d = d[k]
-        d[keys[-1]] = value
-    return change
+_set = set_field
 
 
 BAD_JOINT_MAPS = [  # (a map file's contents, what the error says after "<file>: ")

@@ -6,7 +6,9 @@ import re
 import numpy as np
 import pytest
 
+import map_files
 from conftest import require_data
+from map_files import preset_json, preset_with, set_field
 from kinect_synth_addon.core.bvh import parse_bvh
 from kinect_synth_addon.core.errors import KinectSynthError
 from kinect_synth_addon.core.jointmap import JointMapError, load_joint_map, map_bvh, source_positions
@@ -512,16 +514,11 @@ def test_bone_map_copies():
 # --- a user's bone map file: every mistake named with the file and the field ---------------------------------
 
 def preset_file_dict(name, kind="target"):
-    """A real preset file's JSON, as a user would copy it to start a map of their own."""
-    from kinect_synth_addon.core.jointmap import preset_path
-
-    return json.loads(preset_path(name, kind).read_text(encoding="utf-8"))
+    return preset_json(name, kind)
 
 
 def write_map(tmp_path, content, name="my_rig.json"):
-    p = tmp_path / name
-    p.write_bytes(content if isinstance(content, bytes) else json.dumps(content, indent=2).encode("utf-8"))
-    return p
+    return map_files.write_map(tmp_path, content, name)
 
 
 def test_bone_map_file_with_a_byte_order_mark_loads(tmp_path):
@@ -535,17 +532,10 @@ def test_bone_map_file_with_a_byte_order_mark_loads(tmp_path):
 
 
 def mixamo_with(change):
-    d = preset_file_dict("mixamo")
-    change(d)
-    return d
+    return preset_with("mixamo", "target", change)
 
 
-def _set(*keys, value):
-    def change(d):
-        for k in keys[:-1]:
-            d = d[k]
-        d[keys[-1]] = value
-    return change
+_set = set_field
 
 
 BAD_BONE_MAPS = [  # (a bone map file's contents, what the error says after "<file>: ")

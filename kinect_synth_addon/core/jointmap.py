@@ -72,6 +72,22 @@ class JointMapError(KinectSynthError):
     """A joint map or bone map that cannot be used (bad preset, missing joints)."""
 
 
+_MAP_KINDS = {"source": ("joint map", "for a mocap library"), "target": ("bone map", "for a character")}
+
+
+def check_map_kind(d: dict, where: str, kind: str) -> None:
+    """A map file's ``kind`` is ``kind`` ("source": a mocap library's joint map, the default of one; "target":
+    a character's bone map): the other kind, or anything else, is an error naming ``where``."""
+    other = "target" if kind == "source" else "source"
+    got = d.get("kind", kind)
+    (what, of), (other_what, other_of) = _MAP_KINDS[kind], _MAP_KINDS[other]
+    if got == other:
+        raise JointMapError(f"{where}: this is a {other_what} {other_of} (kind \"{other}\"), not a {what} "
+                            f"(kind \"{kind}\")")
+    if got != kind:
+        raise JointMapError(f"{where}: 'kind' must be \"{kind}\" for a {what}, got {_shown(got)}")
+
+
 def _shown(value) -> str:
     """A value from a map file as the user wrote it (JSON), shortened: for "..., got <value>"."""
     try:
@@ -264,12 +280,7 @@ class JointMap:
         if not isinstance(d, dict):
             raise JointMapError(f"{path or 'joint map'}: a joint map is a JSON object "
                                 f'({{"name": ..., "joints": {{engine joint: source joint}}, ...}}), got {_shown(d)}')
-        kind = d.get("kind", "source")
-        if kind == "target":
-            raise JointMapError(f"{path or 'joint map'}: this is a bone map for a character (kind \"target\"), not a "
-                                f"joint map of a mocap library (kind \"source\")")
-        if kind != "source":
-            raise JointMapError(f"{path or 'joint map'}: 'kind' must be \"source\" for a joint map, got {_shown(kind)}")
+        check_map_kind(d, path or "joint map", "source")
         joints = d.get("joints")
         return cls(name=d.get("name") or Path(path).stem, joints=dict(joints) if isinstance(joints, dict) else joints,
                    up=d.get("up", "+Y"), forward=d.get("forward", "+Z"), units=d.get("units", "auto"),

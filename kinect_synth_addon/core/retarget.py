@@ -50,7 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import KinectSynthError
-from .jointmap import MAIN_CHILD, PRESET_DIR, JointMapError, _field, _read_json, _shown, preset_names, swing
+from .jointmap import (MAIN_CHILD, PRESET_DIR, JointMapError, _field, _read_json, _shown, check_map_kind,
+                       preset_names, swing)
 from .naming import (ENGINE_MIRROR, JOINT_INDEX, JOINTS, canonical_bone_name, mirror_bone_name)
 from .rotations import heading_of, matrix_to_quat, yaw_matrix
 
@@ -167,12 +168,7 @@ class BoneMap:
             raise JointMapError(f"{path or 'bone map'}: a bone map is a JSON object "
                                 f'({{"name": ..., "bones": {{target bone: engine joint}}, ...}}), got {_shown(d)}')
         where = path or (f"bone map {d['name']!r}" if d.get("name") else "bone map")
-        kind = d.get("kind", "target")
-        if kind == "source":
-            raise JointMapError(f"{where}: this is a joint map for a mocap library (kind \"source\"), not a bone map "
-                                f"of a character (kind \"target\")")
-        if kind != "target":
-            raise JointMapError(f"{where}: 'kind' must be \"target\" for a bone map, got {_shown(kind)}")
+        check_map_kind(d, where, "target")
         name = d.get("name") or Path(path).stem
         for key, value in (("name", name), ("description", d.get("description", ""))):
             if not isinstance(value, str):
