@@ -467,3 +467,127 @@ def test_every_finger_follows_cmus_fingers_joint(bpy, rig):
         worst = max(worst, max(p[0] for v in pose.values() for p in v))
     print(f"no finger joints: every finger within {worst:.4f} deg of its rest relative to the hand")
     assert worst < 0.05, worst
+
+
+def _keys(action, obj):
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    out = {}
+    for fc in action_fcurves(action, obj):
+        co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        out[fc.data_path, fc.array_index] = co
+    return out
+
+
+def _assert_same_keys(got, want):
+    assert got.keys() == want.keys()
+    for k in want:
+        assert np.array_equal(got[k], want[k]), k  # bit for bit
+
+
+def rig_state(rig):
+    """Everything a bake may touch on the rig: each pose bone's rotation mode and channels and its custom properties
+    (the IK/FK switches), the active Action and slot."""
+    bones = {}
+    for b in rig.pose.bones:
+        props = {k: (b[k].to_list() if hasattr(b[k], "to_list") else b[k]) for k in b.keys()
+                 if isinstance(b[k], (int, float)) or hasattr(b[k], "to_list")}
+        bones[b.name] = (b.rotation_mode, tuple(b.rotation_quaternion), tuple(b.rotation_euler),
+                         tuple(b.rotation_axis_angle), tuple(b.location), tuple(b.scale), props)
+    ad = rig.animation_data
+    return bones, (ad.action, getattr(ad, "action_slot", None)) if ad is not None else None
+
+
+def data_counts(bpy):
+    return {what: len(getattr(bpy.data, what)) for what in ("objects", "armatures", "scenes", "actions")}
+
+
+def pose_by_hand(rig):
+    """A rig someone has worked on: a hand-keyed Action, controls off their rest (one in Euler angles past a
+    half turn), an IK/FK switch half-way."""
+    pb = rig.pose.bones
+    pb["upper_arm_fk.L"].rotation_quaternion = (0.9, 0.2, 0.3, 0.1)
+    pb["upper_arm_fk.L"].keyframe_insert("rotation_quaternion", frame=1)
+    rig.animation_data.action.name = "Blocking"
+    pb["torso"].location = (0.1, 0.0, 0.05)
+    pb["hand_fk.R"].rotation_mode = "XYZ"
+    pb["hand_fk.R"].rotation_euler = (3.5, -0.2, 7.0)
+    pb["f_index.02.L"].rotation_quaternion = (0.8, 0.0, 0.6, 0.0)
+    pb["upper_arm_parent.L"]["IK_FK"] = 0.3
+
+
+def test_the_rigify_bake_in_steps_keys_what_the_one_call_bake_keys(bpy, rig):
+    """bake_rigify_controls_steps (the panel's Bake: a step per evaluation of the rig, Blender evaluating the scene
+    in between) keys exactly what bake_rigify_controls does, fingers, ground root motion and the solve on the real
+    rig included, and says how far the solve is."""
+    from kinect_synth_addon.blender import retarget_bake as rb
+
+    walk = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 24)  # with finger joints
+    kick = load_motion(require_data(*BANDAI_KICK)).slice(80, 84)
+    for m, kw in ((walk, {}), (walk, {"root_motion": "ground"}), (kick, {"proxy": False})):
+        T = len(m)
+        rep_one, rep_steps = {}, {}
+        one = rb.bake_rigify_controls(rig, m, "one_call", report=rep_one, **kw)
+        steps = rb.bake_rigify_controls_steps(rig, m, "steps", report=rep_steps, **kw)
+        seen = []
+        while True:
+            try:
+                seen.append(next(steps))
+            except StopIteration as stop:
+                res = stop.value
+                break
+            bpy.context.scene.frame_set(1 + len(seen) % 7)  # what Blender may do between two ticks
+        assert rep_steps["solved_on"] == ("rig" if kw.get("proxy") is False else "proxy"), rep_steps
+        _assert_same_keys(_keys(res.action, rig), _keys(one.action, rig))
+        for k in ("position_error", "rotation_error_deg", "proxy_mismatch", "finger_position_error"):
+            assert rep_steps[k] == rep_one[k], k
+        assert len(seen) > 2 * T  # a step per evaluation: fractions of a millisecond on the copy, not a frame's solve
+        fractions = [f for f, _ in seen]
+        assert fractions == sorted(fractions) and 0.0 <= fractions[0] and fractions[-1] <= 1.0
+        where = " on the rig" if kw.get("proxy") is False else ""
+        messages = {msg for _, msg in seen}
+        assert {f"solving the Rigify controls{where} {t}/{T}" for t in (1, T // 2, T)} <= messages, sorted(messages)
+        assert rig.animation_data.action == res.action
+    print(f"rigify bake in steps: {len(seen)} steps for {T} frames on the rig, keys identical")
+
+
+def test_a_rigify_bake_cancelled_or_failing_mid_solve_leaves_the_rig_as_it_was(bpy, rig, monkeypatch):
+    """Closing the steps mid-solve (the panel's Esc) or an error in the solve: the rig's pose, rotation modes,
+    IK/FK switches and Action are as before, the copy of the rig is gone and no Action is made."""
+    from kinect_synth_addon.blender import retarget_bake as rb
+
+    pose_by_hand(rig)
+    bpy.context.view_layer.update()
+    before, counts = rig_state(rig), data_counts(bpy)
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 20)
+    for how, at, proxy in (("close", "retargeting the take onto the Rigify rig", True),
+                           ("close", "solving the Rigify finger controls", True),
+                           ("close", "copying the rig for the Rigify solve", True),
+                           ("close", "solving the Rigify controls 10/20", True),
+                           ("error", "solving the Rigify controls 10/20", True),
+                           ("close", "solving the Rigify controls on the rig 10/20", False)):
+        steps = rb.bake_rigify_controls_steps(rig, m, "cancelled", proxy=proxy)
+        for _, msg in steps:
+            if msg == at:
+                break
+        else:
+            raise AssertionError(f"no step {at!r}")
+        if at.startswith("solving the Rigify controls"):
+            assert rig_state(rig) != before  # mid-solve: the rig's controls are reset, its switches at FK
+            assert ("KinectSynth_rigify_solve" in bpy.data.scenes) == proxy  # solving on the copy
+        if how == "error":
+            def broken(self, view_layer):
+                raise RuntimeError("the rig broke")
+
+            with monkeypatch.context() as mp:
+                mp.setattr(rb._Pose, "evaluate", broken)
+                with pytest.raises(RuntimeError, match="the rig broke"):
+                    next(steps)
+        else:
+            steps.close()
+        assert rig_state(rig) == before, (how, at)
+        assert data_counts(bpy) == counts and "cancelled" not in bpy.data.actions, (how, at)
+        assert "KinectSynth_rigify_solve" not in bpy.data.scenes
+        assert rig.animation_data.action.name == "Blocking"
+

@@ -10,8 +10,10 @@ On a generated Rigify rig (DEF-/ORG- bones driven by constraints) the keys go on
 (:func:`bake_rigify_controls`), solved on a stripped copy of the rig that evaluates in a fraction of the
 time (about 6 ms per frame instead of 80-250 ms), the finger FK controls in closed form (all four fingers
 follow CMU's one fingers joint: index, ring and pinky copy the middle finger through the bone map's
-``copies``).  Ground root motion (the Unreal mannequin's default) puts the body's ground-plane path and heading
-on the rig's root bone (on a Rigify rig: its ``root`` control, the torso carrying the rest).
+``copies``).  That solve needs bpy, so it runs on the main thread: the panel's Bake drives it a step at a time
+(:func:`bake_rigify_controls_steps`, :func:`bake_take_steps`) so that Blender's UI does not block, with the
+same keys as the one call.  Ground root motion (the Unreal mannequin's default) puts the body's ground-plane
+path and heading on the rig's root bone (on a Rigify rig: its ``root`` control, the torso carrying the rest).
 
 A linked character must have a library override (Object > Library Override >
 Make): keys go on the override's own Action; a plain linked object cannot be
@@ -214,24 +216,43 @@ def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | 
     """Bake a take onto any armature: directly on an engine-named rig, else retargeted through
     ``bone_map`` (a preset name, a JSON file, or AUTO to detect it from the bone names).  With
     ``foot_lock``, a foot-locked take is baked too (``<name>_footlock``, assigned) and the raw
-    one kept beside it.  Returns the BakeResults, raw first."""
+    one kept beside it.  Returns the BakeResults, raw first.  (:func:`bake_take_steps` run to its end.)"""
+    return run_steps(bake_take_steps(obj, motion, action_name, frame_start, fps, world_space, bone_map, foot_lock,
+                                     root_motion, onto))
+
+
+def bake_take_steps(obj, motion, action_name: str, frame_start: int = 1, fps: float | None = None,
+                    world_space: bool = False, bone_map: str = "AUTO", foot_lock: bool = False, root_motion="AUTO",
+                    onto="AUTO"):
+    """:func:`bake_take` as a generator for the main thread, yielding ``(fraction, message)``: onto a generated
+    Rigify rig's controls the solve goes a step at a time (:func:`bake_rigify_controls_steps`); the other bakes
+    are written in bulk and take no steps.  Every take is solved before any Action is made, so closing the
+    generator early (or an error) leaves no Action and the armature as it was.  Returns the BakeResults."""
     from .bake import bake_motion
 
-    direct = take_target(obj, bone_map, root_motion, onto) is None
+    plan = take_target(obj, bone_map, root_motion, onto)
     takes = [(action_name, motion)]
     if foot_lock:
         from ..core.footlock import foot_lock as lock
 
         locked, _report = lock(motion)
         takes.append((action_name + "_footlock", locked))
-    out = []
-    for name, m in takes:
-        if direct:
-            out.append(bake_motion(obj, m, name, frame_start, fps=fps, world_space=world_space))
+    writes = []
+    for k, (name, m) in enumerate(takes):
+        if plan is None:
+            writes.append(lambda name=name, m=m: bake_motion(obj, m, name, frame_start, fps=fps,
+                                                             world_space=world_space))
+        elif plan.onto == "controls":
+            label = "the foot-locked take: " if k else ""
+            write = yield from _relay(
+                _rigify_solve_steps(obj, m, name, frame_start, fps, None, True, plan.root_motion, True),
+                lambda p, k=k, label=label: ((k + p[0]) / len(takes), label + p[1]))
+            writes.append(write)
         else:
-            out.append(bake_retargeted(obj, m, name, bone_map=None if bone_map == "AUTO" else bone_map,
-                                       frame_start=frame_start, fps=fps, root_motion=root_motion, onto=onto))
-    return out
+            writes.append(lambda name=name, m=m: bake_retargeted(
+                obj, m, name, bone_map=None if bone_map == "AUTO" else bone_map, frame_start=frame_start, fps=fps,
+                root_motion=root_motion, onto=onto))
+    return [write() for write in writes]
 
 
 # --- generated Rigify rigs: bake onto the FK controls ---------------------------------------------------------------
@@ -539,6 +560,28 @@ class _Pose:
         return self.matrices[self.index[name]]
 
 
+def run_steps(steps):
+    """Run a step generator (:func:`bake_rigify_controls_steps`, ...) to its end; its return value."""
+    try:
+        while True:
+            next(steps)
+    except StopIteration as stop:
+        return stop.value
+
+
+def _relay(steps, show):
+    """``yield from steps``, each value it yields passed through ``show``; closing this closes ``steps``."""
+    try:
+        while True:
+            try:
+                value = next(steps)
+            except StopIteration as stop:
+                return stop.value
+            yield show(value)
+    finally:
+        steps.close()
+
+
 def _solve_levels(obj, view_layer, desired, T, levels=RIGIFY_CONTROLS, fixed=None, record=()):
     """Solve the FK controls frame by frame, level by level on the evaluated rig ``obj``: each control gets the
     pose that puts its ORG bone where ``desired(o, t)`` wants it (rotation only, the torso also its location),
@@ -546,6 +589,14 @@ def _solve_levels(obj, view_layer, desired, T, levels=RIGIFY_CONTROLS, fixed=Non
     with ground root motion) is posed first on every frame and the levels solved under it.  Returns the
     controls' quaternions and locations per frame (the fixed bones' included), the worst ORG errors and, for
     the frames in ``record``, the solved rig's control and ORG matrices."""
+    return run_steps(_solve_levels_steps(obj, view_layer, desired, T, levels, fixed, record))
+
+
+def _solve_levels_steps(obj, view_layer, desired, T, levels=RIGIFY_CONTROLS, fixed=None, record=()):
+    """:func:`_solve_levels` a level of a frame at a time: a generator yielding the number of frames solved so
+    far after each evaluation of the rig, returning what :func:`_solve_levels` returns.  Between two steps it
+    holds only its own arrays (every step sets the whole pose before it evaluates), so the solve is the same
+    however it is sliced."""
     from ..core.jointmap import swing
     from ..core.rotations import matrix_to_quat
 
@@ -574,6 +625,7 @@ def _solve_levels(obj, view_layer, desired, T, levels=RIGIFY_CONTROLS, fixed=Non
             pose.loc[i] = v[t]
         for level in levels:
             pose.evaluate(view_layer)
+            yield t
             Bs = []
             for c, o, with_loc in level:
                 Mc, Mo, D = pose.matrix(c), pose.matrix(o), desired(o, t)
@@ -613,6 +665,7 @@ def _solve_levels(obj, view_layer, desired, T, levels=RIGIFY_CONTROLS, fixed=Non
             err_r[o] = max(err_r.get(o, 0.0), float(r))
         if t in record:
             recorded[t] = pose.matrices[solved].copy()
+        yield t + 1
     body = {o for level in RIGIFY_CONTROLS for _, o, _ in level}
     worst_p = max((e for o, e in err_p.items() if o in body), default=0.0)
     worst_r = max((e for o, e in err_r.items() if o in body), default=0.0)
@@ -631,6 +684,12 @@ def _solve_fingers(rest, chains, want_rel):
     [(control, ORG), ...]), ...]; ``want_rel(o)``: (T, 4, 4) where ORG bone o must be relative to its side's
     ORG-hand.  A phalanx's ORG bone aims at the next control's head (Rigify's stretch-to), so it takes the
     control's swing exactly; the first phalanx's roll is Rigify's own (the palm's), not the control's."""
+    return run_steps(_solve_fingers_steps(rest, chains, want_rel))
+
+
+def _solve_fingers_steps(rest, chains, want_rel):
+    """:func:`_solve_fingers` a phalanx at a time (a generator yielding None after each, a few milliseconds per
+    thousand frames), returning what it returns."""
     from ..core.rotations import matrix_to_quat
 
     out = {}
@@ -652,6 +711,7 @@ def _solve_fingers(rest, chains, want_rel):
             Rb[..., :3, :3] = R
             Rb[..., 3, 3] = 1.0
             prev, prev_rest = M @ Rb, C0
+            yield
     return out
 
 
@@ -666,6 +726,21 @@ def _pose_controls(obj, quats, locs, t):
         pb[c].rotation_quaternion = q[t]
     for c, v in locs.items():
         pb[c].location = v[t]
+
+
+_CHANNELS = ("rotation_quaternion", "rotation_euler", "rotation_axis_angle", "location", "scale")
+
+
+def _pose_channels(b):
+    """A pose bone's rotation mode and raw channel values (restored exactly by :func:`_set_pose_channels`)."""
+    return b.rotation_mode, [tuple(getattr(b, c)) for c in _CHANNELS]
+
+
+def _set_pose_channels(b, channels):
+    mode, values = channels
+    b.rotation_mode = mode  # first: changing the mode converts the rotation, which is then set as it was
+    for c, v in zip(_CHANNELS, values):
+        setattr(b, c, v)
 
 
 def _rest_curves(pb, names, T):
@@ -742,7 +817,32 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
     ``report`` (a dict) gets the solve's worst ORG bone position (m) and rotation (degrees) error over the body,
     per ORG bone ``position_errors`` / ``rotation_errors``, ``finger_position_error`` and the finger sides
     solved, and ``solved_on`` ("proxy" or "rig") with ``proxy_mismatch`` (the worst difference, m, between
-    the proxy's and the real rig's matrices on the checked frames)."""
+    the proxy's and the real rig's matrices on the checked frames).
+
+    This runs :func:`bake_rigify_controls_steps` to its end in one call (scripts, the batch, background)."""
+    return run_steps(bake_rigify_controls_steps(obj, motion, action_name, frame_start, fps, assign, fake_user,
+                                                report, proxy, root_motion, fingers))
+
+
+def bake_rigify_controls_steps(obj, motion, action_name: str | None = None, frame_start: int = 1,
+                               fps: float | None = None, assign: bool = True, fake_user: bool = True,
+                               report: dict | None = None, proxy: bool = True, root_motion: str = "none",
+                               fingers: bool = True):
+    """:func:`bake_rigify_controls` a step at a time, for the panel's Bake (which must not block Blender's UI): a
+    generator to drive on the main thread (it uses bpy), yielding ``(fraction, message)`` after each
+    evaluation of the rig (a fraction of a millisecond on the stripped copy, 10-25 ms on the real rig) and
+    returning the :class:`BakeResult`; the keys are those of :func:`bake_rigify_controls`, however the steps
+    are spread out.  Closed before its end (``close()``: Esc) or failing, it leaves the rig as it was (pose,
+    IK/FK switches, Action), removes its copy of the rig and makes no Action: the Action is made after the
+    last step, in the same step that returns."""
+    write = yield from _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, proxy, root_motion,
+                                           fingers)
+    return write(assign, fake_user)
+
+
+def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, proxy, root_motion, fingers):
+    """The solve of :func:`bake_rigify_controls_steps`, returning ``write(assign, fake_user)``, which makes the
+    Action (a bake of several takes solves them all before it writes any)."""
     import bpy
     from mathutils import Matrix
 
@@ -784,9 +884,13 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
     def desired(o, t):
         return want[t, slot[o]]
 
+    def solving(where):
+        return lambda t: (0.9 * t / T, f"solving the Rigify controls{where} {t}/{T}")
+
     fixed = {}
     if root_motion == "ground":
         fixed[RIGIFY_ROOT] = rigify_root_path(obj, motion, P[:, idx["ORG-spine"]])
+    yield 0.0, "retargeting the take onto the Rigify rig"  # (nothing changed yet: closing here leaves no trace)
     pb = obj.pose.bones
     controls = [c for level in levels for c, _, _ in level]
     finger_controls = [c for _, ch in chains for c, _ in ch]
@@ -800,9 +904,12 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
         obj.animation_data.action = None
     saved = {n: pb[n].matrix_basis.copy() for n in reset}
     saved_switch = {n: pb[n]["IK_FK"] for n in RIGIFY_SWITCHES}
+    saved_channels = {n: _pose_channels(pb[n]) for n in reset}  # exactly, for a solve that does not finish
+    saved_slot = getattr(obj.animation_data, "action_slot", None) if saved_action is not None else None
     vl = bpy.context.view_layer
     rig_proxy = None
     solved_on, mismatch, proxy_error, proxy_bones = "rig", None, None, None
+    done = False
     try:
         for n in controls + finger_controls + list(fixed) + list(RIGIFY_AT_REST):
             pb[n].rotation_mode = "QUATERNION"
@@ -818,8 +925,10 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
             rest = {n: np.array(pb[n].matrix) for n in {f"ORG-hand.{s}" for s, _ in chains}
                     | {n for _, ch in chains for co in ch for n in co}}
             hands = {o: f"ORG-hand.{s}" for s, ch in chains for _, o in ch}
-            finger_q = _solve_fingers(rest, chains, lambda o: np.linalg.inv(want[:, slot[hands[o]]])
-                                      @ want[:, slot[o]])
+            finger_q = yield from _relay(
+                _solve_fingers_steps(rest, chains, lambda o: np.linalg.inv(want[:, slot[hands[o]]]) @ want[:, slot[o]]),
+                lambda _: (0.0, "solving the Rigify finger controls"))
+        yield (0.0, "copying the rig for the Rigify solve") if proxy else solving(" on the rig")(0)
         sol = None
         if proxy:
             try:
@@ -832,14 +941,16 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
                 rig_proxy = None
         if rig_proxy is not None:
             proxy_bones = rig_proxy.bones
-            sol = _solve_levels(rig_proxy.obj, rig_proxy.view_layer, desired, T, levels, fixed, record=check)
+            sol = yield from _relay(_solve_levels_steps(rig_proxy.obj, rig_proxy.view_layer, desired, T, levels, fixed,
+                                                        record=check), solving(""))
             names = _solved_bones(levels)
             mismatch = 0.0
-            for t in check:  # the real rig, posed by the proxy's solution, is where the proxy was
+            for k, t in enumerate(check):  # the real rig, posed by the proxy's solution, is where the proxy was
                 _pose_controls(obj, sol[0], sol[1], t)
                 obj.update_tag()
                 vl.update()
                 mismatch = max(mismatch, float(np.abs(_matrices(obj, names) - sol[5][t]).max()))
+                yield 0.9 + 0.05 * (k + 1) / len(check), "checking the Rigify solve on the rig"
             for n in controls + list(fixed):
                 pb[n].matrix_basis = Matrix.Identity(4)
             size = max(1.0, max(float(np.abs(m[:, :3, 3]).max()) for m in sol[5].values()))
@@ -848,10 +959,10 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
             else:
                 solved_on = "proxy"
         if sol is None:
-            sol = _solve_levels(obj, vl, desired, T, levels, fixed)
+            sol = yield from _relay(_solve_levels_steps(obj, vl, desired, T, levels, fixed), solving(" on the rig"))
         finger_err = {}
         if chains:  # the fingers on the real rig, posed with the body: each ORG phalanx against the take,
-            for t in check:  # relative to the hand the rig reached
+            for k, t in enumerate(check):  # relative to the hand the rig reached
                 _pose_controls(obj, {**sol[0], **{c: q for c, q in finger_q.items()}}, sol[1], t)
                 obj.update_tag()
                 vl.update()
@@ -866,15 +977,28 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
                                                            / np.linalg.norm(M[:3, 1]), -1, 1)))
                         e = (float(np.linalg.norm(D[:3, 3] - M[:3, 3])), float(ang), float(aim))
                         finger_err[o] = tuple(max(a, b) for a, b in zip(finger_err.get(o, (0, 0, 0)), e))
+                yield 0.95 + 0.05 * (k + 1) / len(check), "checking the fingers on the rig"
+        done = True
     finally:
-        if rig_proxy is not None:
-            rig_proxy.remove()
-        for n, m in saved.items():
-            pb[n].matrix_basis = m
-        for n, v in saved_switch.items():
-            pb[n]["IK_FK"] = v
-        if saved_action is not None:
-            obj.animation_data.action = saved_action
+        try:
+            if rig_proxy is not None:
+                rig_proxy.remove()
+            if done:  # the controls keep the quaternion rotation mode their keys are in
+                for n, m in saved.items():
+                    pb[n].matrix_basis = m
+            else:  # cancelled or failed: every channel as it was, rotation modes included
+                for n, channels in saved_channels.items():
+                    _set_pose_channels(pb[n], channels)
+            for n, v in saved_switch.items():
+                pb[n]["IK_FK"] = v
+            if saved_action is not None:
+                ad = obj.animation_data
+                ad.action = saved_action
+                if saved_slot is not None and ad.action_slot != saved_slot:
+                    ad.action_slot = saved_slot
+            obj.update_tag()
+        except ReferenceError:  # another file was loaded under a cancelled panel bake: nothing left to restore
+            pass
     quats, locs, worst_p, worst_r, err_p, _, err_r = sol
     if report is not None:
         report.update(position_error=worst_p, rotation_error_deg=worst_r, controls=controls, scale=res.scale,
@@ -883,34 +1007,38 @@ def bake_rigify_controls(obj, motion, action_name: str | None = None, frame_star
                       finger_sides=finger_sides, root_motion=root_motion, finger_errors=finger_err,
                       finger_position_error=max((e[0] for e in finger_err.values()), default=None),
                       finger_aim_error_deg=max((e[2] for e in finger_err.values()), default=None))
-    from ..core.retarget import continuous_quats
 
-    curves = []
-    quats = {**quats, **finger_q}
-    for c in controls + finger_controls + list(fixed):
-        q = continuous_quats(quats[c])
-        path = f'pose.bones["{_escape(c)}"].rotation_quaternion'
-        for i in range(4):
-            curves.append((path, i, c, q[:, i]))
-    for c, v in locs.items():
-        path = f'pose.bones["{_escape(c)}"].location'
-        for i in range(3):
-            curves.append((path, i, c, v[:, i]))
-    curves += _rest_curves(pb, at_rest, T)
-    for n in RIGIFY_SWITCHES:
-        curves.append((f'pose.bones["{_escape(n)}"]["IK_FK"]', 0, n, np.ones(T)))
-    frames = frame_start + np.arange(T, dtype=np.float64)
-    action = bpy.data.actions.new(action_name or (motion.name or "KinectSynthTake") + "_rigify")
-    action.use_fake_user = fake_user
-    channels = ActionChannels(action, obj)
-    write_keys(channels, curves, frames)
-    action["kinect_synth_source"] = motion.source or motion.name
-    action["kinect_synth_bone_map"] = "rigify"
-    action["kinect_synth_scale"] = float(res.scale)
-    action["kinect_synth_rigify_controls"] = True
-    action["kinect_synth_root_motion"] = root_motion + (f":{RIGIFY_ROOT}" if fixed else "")
-    kept = channels.assign(obj) if assign else None
-    return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves), kept)
+    def write(assign=True, fake_user=True):
+        from ..core.retarget import continuous_quats
+
+        curves = []
+        all_quats = {**quats, **finger_q}
+        for c in controls + finger_controls + list(fixed):
+            q = continuous_quats(all_quats[c])
+            path = f'pose.bones["{_escape(c)}"].rotation_quaternion'
+            for i in range(4):
+                curves.append((path, i, c, q[:, i]))
+        for c, v in locs.items():
+            path = f'pose.bones["{_escape(c)}"].location'
+            for i in range(3):
+                curves.append((path, i, c, v[:, i]))
+        curves += _rest_curves(pb, at_rest, T)
+        for n in RIGIFY_SWITCHES:
+            curves.append((f'pose.bones["{_escape(n)}"]["IK_FK"]', 0, n, np.ones(T)))
+        frames = frame_start + np.arange(T, dtype=np.float64)
+        action = bpy.data.actions.new(action_name or (motion.name or "KinectSynthTake") + "_rigify")
+        action.use_fake_user = fake_user
+        channels = ActionChannels(action, obj)
+        write_keys(channels, curves, frames)
+        action["kinect_synth_source"] = motion.source or motion.name
+        action["kinect_synth_bone_map"] = "rigify"
+        action["kinect_synth_scale"] = float(res.scale)
+        action["kinect_synth_rigify_controls"] = True
+        action["kinect_synth_root_motion"] = root_motion + (f":{RIGIFY_ROOT}" if fixed else "")
+        kept = channels.assign(obj) if assign else None
+        return BakeResult(action, int(frames[0]), int(frames[-1]), len(curves), kept)
+
+    return write
 
 
 def BoneMap_with_prefix(bm, prefix):
