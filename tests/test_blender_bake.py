@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import require_data
+from modal_ops import ModalStandIn, StatusContext, event
 from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.naming import JOINTS
 from kinect_synth_addon.core.rotations import continuous_quats, quat_to_matrix, rotvec_to_matrix, rotvec_to_quat
@@ -399,21 +400,6 @@ def test_an_unexpected_error_is_one_line_in_the_ui_not_a_traceback(addon, tmp_pa
     assert s.target.animation_data is None
 
 
-class _ModalStandIn:
-    """What Blender hands a modal operator's methods: reports, a timer, the job (calls the class's own code)."""
-
-    def __init__(self, cls, bpy):
-        self.cls, self.reports = cls, []
-        self.job = getattr(cls, "job", None)
-        self._timer = bpy.context.window_manager.event_timer_add(0.1, window=bpy.context.window)
-
-    def report(self, level, msg):
-        self.reports.append((set(level), msg))
-
-    def __getattr__(self, name):  # the operator's own methods, bound to this stand-in
-        return getattr(self.cls, name).__get__(self)
-
-
 def test_a_cancelled_modal_bake_stops_its_worker_and_timer(addon, default_db, tmp_path):
     """Blender calls cancel() on a running modal operator when a file is loaded or the window closes: the
     bake's worker is cancelled and its timer removed; the load_pre handler cancels a running bake too."""
@@ -429,7 +415,7 @@ def test_a_cancelled_modal_bake_stops_its_worker_and_timer(addon, default_db, tm
     for how in ("cancel", "load"):
         req = operators.bake_request(bpy.context)
         job.start(lambda cb, cancelled: operators.bake_motion(req, progress=cb, cancel=cancelled))
-        op = _ModalStandIn(operators.KSYNTH_OT_bake, bpy)
+        op = ModalStandIn(operators.KSYNTH_OT_bake, bpy)
         if how == "cancel":
             operators.KSYNTH_OT_bake.cancel(op, bpy.context)
             assert op._timer is None
@@ -447,11 +433,11 @@ def test_a_modal_operator_that_fails_ends_cleanly(addon):
     from kinect_synth_addon.blender import operators
 
     bpy = addon
-    op = _ModalStandIn(operators.KSYNTH_OT_build_database, bpy)
+    op = ModalStandIn(operators.KSYNTH_OT_build_database, bpy)
     job = operators.DB_JOB
     assert not job.running
     job.error, job.result = None, object()  # a build that "ended" with no database: AttributeError in finish()
-    res = operators.KSYNTH_OT_build_database.modal(op, bpy.context, type("Event", (), {"type": "TIMER"})())
+    res = operators.KSYNTH_OT_build_database.modal(op, bpy.context, event("TIMER"))
     assert res == {"CANCELLED"} and op._timer is None
     assert op.reports[-1][0] == {"ERROR"} and op.reports[-1][1].startswith("AttributeError: ")
     job.result = None
@@ -488,22 +474,14 @@ def test_a_panel_bake_shows_its_progress_in_the_status_bar(addon, default_db):
     s.clip_mode, s.bake_quality, s.action_name = "synth", "DRAFT", "status"
     pipeline.keep_database(default_db, prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context))
 
-    class Context:  # the real context, with a status bar that remembers what it was told
-        def __init__(self):
-            self.status = []
-            self.workspace = type("StatusBar", (), {"status_text_set": lambda _, text: self.status.append(text)})()
-
-        def __getattr__(self, name):
-            return getattr(bpy.context, name)
-
-    ctx = Context()
-    op = _ModalStandIn(operators.KSYNTH_OT_bake, bpy)
+    ctx = StatusContext(bpy)
+    op = ModalStandIn(operators.KSYNTH_OT_bake, bpy)
     op._req = operators.bake_request(bpy.context)
     req = op._req
     operators.BAKE_JOB.start(lambda cb, cancelled: operators.bake_motion(req, progress=cb, cancel=cancelled))
-    timer = type("Event", (), {"type": "TIMER"})()
+    timer = event("TIMER")
     result = {"PASS_THROUGH"}
-    while result == {"PASS_THROUGH"}:
+    while result in ({"PASS_THROUGH"}, {"RUNNING_MODAL"}):  # the worker, then the keying on the main thread
         result = operators.KSYNTH_OT_bake.modal(op, ctx, timer)
         time.sleep(0.05)
     assert result == {"FINISHED"} and "status" in bpy.data.actions

@@ -591,3 +591,92 @@ def test_a_rigify_bake_cancelled_or_failing_mid_solve_leaves_the_rig_as_it_was(b
         assert "KinectSynth_rigify_solve" not in bpy.data.scenes
         assert rig.animation_data.action.name == "Blocking"
 
+
+def test_the_panels_bake_solves_a_rigify_rig_a_slice_per_tick(bpy, rig):
+    """The panel's Bake onto a Rigify rig (invoke: a window): after the worker, the controls are solved on the main
+    thread a slice per timer tick (about 40 ms each), the status bar saying how far; other events are held off
+    meanwhile (no edits to the rig under the solve), the keys are the one-call bake's.  Esc, Blender ending the
+    operator, the panel's Cancel button or the add-on disabled mid-solve: nothing keyed, the rig as it was, no copy
+    left behind."""
+    import time
+
+    import kinect_synth_addon
+    from kinect_synth_addon.blender import operators
+    from modal_ops import ModalStandIn, StatusContext, event
+
+    kinect_synth_addon.register()
+    try:
+        s = bpy.context.scene.kinect_synth
+        s.target = rig
+        s.source_path, s.clip_mode = str(require_data(*CMU_WALK)), "clip"
+        s.frame_start, s.frame_end, s.action_name = 1, 48, "panel"
+        job = operators.BAKE_JOB
+        timer = event("TIMER")
+
+        def start():
+            ctx, op = StatusContext(bpy), ModalStandIn(operators.KSYNTH_OT_bake, bpy)
+            op._req = operators.bake_request(ctx)
+            req = op._req
+            job.start(lambda cb, cancelled: operators.bake_motion(req, progress=cb, cancel=cancelled))
+            return ctx, op
+
+        def tick(op, ctx, ev=timer):
+            result = operators.KSYNTH_OT_bake.modal(op, ctx, ev)
+            if job.running:
+                time.sleep(0.01)
+            return result
+
+        ctx, op = start()
+        result, keying, solving = {"PASS_THROUGH"}, 0, set()
+        while result in ({"PASS_THROUGH"}, {"RUNNING_MODAL"}):
+            if job.finishing is not None:
+                keying += 1
+                assert job.busy and not bpy.ops.ksynth.bake.poll() and bpy.ops.ksynth.cancel_bake.poll()
+                progress = job.progress
+                assert tick(op, ctx, event("LEFTMOUSE")) == {"RUNNING_MODAL"}  # held off, nothing done
+                assert job.progress == progress
+            result = tick(op, ctx)
+            if job.finishing is not None and ctx.status[-1] and "solving the Rigify controls" in ctx.status[-1]:
+                solving.add(ctx.status[-1])
+        assert result == {"FINISHED"}, op.reports
+        assert op.reports[-1][0] == {"INFO"} and "baked 'panel'" in op.reports[-1][1]
+        print(f"panel bake onto Rigify: {keying} ticks keying, e.g. {sorted(solving)[:2]}")
+        assert keying > 2 and len(solving) > 1, (keying, solving)
+        assert all(t.startswith("Kinect Synth bake: ") and t.endswith("/48 (Esc cancels)") for t in solving)
+        assert ctx.status[-1] is None and op._timer is None and not job.busy
+        panel = bpy.data.actions["panel"]
+        assert rig.animation_data.action == panel and panel["kinect_synth_rigify_controls"]
+        one_call = operators.bake_finish(dict(op._req, action_name="one_call"), job.result)[0].action
+        _assert_same_keys(_keys(panel, rig), _keys(one_call, rig))
+
+        pose_by_hand(rig)
+        bpy.context.view_layer.update()
+        before, counts = rig_state(rig), data_counts(bpy)
+        s.action_name = "cancelled"
+        for how in ("esc", "blender", "button", "shutdown"):
+            ctx, op = start()
+            while not (job.finishing is not None and job.message.startswith("solving the Rigify controls")
+                       and not job.message.startswith("solving the Rigify controls 0/")):
+                assert tick(op, ctx) in ({"PASS_THROUGH"}, {"RUNNING_MODAL"}), op.reports
+            assert "KinectSynth_rigify_solve" in bpy.data.scenes and rig_state(rig) != before
+            if how == "esc":
+                assert tick(op, ctx, event("ESC")) == {"CANCELLED"}
+                assert op.reports[-1][0] == {"WARNING"} and "nothing keyed" in op.reports[-1][1], op.reports
+            elif how == "blender":  # a file being loaded, the window closing
+                operators.KSYNTH_OT_bake.cancel(op, ctx)
+            elif how == "button":
+                assert bpy.ops.ksynth.cancel_bake() == {"FINISHED"}
+                assert tick(op, ctx) == {"CANCELLED"}
+            else:  # the add-on disabled mid-solve (Blender drops the operator, whose timer goes with it)
+                assert operators.shutdown() == []
+                bpy.context.window_manager.event_timer_remove(op._timer)
+                op._timer = None
+                ctx.status.append(None)
+            assert op._timer is None and not job.busy and ctx.status[-1] is None, how
+            assert rig_state(rig) == before, how
+            assert data_counts(bpy) == counts and "cancelled" not in bpy.data.actions, how
+            assert "KinectSynth_rigify_solve" not in bpy.data.scenes, how
+            assert bpy.ops.ksynth.bake.poll()
+    finally:
+        operators.shutdown()
+        kinect_synth_addon.unregister()

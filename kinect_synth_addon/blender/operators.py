@@ -106,15 +106,28 @@ class WorkerJob:
         self.message = ""
         self.error = None
         self.result = None
+        self.finishing = None  # the MainThreadSteps that end the job on the main thread, while they run
 
     @property
     def running(self):
+        """The worker thread is running."""
         return self.thread is not None and self.thread.is_alive()
+
+    @property
+    def busy(self):
+        """The worker thread is running, or the main thread is finishing its work (:attr:`finishing`)."""
+        return self.running or self.finishing is not None
+
+    def close_finishing(self):
+        """End the main-thread steps early (main thread): their cleanup runs, their result is dropped."""
+        work, self.finishing = self.finishing, None
+        if work is not None:
+            work.close()
 
     def start(self, work, done_message=None):
         """Run ``work(progress, cancelled)`` in a thread; ``progress(fraction, message)`` may be called
         from it, ``cancelled()`` is true once the user cancels."""
-        if self.running:
+        if self.busy:
             raise KinectSynthError(f"the {self.name} is already running")
         self.cancel.clear()
         self.progress, self.message, self.error, self.result = 0.0, "starting", None, None
@@ -138,6 +151,38 @@ class WorkerJob:
         if self.thread is not None:
             self.thread.join(timeout)
         return not self.running
+
+
+STEP_SECONDS = 0.04  # main-thread work per timer tick while a bake's keys are solved (Blender gets the rest)
+STEP_INTERVAL = 0.01  # the timer's interval meanwhile
+
+
+class MainThreadSteps:
+    """Work that needs bpy (so it runs on the main thread) done a slice at a time between the UI's events: ``steps``
+    is a generator yielding ``(fraction, message)`` pairs and returning the result (a function such as
+    :func:`.retarget_bake.bake_take_steps`).  :meth:`step` works for about ``seconds``; :meth:`close` ends it
+    early, running the generator's cleanup (its ``finally`` blocks)."""
+
+    def __init__(self, steps):
+        self._steps = steps
+        self.progress, self.message = 0.0, ""
+        self.done, self.result = False, None
+
+    def step(self, seconds: float = STEP_SECONDS) -> bool:
+        """At least one step, and more until ``seconds`` have passed; true once the work is done (:attr:`result`).
+        An error in the work is raised here (the generator has then ended, its cleanup done)."""
+        t0 = time.perf_counter()
+        try:
+            while True:
+                self.progress, self.message = next(self._steps)
+                if time.perf_counter() - t0 >= seconds:
+                    return False
+        except StopIteration as stop:
+            self.done, self.result = True, stop.value
+            return True
+
+    def close(self):
+        self._steps.close()
 
 
 class DatabaseJob(WorkerJob):
@@ -170,6 +215,7 @@ def shutdown(timeout: float = 5.0) -> list[str]:
     jobs = (BAKE_JOB, DB_JOB)
     for job in jobs:
         job.cancel.set()
+        job.close_finishing()  # a bake solving its keys on the main thread: the armature as it was
     stuck = [job.name for job in jobs if not job.wait(timeout)]
     for job in jobs:
         job.result = None
@@ -209,6 +255,8 @@ class _JobOperator:
 
     def modal(self, context, event):
         try:
+            if self.job.finishing is not None:
+                return self._modal_finishing(context, event)
             if event.type == "ESC":
                 self.job.cancel.set()
             if event.type == "TIMER":
@@ -217,20 +265,70 @@ class _JobOperator:
                 _status(context, f"Kinect Synth {job.name}: {100 * job.progress:.0f}%"
                                  + (f", {job.message}" if job.message else "") + " (Esc cancels)")
                 if not self.job.running:
-                    self._end_modal(context)
                     if self.job.error:
+                        self._end_modal(context)
                         self.report({"WARNING"} if self.job.cancel.is_set() else {"ERROR"}, self.job.error)
                         return {"CANCELLED"}
-                    return self.finish(context)
+                    result = self.finish(context)  # may go on with main-thread steps (_begin_finishing)
+                    if self.job.finishing is None:
+                        self._end_modal(context)
+                    return result
             return {"PASS_THROUGH"}
-        except Exception as e:  # never leave a timer or a worker behind
+        except Exception as e:  # never leave a timer, a worker or main-thread steps behind
             self.job.cancel.set()
+            self.job.close_finishing()
             self._end_modal(context)
             return _fail(self, e)
+
+    def _begin_finishing(self, context, steps):
+        """After the worker: go on with ``steps`` (a generator, see :class:`MainThreadSteps`) on the main thread, a
+        slice per timer tick; :meth:`finished` gets their result."""
+        self.job.finishing = MainThreadSteps(steps)
+        self.job.progress, self.job.message = 0.0, ""
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+        self._timer = wm.event_timer_add(STEP_INTERVAL, window=context.window)
+        return {"RUNNING_MODAL"}
+
+    def _modal_finishing(self, context, event):
+        job, work = self.job, self.job.finishing
+        if event.type == "ESC" or job.cancel.is_set():  # Esc, the panel's Cancel, a file being loaded
+            at = f" ({work.message})" if work.message else ""
+            job.close_finishing()
+            self._end_modal(context)
+            job.error = f"the {job.name} was cancelled{at}: {self.cancelled_text}"
+            self.report({"WARNING"}, job.error)
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"RUNNING_MODAL"}  # the armature is being worked on: no edits meanwhile, as in Blender's bakes
+        try:
+            done = work.step()
+        except Exception as e:  # the work has ended and cleaned up after itself
+            job.finishing = None
+            self._end_modal(context)
+            job.error = error_text(e)
+            self.report({"ERROR"}, job.error)
+            return {"CANCELLED"}
+        if done:
+            job.finishing = None
+            self._end_modal(context)
+            return self.finished(context, work.result)
+        job.progress, job.message = work.progress, work.message
+        _redraw(context)
+        _status(context, f"Kinect Synth {job.name}: {100 * work.progress:.0f}%, {work.message} (Esc cancels)")
+        return {"RUNNING_MODAL"}
+
+    cancelled_text = "nothing was changed"
+
+    def finished(self, context, result):
+        """The main-thread steps' result (:meth:`_begin_finishing`)."""
+        return {"FINISHED"}
 
     def cancel(self, context):
         """Blender ends the operator (a file is loaded, the window closes): stop its work with it."""
         self.job.cancel.set()
+        self.job.close_finishing()
         self._end_modal(context)
 
 
@@ -239,7 +337,7 @@ class _CancelJob:
 
     @classmethod
     def poll(cls, context):
-        return cls.job.running
+        return cls.job.busy
 
     def execute(self, context):
         self.job.cancel.set()
@@ -358,15 +456,23 @@ def bake_motion(req: dict, progress=None, cancel=None):
 
 def bake_finish(req: dict, motion):
     """Key the take onto the request's armature (main thread); returns the bake results."""
-    from .retarget_bake import bake_take
+    from .retarget_bake import run_steps
+
+    return run_steps(bake_finish_steps(req, motion))
+
+
+def bake_finish_steps(req: dict, motion):
+    """:func:`bake_finish` as a generator of ``(fraction, message)`` steps for the main thread (a Rigify rig's
+    controls are solved a step at a time: :func:`.retarget_bake.bake_take_steps`); returns the bake results."""
+    from .retarget_bake import bake_take_steps
 
     obj = next((o for o in bpy.data.objects if o.as_pointer() == req["target"]), None)
     if obj is None:
         raise KinectSynthError(f"the target armature {req['target_name']!r} was removed during the bake")
     _check_in_scene(obj, next((sc for sc in bpy.data.scenes if sc.as_pointer() == req["scene"]), None))
-    return bake_take(obj, motion, req["action_name"], req["frame_start"], fps=req["fps"],
-                     world_space=req["world_space"], bone_map=req["bone_map"], foot_lock=req["foot_lock"],
-                     root_motion=req["root_motion"], onto=req["onto"])
+    return (yield from bake_take_steps(obj, motion, req["action_name"], req["frame_start"], fps=req["fps"],
+                                       world_space=req["world_space"], bone_map=req["bone_map"],
+                                       foot_lock=req["foot_lock"], root_motion=req["root_motion"], onto=req["onto"]))
 
 
 class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
@@ -385,7 +491,7 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
         if scene is not None and scene.kinect_synth.source_kind == "SENSOR":
             cls.poll_message_set(SENSOR_BAKE)
             return False
-        return not BAKE_JOB.running
+        return not BAKE_JOB.busy
 
     def _report_done(self, results, motion):
         res = results[-1]
@@ -424,11 +530,14 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
         return self._begin_modal(context)
 
     def finish(self, context):
-        try:
-            results = bake_finish(self._req, BAKE_JOB.result)
-            return self._report_done(results, BAKE_JOB.result)
-        except Exception as e:
-            return _fail(self, e)
+        """The take is synthesized: key it, a slice of the work per timer tick (a Rigify rig's controls are
+        solved frame by frame on the evaluated rig, which only the main thread may touch)."""
+        return self._begin_finishing(context, bake_finish_steps(self._req, BAKE_JOB.result))
+
+    cancelled_text = "nothing keyed, the armature is as it was"
+
+    def finished(self, context, results):
+        return self._report_done(results, BAKE_JOB.result)
 
 
 class KSYNTH_OT_cancel_bake(_CancelJob, bpy.types.Operator):

@@ -139,7 +139,7 @@ class KSYNTH_PT_bake(_Base, bpy.types.Panel):
         sub.prop(s, "smooth_strength")
         layout.row().prop(s, "bake_quality", expand=True)
         layout.prop(s, "foot_lock")
-        if BAKE_JOB.running:
+        if BAKE_JOB.busy:  # synthesizing in the worker, or keying on the main thread
             _job_progress(layout, BAKE_JOB, "ksynth.cancel_bake")
         else:
             layout.operator("ksynth.bake", icon="ACTION")  # greyed out for a sensor (its poll says why)
