@@ -119,6 +119,7 @@ def test_live_take_is_shown_recorded_and_baked(bpy, engine):
     session._apply = apply_and_look
     live.begin(session, use_timer=True)
     assert bpy.app.timers.is_registered(session.timer_function)
+    assert session.wait_ready(10.0) and not session.preparing  # the worker opened the source
     assert live.current() is session and "fps" in session.status()
     _drive(session)
     assert session.finished and session.error is None and src.closed
@@ -224,6 +225,7 @@ def test_stop_operator_and_esc_path_leave_the_scene_consistent(bpy, engine):
         assert bpy.ops.ksynth.live_start() == {"FINISHED"}
         session = live.current()
         assert session is not None and bpy.app.timers.is_registered(session.timer_function)
+        assert session.wait_ready(30.0) and session.error is None  # scripts: the worker's preparation is over
         t_end = time.perf_counter() + 1.0
         while time.perf_counter() < t_end:
             session.timer_function()
@@ -359,3 +361,36 @@ def test_live_on_a_character_rig_says_to_bake_onto_it(bpy):
         live.LiveSession(None, None, hero.name)
     assert "Bake its recording onto it" in str(err.value)
     assert live.drives(_new_scene(bpy))
+
+
+def test_stop_cancels_a_device_that_is_slow_to_open(bpy, tmp_path):
+    """An OpenNI2 device may take up to its open timeout (20 s) to answer: the worker waits for it, not
+    Blender, and Stop cancels the wait, stopping the device's process."""
+    from kinect_synth_addon.blender import live
+    from kinect_synth_addon.sources import openni_device as od
+
+    try:
+        od.check_openni_package()
+        od.find_openni2()
+    except od.OpenNI2Error as e:
+        pytest.skip(str(e))
+    obj = _new_scene(bpy)
+    silent = tmp_path / "silent_python"  # a device worker that never says it is ready
+    silent.write_text("#!/bin/sh\nexec sleep 60\n")
+    silent.chmod(0o755)
+    src = od.OpenNI2Source(python=str(silent), open_timeout=20.0)
+    session = live.begin(live.LiveSession(src, None, obj.name, record=True, action_name="no_device"),
+                         use_timer=False)
+    t_end = time.perf_counter() + 10.0
+    while src._proc is None and time.perf_counter() < t_end:
+        time.sleep(0.01)
+    proc = src._proc
+    assert proc is not None and session.preparing and session.status().startswith("preparing: opening OpenNI2")
+    assert session.tick() == live.TIMER_INTERVAL
+    t0 = time.perf_counter()
+    session.stop()
+    assert time.perf_counter() - t0 < 4.0  # not the 20 s open timeout
+    assert session.finished and not session._thread.is_alive() and session.error is None
+    assert proc.poll() is not None and src._proc is None  # the device's process is gone
+    assert "cancelled before it started (opening OpenNI2 device)" in session.message
+    assert "no_device" not in bpy.data.actions

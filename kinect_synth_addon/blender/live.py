@@ -2,7 +2,13 @@
 
 ``bpy`` is not thread-safe, so the split is strict:
 
-* the worker (a plain thread, no ``bpy``) polls ``source.read_latest()``,
+* the worker (a plain thread, no ``bpy``) first prepares the take: a
+  session made with ``prepare`` loads the database, builds the synthesizer and
+  the source there (the Start operator's case: a cold database takes seconds),
+  then it opens the source (a device may take a while to answer); meanwhile
+  the session is *preparing* (:attr:`LiveSession.preparing`, its status says
+  what it waits for) and Stop or Esc cancels it, leaving nothing behind;
+* then the worker polls ``source.read_latest()``,
   runs the synthesizer's ``step`` on each new frame, puts the result in a
   one-slot mailbox (a newer pose replaces an older one that was never shown:
   stale frames are dropped, the viewport never lags behind) and, when
@@ -57,9 +63,12 @@ class LiveSession:
 
     def __init__(self, source, step, target_name: str, record: bool = True, action_name: str = "KinectSynthLive",
                  frame_start: int = 1, fps: float | None = None, world_space: bool = False, scene_name: str | None = None,
-                 raw_path=None):
+                 raw_path=None, prepare=None):
         self.source = source
         self.step = step  # frame -> object with root_pos, rotvecs (core.synthesis.Pose)
+        # prepare(progress, cancelled) -> (source, step), run in the worker before the first frame: pure engine
+        # work (no bpy); progress(text) says what it does, cancelled() is true once the take is stopped
+        self.prepare = prepare
         self.target_name = target_name
         self.scene_name = scene_name
         self.record = record
@@ -90,6 +99,10 @@ class LiveSession:
         self.error: str | None = None
         self.source_done = False
         self.running = False
+        self.preparing = False  # the worker is loading / opening, no frame read yet
+        self.prep_status = ""  # what the preparation does now ("loading the database 40%", "opening ...")
+        self.prep_failed = False  # the error (if any) came before the first frame: nothing was taken
+        self.ready = threading.Event()  # set once the worker reads frames, or has ended
         self.finished = False
         self.result = None  # BakeResult of the recorded take
         self.message = ""
@@ -113,16 +126,44 @@ class LiveSession:
 
     # ------------------------------------------------------------------ worker
     def start(self):
+        """Start the worker and return at once: the preparation (database, synthesizer, opening the source) runs
+        in it; :meth:`wait_ready` blocks until frames are read (scripts)."""
         if self.running:
             return self
-        self.source.open()  # fail here, in the operator, when the device or file is missing
         self.running = True
+        self.preparing = True
+        self.prep_status = "starting"
         self._thread = threading.Thread(target=self._work, name="kinect-synth-live", daemon=True)
         self._thread.start()
         return self
 
+    def wait_ready(self, timeout=None) -> bool:
+        """Block until the preparation is over (frames are being read, or the worker ended); true if it is."""
+        return self.ready.wait(timeout)
+
+    def _progress(self, text: str):
+        self.prep_status = str(text)
+
+    def _prepare(self):
+        """Worker thread: the take's database, synthesizer and source (``prepare``), then the source opened."""
+        if self.prepare is not None:
+            source, step = self.prepare(self._progress, self._stop.is_set)
+            self.source, self.step = source, step
+        if self._stop.is_set():
+            return False
+        if hasattr(self.source, "open_cancel"):  # a device that may take long to answer: Stop cancels the wait
+            self.source.open_cancel = self._stop.is_set
+        self._progress(f"opening {getattr(self.source, 'name', None) or 'the source'}")
+        self.source.open()
+        return not self._stop.is_set()
+
     def _work(self):
         try:
+            if not self._prepare():
+                return  # stopped while preparing: nothing to read (finally closes what was opened)
+            self.preparing = False
+            self.prep_status = ""
+            self.ready.set()
             while not self._stop.is_set():
                 frame = self.source.read_latest()
                 if frame is None:
@@ -138,10 +179,12 @@ class LiveSession:
                 self.synth_ms.append((time.perf_counter() - received) * 1000.0)
                 if pose is not None:  # None: a smoothing step holding the frame back
                     self._post(pose, frame, received)
-        except KinectSynthError as e:
-            self.error = str(e)
         except Exception as e:  # the worker must never die silently
-            self.error = f"{type(e).__name__}: {e}"
+            if self.preparing and self._stop.is_set():
+                pass  # the preparation's own "cancelled" error: the user stopped it, nothing failed
+            else:
+                self.prep_failed = self.preparing
+                self.error = str(e) if isinstance(e, KinectSynthError) else f"{type(e).__name__}: {e}"
         finally:
             try:  # the take ended (source done, stop, fault): keep the frames a smoother still holds
                 for pose in self._held():
@@ -149,10 +192,12 @@ class LiveSession:
             except Exception as e:
                 self.error = self.error or f"finishing the take: {e}"
             try:
-                self.source.close()
+                if self.source is not None:
+                    self.source.close()
             except Exception as e:
                 self.error = self.error or f"closing the source: {e}"
             self._close_raw()
+            self.ready.set()
 
     def _write_raw(self, frame):
         """The sensor frame into the take file (worker thread); a failing disk ends the file, not the take."""
@@ -266,6 +311,8 @@ class LiveSession:
     def status(self) -> str:
         if self.finished:
             return self.message
+        if self.preparing:
+            return f"preparing: {self.prep_status} (Stop or Esc cancels)"
         fps = 0.0
         if len(self._applied_times) > 1:
             span = self._applied_times[-1] - self._applied_times[0]
@@ -303,6 +350,7 @@ class LiveSession:
         (the UI can start another) and the sensor frames' file, when there is one, is named."""
         if self.finished:
             return self.result
+        was_preparing = self.preparing
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
@@ -313,9 +361,15 @@ class LiveSession:
             if self._timer_registered and bpy.app.timers.is_registered(self.timer_function):
                 bpy.app.timers.unregister(self.timer_function)
             self._timer_registered = False
-            if self.error:
+            if self.error and self.prep_failed:
+                parts.append(f"live capture did not start: {self.error}")
+            elif self.error:
                 parts.append(f"stopped on error: {self.error}")
-            if bake and self.record and self.recorded:
+            elif was_preparing and self.preparing:
+                parts.append(f"live capture cancelled before it started ({self.prep_status})")
+            if self.preparing:
+                pass  # no frame was read: nothing recorded, nothing to say about a take
+            elif bake and self.record and self.recorded:
                 try:
                     self.result = self.bake_recorded()
                     push_undo(f"Kinect Synth: live take {self.result.action.name!r}")

@@ -72,6 +72,10 @@ class OpenNI2TimeoutError(OpenNI2Error):
     """The worker stopped answering (a native call hung)."""
 
 
+class OpenNI2OpenCancelled(OpenNI2Error):
+    """The caller cancelled the opening (``open_cancel``) before the device answered."""
+
+
 class OpenNI2WorkerCrashed(OpenNI2Error):
     """The worker process died (native crash)."""
 
@@ -191,6 +195,8 @@ class OpenNI2Source(Source):
     record_codec: ``"16zT"`` (default, what OpenNI2 records) or ``"NONE"``.
     timeout: seconds of worker silence (no frame, no heartbeat) that count as a hang.
     open_timeout: seconds allowed for the worker to start and open the device.
+    open_cancel: a function (or None) asked while waiting for the device: true cancels the opening
+        (:class:`OpenNI2OpenCancelled`, the worker is stopped); the Live session sets it to its Stop.
     keep_frames: how many received frames to keep in ``self.frames``
         (default: all when stepping, the last 64 live).
     """
@@ -210,6 +216,7 @@ class OpenNI2Source(Source):
         self.record_codec = record_codec
         self.timeout = float(timeout)
         self.open_timeout = float(open_timeout)
+        self.open_cancel = None
         self.python = python or sys.executable
         self._test = dict(_test or {})
         if keep_frames is None:
@@ -279,6 +286,8 @@ class OpenNI2Source(Source):
         deadline = time.monotonic() + self.open_timeout
         while True:
             left = deadline - time.monotonic()
+            if self.open_cancel is not None and self.open_cancel():
+                raise OpenNI2OpenCancelled(f"{self.name}: opening cancelled")
             if left <= 0:
                 raise OpenNI2TimeoutError(f"{self.name}: the OpenNI2 worker did not open the "
                                           f"{'file' if self.file else 'device'} within {self.open_timeout:.0f} s"
