@@ -363,6 +363,193 @@ def test_live_on_a_character_rig_says_to_bake_onto_it(bpy):
     assert live.drives(_new_scene(bpy))
 
 
+# ---------------------------------------------------------------------- Start prepares in the worker
+@pytest.fixture
+def small_db(tmp_path, monkeypatch):
+    """A database that is not loaded yet: three real HDM05 clips (and their .asf) in a folder of their own,
+    with a fresh cache folder."""
+    import shutil
+
+    from kinect_synth_addon.blender import pipeline
+
+    folder = tmp_path / "hdm05_small"
+    folder.mkdir()
+    hdm = require_data("mocap", "hdm05")
+    clips = sorted(hdm.glob("HDM_bd_*.amc"))[:3]
+    for f in [hdm / "HDM_bd.asf", *clips]:
+        shutil.copy(f, folder / f.name)
+    monkeypatch.setenv("KINECT_SYNTH_CACHE", str(tmp_path / "fresh_cache"))
+    pipeline.forget_databases()
+    yield folder, clips[0]
+    pipeline.forget_databases()
+
+
+@pytest.fixture
+def addon(bpy):
+    import kinect_synth_addon
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    kinect_synth_addon.register()
+    try:
+        bpy.context.scene.render.fps = 30
+        bpy.ops.ksynth.add_rig()
+        yield bpy
+    finally:
+        kinect_synth_addon.unregister()
+
+
+class HeldLoader:
+    """The real pipeline.load_database, held at 40% until released (a cold database, deterministically)."""
+
+    def __init__(self, real):
+        import threading
+
+        self.real, self.entered, self.release = real, threading.Event(), threading.Event()
+        self.cancelled = False
+
+    def __call__(self, sources=None, cache=None, progress=None, cancel=None, **kw):
+        from kinect_synth_addon.core.database import BuildCancelled
+
+        progress(0.4, "held")
+        self.entered.set()
+        while not self.release.wait(0.005):
+            if cancel():
+                self.cancelled = True
+                raise BuildCancelled("database build cancelled")
+        return self.real(sources, cache, progress=progress, cancel=cancel, **kw)
+
+
+def _live_settings(bpy, db_folder, clip, action="prep_take"):
+    s = bpy.context.scene.kinect_synth
+    s.source_path = str(clip)
+    s.db_sources = str(db_folder)
+    s.method = "nn"
+    s.action_name = action
+    return s
+
+
+class _StandIn:
+    """The Start operator's modal half without a window's event loop (its timer and reports)."""
+
+    def __init__(self, bpy):
+        from kinect_synth_addon.blender import operators
+
+        op = operators.KSYNTH_OT_live_start
+        self._timer = bpy.context.window_manager.event_timer_add(0.1, window=bpy.context.window)
+        self._end_modal = op._end_modal.__get__(self)
+        self.modal = op.modal.__get__(self)
+        self.reports = []
+
+    def report(self, level, text):
+        self.reports.append((set(level), text))
+
+
+def test_start_returns_while_the_worker_loads_the_database(addon, small_db, monkeypatch):
+    """Start with a database not loaded yet returns at once: the session is preparing (loading the database,
+    its progress in the status line) while the main thread keeps ticking; then the worker builds the
+    synthesizer and opens the source, frames arrive and a pose is applied; Stop writes the take."""
+    from kinect_synth_addon.blender import live, pipeline, prefs
+
+    bpy = addon
+    folder, clip = small_db
+    s = _live_settings(bpy, folder, clip)
+    loader = HeldLoader(pipeline.load_database)
+    monkeypatch.setattr(pipeline, "load_database", loader)
+    assert bpy.ops.ksynth.live_start() == {"FINISHED"}  # returns with the worker held in the database load
+    session = live.current()
+    assert session is not None and session.preparing and not session.finished
+    assert bpy.app.timers.is_registered(session.timer_function)
+    assert loader.entered.wait(10.0)
+    assert session.status() == "preparing: loading the database 40% (held) (Stop or Esc cancels)"
+    for _ in range(20):  # the main thread runs on: the timer ticks while the worker prepares
+        assert session.timer_function() == live.TIMER_INTERVAL
+    assert session.preparing and session.applied == 0 and session.source is None
+    assert pipeline.loaded_database(prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context)) is None
+    assert not bpy.ops.ksynth.live_start.poll()  # one session at a time, preparing or not
+
+    loader.release.set()
+    t_end = time.perf_counter() + 60.0
+    while session.applied == 0 and not session.finished and time.perf_counter() < t_end:
+        session.timer_function()
+        time.sleep(1 / 120)
+    assert session.error is None and session.applied > 0 and not session.preparing
+    assert "fps" in session.status()
+    db = pipeline.loaded_database(prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context))
+    assert db is not None and not db.meta["from_cache"] and list((folder.parent / "fresh_cache").glob("*.npz"))
+    rig = s.target
+    assert any(abs(b.rotation_quaternion[0]) < 0.9999 for b in rig.pose.bones)  # a synthesized pose is shown
+    assert bpy.ops.ksynth.live_stop() == {"FINISHED"}
+    assert session.finished and not session._thread.is_alive() and "prep_take" in bpy.data.actions
+
+
+def test_stop_during_preparation_leaves_nothing(addon, small_db, monkeypatch):
+    """Stop (the operator) and Esc (the modal operator) while the worker loads the database: the load is
+    cancelled, the session ends with no Action, no timer and no thread, and says it never started."""
+    from kinect_synth_addon.blender import live, pipeline
+
+    bpy = addon
+    folder, clip = small_db
+    _live_settings(bpy, folder, clip, action="never")
+    loader = HeldLoader(pipeline.load_database)
+    monkeypatch.setattr(pipeline, "load_database", loader)
+    assert bpy.ops.ksynth.live_start() == {"FINISHED"}
+    session = live.current()
+    assert loader.entered.wait(10.0) and session.preparing
+    assert bpy.ops.ksynth.live_stop() == {"FINISHED"}
+    assert session.finished and live.current() is None and not session._thread.is_alive()
+    assert loader.cancelled and session.error is None and session.source is None
+    assert not bpy.app.timers.is_registered(session.timer_function)
+    assert session.message == "live capture cancelled before it started (loading the database 40% (held))"
+    assert "never" not in bpy.data.actions and s_anim(bpy) is None
+
+    # Esc in the Start operator's modal loop, the same
+    loader = HeldLoader(pipeline.load_database)
+    monkeypatch.setattr(pipeline, "load_database", loader)
+    session = live.begin(bpy.types.KSYNTH_OT_live_start._session(None, bpy.context), use_timer=False)
+    op = _StandIn(bpy)
+    assert loader.entered.wait(10.0)
+    assert op.modal(bpy.context, type("E", (), {"type": "TIMER", "value": "NOTHING"})()) == {"PASS_THROUGH"}
+    assert session.preparing
+    assert op.modal(bpy.context, type("E", (), {"type": "ESC", "value": "PRESS"})()) == {"FINISHED"}
+    assert op._timer is None and session.finished and not session._thread.is_alive() and loader.cancelled
+    assert op.reports == [({"INFO"}, session.message)] and "cancelled before it started" in session.message
+    assert "never" not in bpy.data.actions and live.current() is None
+
+
+def s_anim(bpy):
+    return bpy.context.scene.kinect_synth.target.animation_data
+
+
+def test_a_preparation_error_ends_the_session_and_is_reported(addon, tmp_path):
+    """Database sources with no clip: Start returns, the worker's load fails, the session ends with that
+    error in one line (the timer path's status line, the modal operator's report) and nothing recorded."""
+    from kinect_synth_addon.blender import live
+
+    bpy = addon
+    empty = tmp_path / "no_clips"
+    empty.mkdir()
+    clip = require_data("mocap", "hdm05", "HDM_bd_hopBothLegs1hops_001_120.amc")
+    _live_settings(bpy, empty, clip, action="failed")
+    assert bpy.ops.ksynth.live_start() == {"FINISHED"}
+    session = live.current()
+    _drive(session, 30.0)
+    assert session.finished and live.current() is None and not session._thread.is_alive()
+    assert session.error.startswith("no motion files (.bvh, .amc) in the database sources")
+    assert session.message == f"live capture did not start: {session.error}"
+    assert live.last_message() == session.message and len(session.message.splitlines()) == 1
+    assert not bpy.app.timers.is_registered(session.timer_function)
+    assert "failed" not in bpy.data.actions and s_anim(bpy) is None and session.recorded == []
+
+    session = live.begin(bpy.types.KSYNTH_OT_live_start._session(None, bpy.context), use_timer=False)
+    op = _StandIn(bpy)
+    timer = type("E", (), {"type": "TIMER", "value": "NOTHING"})()
+    t_end = time.perf_counter() + 30.0
+    while op.modal(bpy.context, timer) == {"PASS_THROUGH"} and time.perf_counter() < t_end:
+        time.sleep(0.01)
+    assert session.finished and op._timer is None
+    assert op.reports == [({"ERROR"}, session.message)] and "did not start: no motion files" in session.message
+
+
 def test_stop_cancels_a_device_that_is_slow_to_open(bpy, tmp_path):
     """An OpenNI2 device may take up to its open timeout (20 s) to answer: the worker waits for it, not
     Blender, and Stop cancels the wait, stopping the device's process."""

@@ -403,10 +403,6 @@ def _with_warnings(msg: str, warnings) -> tuple:
     return {"WARNING"}, f"{msg}; warning: {warnings[0]}{more}"
 
 
-def _database(context, settings, progress=None):
-    return pipeline.load_database(db_sources(context, settings), cache_path(context), progress=progress)
-
-
 # ---------------------------------------------------------------------- bake
 SENSOR_BAKE = "Bake works on a file; record a live take with Start/Stop"
 
@@ -549,24 +545,52 @@ class KSYNTH_OT_cancel_bake(_CancelJob, bpy.types.Operator):
 
 
 # ---------------------------------------------------------------------- live
-def make_live_source(context, settings):
-    """The Source for the Live panel: a device, an .oni, a recording or a stand-in mocap performer."""
+def live_source_factory(context, settings):
+    """What the Live panel's Source is, read on the main thread: a function (no bpy in it) that makes the
+    Source (a device, an .oni, a recording or a stand-in mocap performer) in the live worker."""
     from ..sources.base import RecordingSource
 
+    p = get_prefs(context)
+    redist = (p.openni_redist or None) if p else None
+    nite = (p.nite_redist or None) if p else None
     if settings.source_kind == "SENSOR":
         from ..sources.openni_device import OpenNI2Source
 
-        p = get_prefs(context)
-        return OpenNI2Source(redist=(p.openni_redist or None) if p else None, nite=(p.nite_redist or None) if p else None)
+        return lambda: OpenNI2Source(redist=redist, nite=nite)
     path = _source_file(settings)
+    realtime = bool(settings.realtime)
     if path.suffix.lower() == ".oni":
         from ..sources.openni_device import OpenNI2Source
 
-        p = get_prefs(context)
-        return OpenNI2Source(file=path, redist=(p.openni_redist or None) if p else None,
-                             nite=(p.nite_redist or None) if p else None, stepping=not settings.realtime)
-    seq = pipeline.load_signal(path, noise_cm=settings.noise_cm)
-    return RecordingSource(seq, realtime=settings.realtime)
+        return lambda: OpenNI2Source(file=path, redist=redist, nite=nite, stepping=not realtime)
+    noise_cm = float(settings.noise_cm)
+    return lambda: RecordingSource(pipeline.load_signal(path, noise_cm=noise_cm), realtime=realtime)
+
+
+def make_live_source(context, settings):
+    """The Source for the Live panel, made now (scripts; Start makes it in its worker)."""
+    return live_source_factory(context, settings)()
+
+
+def live_prepare(db_srcs, cache, joints, method, lag, sensor, make_source):
+    """The live worker's preparation (pure engine work, no bpy): ``prepare(progress, cancelled)`` loads the
+    database (from memory, its cache or its sources), builds the synthesizer and the source."""
+    def prepare(progress, cancelled):
+        def db_progress(frac, msg=""):
+            progress(f"loading the database {100 * frac:.0f}%" + (f" ({msg})" if msg else ""))
+
+        progress("loading the database")
+        db = pipeline.load_database(db_srcs, cache, progress=db_progress, cancel=cancelled)
+        if cancelled():
+            return None, None
+        progress("building the synthesizer")
+        step = pipeline.make_live_step(db, joints, method, lag=lag, sensor=sensor)
+        if cancelled():
+            return None, None
+        progress("reading the source")
+        return make_source(), step
+
+    return prepare
 
 
 class KSYNTH_OT_live_start(bpy.types.Operator):
@@ -584,20 +608,23 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         return s is None or s.finished
 
     def _session(self, context):
+        """The session, everything from bpy read here (main thread); its worker loads the database, builds the
+        synthesizer and opens the source (the operator returns at once)."""
+        if DB_JOB.running:
+            raise KinectSynthError("the database is still being built: start when it is ready")
         s = _settings(context)
         obj = _target(context, s)
-        live.check_target(obj)  # before the database is loaded: a rig Live cannot drive is said at once
-        db = _database(context, s)
+        live.check_target(obj)  # before anything is loaded: a rig Live cannot drive is said at once
         sensor = s.source_kind != "FILE" or not pipeline.is_mocap(s.source_path)
-        step = pipeline.make_live_step(db, s.joint_set, s.method, lag=s.live_lag, sensor=sensor)
-        source = make_live_source(context, s)
+        prepare = live_prepare(db_sources(context, s), cache_path(context), s.joint_set, s.method, s.live_lag,
+                               sensor, live_source_factory(context, s))
         name = s.action_name.replace("{name}", "live") if s.action_name.strip() else "KinectSynthLive"
         raw = None
         if s.record and s.source_kind == "SENSOR":  # a file source is its own recording
             raw = recordings_path(context) / f"{bpy.path.clean_name(name)}_{time.strftime('%Y%m%d-%H%M%S')}.csv"
-        return live.LiveSession(source, step, obj.name, record=s.record, action_name=name,
+        return live.LiveSession(None, None, obj.name, record=s.record, action_name=name,
                                 frame_start=s.frame_start, world_space=s.world_space, scene_name=context.scene.name,
-                                raw_path=raw)
+                                raw_path=raw, prepare=prepare)
 
     def execute(self, context):  # no window: drive the consumer from bpy.app.timers
         try:
@@ -622,6 +649,9 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         if self._timer is not None:
             context.window_manager.event_timer_remove(self._timer)
             self._timer = None
+        if getattr(self, "_status_shown", False):
+            _status(context, None)
+            self._status_shown = False
 
     def modal(self, context, event):
         session = live.current()
@@ -630,6 +660,12 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
                 session.stop()
             elif event.type == "TIMER" and session is not None:
                 session.tick()
+                if session.preparing and not session.finished:  # the panel may be closed: the status bar too
+                    _status(context, f"Kinect Synth Live: {session.status()}")
+                    self._status_shown = True
+                elif getattr(self, "_status_shown", False):
+                    _status(context, None)
+                    self._status_shown = False
         except Exception as e:  # the take ends cleanly, with what was recorded
             session.error = session.error or error_text(e)
             session.stop()
