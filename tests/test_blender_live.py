@@ -581,3 +581,31 @@ def test_stop_cancels_a_device_that_is_slow_to_open(bpy, tmp_path):
     assert proc.poll() is not None and src._proc is None  # the device's process is gone
     assert "cancelled before it started (opening OpenNI2 device)" in session.message
     assert "no_device" not in bpy.data.actions
+
+
+def test_start_waits_for_a_database_build_in_progress(addon, small_db, monkeypatch):
+    """Build Database running in its worker: Start says so and starts nothing (no second build of the same
+    clips on the same cores); once the build is done, Start uses its database."""
+    from kinect_synth_addon.blender import live, operators, pipeline, prefs
+
+    bpy = addon
+    folder, clip = small_db
+    s = _live_settings(bpy, folder, clip, action="after_build")
+    loader = HeldLoader(pipeline.load_database)
+    monkeypatch.setattr(pipeline, "load_database", loader)
+    operators.DB_JOB.start(prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context), False)
+    try:
+        assert loader.entered.wait(10.0)
+        with pytest.raises(RuntimeError, match="the database is still being built: start when it is ready"):
+            bpy.ops.ksynth.live_start()
+        assert live.current() is None
+    finally:
+        loader.release.set()
+        assert operators.DB_JOB.wait(60.0)
+    assert operators.DB_JOB.error is None
+    monkeypatch.setattr(pipeline, "load_database", loader.real)
+    assert bpy.ops.ksynth.live_start() == {"FINISHED"}
+    session = live.current()
+    assert session.wait_ready(30.0) and session.error is None
+    assert bpy.ops.ksynth.live_stop() == {"FINISHED"} and session.finished
+    operators.DB_JOB.result = None
