@@ -93,18 +93,22 @@ def test_bake_onto_named_rigs_matches_the_retarget(scene, bpy, rig_name):
         assert np.linalg.norm(pt - pe, axis=1).max() < 0.15 * m.skeleton.height()
 
 
-def test_bake_onto_a_linked_character_with_library_override(scene, bpy, tmp_path):
-    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
-
-    skel = rigify_rig()
-    build_armature(bpy, skel, "Hero")
-    lib = tmp_path / "hero.blend"
+def _linked_from_library(bpy, lib, name):
+    """The scene's object ``name`` saved as a library ``lib``, then linked into an empty scene (no override)."""
     bpy.ops.wm.save_as_mainfile(filepath=str(lib))
     bpy.ops.wm.read_factory_settings(use_empty=True)
     with bpy.data.libraries.load(str(lib), link=True) as (src, dst):
-        dst.objects = ["Hero"]
+        dst.objects = [name]
     linked = dst.objects[0]
     bpy.context.scene.collection.objects.link(linked)
+    return linked
+
+
+def test_bake_onto_a_linked_character_with_library_override(scene, bpy, tmp_path):
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+
+    build_armature(bpy, rigify_rig(), "Hero")
+    linked = _linked_from_library(bpy, tmp_path / "hero.blend", "Hero")
     m = load_motion(require_data(*DAZ)).slice(0, 120)
     with pytest.raises(KinectSynthError, match="library override"):
         bake_retargeted(linked, m)
@@ -135,13 +139,7 @@ def test_a_plain_linked_engine_rig_is_refused_by_bake_and_live(addon, tmp_path):
 
     bpy = addon
     build_rig(bpy.context, name="Puppet")
-    lib = tmp_path / "puppet.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(lib))
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    with bpy.data.libraries.load(str(lib), link=True) as (src, dst):
-        dst.objects = ["Puppet"]
-    linked = dst.objects[0]
-    bpy.context.scene.collection.objects.link(linked)
+    linked = _linked_from_library(bpy, tmp_path / "puppet.blend", "Puppet")
     assert linked.library is not None and linked.override_library is None
     s = bpy.context.scene.kinect_synth
     s.target = linked
