@@ -405,6 +405,17 @@ def test_bad_bvh_raises_motion_file_error_with_file_line_problem(walk_path, walk
                                    np.linalg.norm(walk.skeleton.offsets[hips], axis=1), rtol=1e-9)
 
 
+def test_a_frames_count_below_the_lines_there_are_reads_them_all(walk_path, walk, tmp_path):
+    """'Frames:' says fewer frames than the file's motion lines: each line is a frame (as Blender's own
+    importer reads it), none dropped."""
+    text = walk_path.read_text(encoding="latin-1").replace(f"Frames: {header_frames(walk_path)}", "Frames: 100")
+    p = tmp_path / "count.bvh"
+    p.write_text(text, encoding="latin-1")
+    m = load_bvh(p)
+    assert len(m) == len(walk) > 100
+    np.testing.assert_array_equal(m.rotvecs, walk.rotvecs)
+
+
 def test_binary_and_missing_files(tmp_path):
     p = tmp_path / "garbage.bvh"
     p.write_bytes(bytes(np.random.default_rng(3).integers(0, 256, 5000, dtype=np.uint8)))

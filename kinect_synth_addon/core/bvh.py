@@ -187,6 +187,11 @@ def parse_bvh(path) -> Bvh:
         raise MotionFileError(path, "MOTION section lacks 'Frames:' or 'Frame Time:'", i)
     data = [(k + 1, l) for k, l in enumerate(lines[i:], start=i) if l.strip()]
     n_read = min(n_frames, len(data))
+    # a 'Frames:' count below the lines there are: the whole frames after it are frames too (Blender's importer
+    # reads every line), up to anything that is not one (junk after the last frame is left out)
+    while n_read < len(data) and len(data[n_read][1].split()) == n_channels and all(
+            _isfloat(t) for t in data[n_read][1].split()):
+        n_read += 1
     values = np.empty((n_read, n_channels))
 
     def fault(problem, line, n_good):
