@@ -31,6 +31,7 @@ def test_all_files_load(all_files):
         assert not np.isnan(seq.positions[seq.confidence > 0]).any()
         assert np.isnan(seq.positions[seq.confidence == 0]).all()
         assert seq.meta["action_id"] == int(path.name[1:3])
+        assert not any("in step" in w for w in seq.meta["warnings"]), path.name  # none out of step
         total += len(seq)
     assert total == 18575
 
@@ -132,6 +133,53 @@ def test_faults_mid_file(lines, tmp_path):
     assert ei.value.line == 71 and len(ei.value.partial) == 3
     kept = load_msr_action3d(_write(tmp_path, bad), on_error="keep")
     assert len(kept) == 3 and kept.meta["faulty"]
+
+
+@pytest.mark.parametrize("lost", [20 * 5 + 7, 20 * 11 + 0, 20 * 27 + 13])
+def test_line_lost_mid_file(lines, tmp_path, lost):
+    """A lost joint line would put every later frame out of step (each joint read as the next):
+    the reader finds the line, leaves that one joint empty and reads the rest in step."""
+    good = load_msr_action3d(_write(tmp_path, lines))
+    frame, row = divmod(lost, 20)
+    joint = J(MSR_ACTION3D_TO_KINECT_V1[row + 1])
+    seq = load_msr_action3d(_write(tmp_path, lines[:lost] + lines[lost + 1:]))
+    assert len(seq) == len(good) and not seq.meta["truncated"]
+    assert [w for w in seq.meta["warnings"] if "in step" in w] == [
+        f"line {lost + 1}: a joint line is missing before it (frame {frame + 1}, joint {row + 1} "
+        f"'{KINECT_V1_JOINTS[joint]}'); that joint is left empty and the lines after it are read back in step"]
+    assert seq.confidence[frame, joint] == 0 and np.isnan(seq.positions[frame, joint]).all()
+    keep = np.ones(seq.confidence.shape, bool)
+    keep[frame, joint] = False
+    assert np.array_equal(seq.confidence[keep], good.confidence[keep])
+    assert np.array_equal(seq.positions[keep], good.positions[keep], equal_nan=True)
+
+
+def test_line_lost_anywhere(lines, tmp_path):
+    """Every 7th line lost in turn: nearly always found at its line; otherwise (a fast move) a
+    line or two on, or not found and the take ends in an incomplete frame, warned of."""
+    good = load_msr_action3d(_write(tmp_path, lines))
+    found = 0
+    for lost in range(21, len(lines) - 40, 7):
+        seq = load_msr_action3d(_write(tmp_path, lines[:lost] + lines[lost + 1:]))
+        if len(seq) < len(good):
+            assert seq.meta["truncated"] and any("a line lost mid-file?" in w for w in seq.meta["warnings"])
+            continue
+        wrong = (np.nan_to_num(seq.positions) != np.nan_to_num(good.positions)).any(-1)
+        found += int(wrong.sum() == 1 and wrong[divmod(lost, 20)[0], J(MSR_ACTION3D_TO_KINECT_V1[lost % 20 + 1])])
+        assert wrong.sum() <= 4, lost
+    assert found >= 0.9 * len(range(21, len(lines) - 40, 7))
+
+
+def test_line_doubled_mid_file(lines, tmp_path):
+    good = load_msr_action3d(_write(tmp_path, lines))
+    at = 20 * 8 + 12
+    seq = load_msr_action3d(_write(tmp_path, lines[:at + 1] + lines[at:]))
+    # the line and its copy are alike: either is the one too many
+    assert [w for w in seq.meta["warnings"] if "in step" in w] in [
+        [f"line {n}: one joint line too many in frame 9 (left out; the lines after it are read back in step)"]
+        for n in (at + 1, at + 2)]
+    assert np.array_equal(seq.positions, good.positions, equal_nan=True)
+    assert np.array_equal(seq.confidence, good.confidence) and not seq.meta["truncated"]
 
 
 def test_absurd_values(lines, tmp_path):

@@ -22,6 +22,7 @@ Found in the released data (447 files, 18 575 frames):
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 from pathlib import Path
@@ -29,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import KinectSynthError
-from ..core.naming import KINECT_V1_JOINTS, MSR_ACTION3D_TO_KINECT_V1
+from ..core.naming import KINECT_V1_JOINTS, MSR_ACTION3D_TO_KINECT_V1, swap_left_right_name
 from ..core.signal import INFERRED, SkeletonSequence
 from ._common import (MAX_ABS_DEFAULT, RecordingError, TableFault, add_invalid_warning, check_on_error,
                       handle_fault, invalidate, read_text, split_table)
@@ -80,10 +81,108 @@ def parse_name(path) -> dict:
     return info
 
 
-def _build(path, values, linenos, confidence, max_abs, mirror) -> SkeletonSequence:
+# A line lost or doubled puts the frames after it out of step: each joint is read as its neighbour
+# in the numbering.  Such a frame (with the next) is far from the last frame with a skeleton (median
+# joint distance over STEP_JUMP_M), while read with a line missing or extra at one of its lines it
+# fits (median under STEP_FIT_M, and less than half the summed distance, each capped at
+# STEP_CAP_M).  Left and right joints are neighbours in the numbering, so a tracker's left/right
+# swap (real: a02_s08_e03 frame 12) half fits a shift: the shift must also beat a swap's sum.
+# On the 447 released files no frame is taken as out of step; of 240 lines removed or doubled at
+# random, 226 were found at their line, 2 a line or two on (a frame's last line, found at the next
+# frame's first), 12 not (in fast moves; the take then ends in an incomplete frame, warned of).
+STEP_JUMP_M = 0.10
+STEP_FIT_M = 0.15
+STEP_CAP_M = 0.3
+_SWAP = np.array([KINECT_V1_JOINTS.index(swap_left_right_name(KINECT_V1_JOINTS[j]))
+                  for j in range(len(KINECT_V1_JOINTS))])
+_MSR_SWAP = np.array([int(np.flatnonzero(_ORDER == _SWAP[_ORDER[k]])[0]) for k in range(N_MSR)])
+
+
+def _step_costs(rows, ok_rows, ref, ok_ref, joints):
+    """(median, sum) per reading: the distances (m) of joint lines ``rows`` from the frame ``ref``,
+    line i read as joint ``joints[h, i]`` (-1: left out), each capped at ``STEP_CAP_M``."""
+    dist = np.minimum(np.linalg.norm(rows - ref[joints], axis=-1), STEP_CAP_M)
+    use = (joints >= 0) & ok_rows & ok_ref[joints] & ~np.isnan(dist)
+    total = np.where(use, dist, 0.0).sum(1)
+    dist = np.sort(np.where(use, dist, np.inf), axis=1)  # the lines compared first, in order
+    n, h = use.sum(1), np.arange(len(dist))
+    median = (dist[h, np.maximum(n - 1, 0) // 2] + dist[h, n // 2]) / 2
+    enough = n >= N_MSR // 2
+    return np.where(enough, median, np.inf), np.where(enough, total, np.inf)
+
+
+@functools.lru_cache(maxsize=None)
+def _readings(n):
+    """How ``n`` joint lines (a frame and the next) may be read, as (kinds, shifts, lines, joints):
+    in step; left and right swapped from either frame on; and one line missing (+1) or extra (-1)
+    at each line of them (``joints[h, i]``: the joint line i holds, -1 left out)."""
+    idx = np.arange(n)
+    out = [("step", 0, 0, idx % N_MSR)]  # first
+    out += [("swap", 0, at, np.where(idx < at, idx % N_MSR, _MSR_SWAP[idx % N_MSR])) for at in (0, N_MSR)]
+    for shift in (1, -1):
+        for at in range(n):
+            true = np.where(idx < at, idx, idx + shift)
+            joint = np.where(true >= 0, true % N_MSR, -1)
+            if shift < 0:
+                joint[at] = -1  # the extra line itself
+            out.append(("shift", shift, at, joint))
+    kinds, shifts, ats, joints = zip(*out)
+    return np.array(kinds), np.array(shifts), np.array(ats), np.array(joints)
+
+
+def _realign(values, linenos, notes):
+    """Put the frames after a missing or extra joint line back in step: an empty joint where a
+    line is missing, an extra line left out, each named in ``notes`` (see ``STEP_JUMP_M``)."""
+    values, linenos = np.asarray(values, float), np.asarray(linenos)
+    ref = ref_ok = None
+    t, fixed = 0, -1
+    while (t + 1) * N_MSR <= len(values):
+        cur = values[t * N_MSR:(t + 1) * N_MSR, :3]
+        ok = ~(cur == 0).all(-1)
+        if not ok.any():
+            t += 1
+            continue
+        if ref is not None and fixed != t:
+            rows = values[t * N_MSR:(t + 2) * N_MSR, :3]
+            ok_rows = ~(rows == 0).all(-1)
+            kinds, shifts, ats, joints = _readings(len(rows))  # joints[0]: in step
+            step_median, step_total = (c[0] for c in _step_costs(rows, ok_rows, ref, ref_ok, joints[:1]))
+            if step_median > STEP_JUMP_M:
+                median, total = _step_costs(rows, ok_rows, ref, ref_ok, joints)
+                shift = np.flatnonzero(kinds == "shift")
+                h = shift[np.argmin(total[shift])]  # the line placed by the capped sum
+                out_of_step = median[h] < STEP_FIT_M and total[h] < min(step_total / 2,
+                                                                         total[kinds == "swap"].min())
+            else:
+                out_of_step = False
+            if out_of_step:
+                at = t * N_MSR + ats[h]
+                frame, k = divmod(at, N_MSR)
+                line = int(linenos[min(at, len(linenos) - 1)])
+                if shifts[h] > 0:
+                    values = np.insert(values, at, 0.0, axis=0)
+                    linenos = np.insert(linenos, at, line)
+                    notes.append(f"line {line}: a joint line is missing before it (frame {frame + 1}, joint "
+                                 f"{k + 1} '{KINECT_V1_JOINTS[_ORDER[k]]}'); that joint is left empty and "
+                                 f"the lines after it are read back in step")
+                else:
+                    values, linenos = np.delete(values, at, axis=0), np.delete(linenos, at)
+                    notes.append(f"line {line}: one joint line too many in frame {frame + 1} (left out; "
+                                 f"the lines after it are read back in step)")
+                fixed = t
+                continue  # the same frame again, now in step
+        ref, ref_ok = cur, ok
+        t += 1
+    return values, linenos
+
+
+def _build(path, values, linenos, confidence, max_abs, mirror, tail_note=False) -> SkeletonSequence:
+    """The frames of the joint lines read (back in step); ``tail_note``: an incomplete last frame
+    marks the take truncated, with a warning."""
     meta = {"format": FORMAT, "warnings": [], "truncated": False, "units": "m",
             "camera_space": "kinect-sdk (x sensor left, y up, z away)", "confidence_mode": confidence}
     meta.update(parse_name(path))
+    values, linenos = _realign(values, linenos, meta["warnings"])
     n = len(KINECT_V1_JOINTS)
     T = len(values) // N_MSR
     rows = values[: T * N_MSR].reshape(T, N_MSR, 4)
@@ -107,6 +206,12 @@ def _build(path, values, linenos, confidence, max_abs, mirror) -> SkeletonSequen
         meta["warnings"].append(f"{meta['empty_frames']} frames have no skeleton (all zeros)")
     meta["raw_confidence"] = raw_c
     meta["lines"] = linenos[: T * N_MSR : N_MSR] if len(linenos) else linenos
+    extra = len(values) % N_MSR
+    if tail_note and extra:
+        meta["truncated"] = True
+        meta["warnings"].append(
+            f"last frame has {extra} of {N_MSR} joint lines (file truncated, or a line lost mid-file?); "
+            f"kept {T} complete frames")
     return SkeletonSequence(np.arange(T) / FPS, pos, conf, KINECT_V1_JOINTS, os.fspath(path), FPS, meta)
 
 
@@ -118,23 +223,18 @@ def load_msr_action3d(path, confidence: str = "floor", max_abs: float = MAX_ABS_
         raise KinectSynthError(f"confidence must be one of {CONFIDENCE_MODES}, got {confidence!r}")
     text = read_text(path)
 
-    def build(values, linenos):
-        return _build(path, values, linenos, confidence, max_abs, mirror)
+    def build(values, linenos, tail_note=False):
+        return _build(path, values, linenos, confidence, max_abs, mirror, tail_note)
 
     try:
         values, linenos, truncated = split_table(text, 4)
     except TableFault as fault:
         return handle_fault(path, fault, build, on_error)
-    extra = len(values) % N_MSR
     if len(values) < N_MSR:
         raise RecordingError(path, f"{len(values)} joint lines: not even one frame of {N_MSR}",
                              int(linenos[-1]) if len(linenos) else None, partial=build(values, linenos))
-    seq = build(values, linenos)
-    if truncated or extra:
+    seq = build(values, linenos, tail_note=True)
+    if truncated:
         seq.meta["truncated"] = True
-        if truncated:
-            seq.meta["warnings"].append(truncated)
-        if extra:
-            seq.meta["warnings"].append(
-                f"last frame has {extra} of {N_MSR} joint lines (file truncated?); kept {len(seq)} complete frames")
+        seq.meta["warnings"].append(truncated)
     return seq
