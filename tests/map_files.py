@@ -31,3 +31,16 @@ def set_field(*keys, value):
             d = d[k]
         d[keys[-1]] = value
     return change
+
+
+def with_repeated_key(d, *keys, value):
+    """``d`` as JSON text in which the object at ``keys[:-1]`` gives ``keys[-1]`` a second time, with ``value``
+    (as a user's editor can leave it: JSON keeps the last one)."""
+    sub = d
+    for k in keys[:-1]:
+        sub = sub[k]
+    marker = "__repeated_key__"
+    sub[marker] = value
+    text = json.dumps(d, indent=2)
+    del sub[marker]
+    return text.replace(json.dumps(marker), json.dumps(keys[-1]), 1).encode("utf-8")

@@ -344,6 +344,15 @@ BAD_JOINT_MAPS = [  # (a map file's contents, what the error says after "<file>:
                                                    "got \"furlongs\""),
     (bandai_with(_set("name", value=5)), "'name' must be a string, got 5"),
     (preset_file_dict("mixamo", "target"), "this is a bone map for a character (kind \"target\"), not a joint map"),
+    # a misspelt field was ignored (the neck went rigid, not spread); a key given twice kept the last one silently
+    (bandai_with(_set("spred", value=["upperneck"])),
+     "unknown field \"spred\" (did you mean 'spread'?); a joint map has name, kind, description, up, forward, "
+     "units, joints, rest, spread"),
+    (map_files.with_repeated_key(preset_file_dict("bandai"), "joints", "head", value="Neck"),
+     "'joints'.'head' is given twice; give each key once (JSON would keep only the last one)"),
+    (map_files.with_repeated_key(preset_file_dict("bandai"), "up", value="+Z"), "'up' is given twice"),
+    (map_files.with_repeated_key(preset_file_dict("bandai"), "rest", "Hips", "x", value="+Z"),
+     "'rest'.'Hips'.'x' is given twice"),
 ]
 
 

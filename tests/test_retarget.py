@@ -556,6 +556,15 @@ BAD_BONE_MAPS = [  # (a bone map file's contents, what the error says after "<fi
     (mixamo_with(_set("root_bone", value=5)), "'root_bone' must be a bone name (a string) or null, got 5"),
     (mixamo_with(_set("root_motion", value=["ground"])), "'root_motion' must be one of none, ground, got [\"ground\"]"),
     (preset_file_dict("bandai", "source"), "this is a joint map for a mocap library (kind \"source\"), not a bone map"),
+    # a misspelt field was ignored (the preset's mapping used, or none); a key given twice kept the last one silently
+    (mixamo_with(_set("bone_mpa", value={"Hips": "root"})),
+     "unknown field \"bone_mpa\" (did you mean 'bones'?); a bone map has name, kind, description, prefixes, mirror, "
+     "root_bone, root_motion, bones, copies"),
+    (mixamo_with(_set("root_motoin", value="ground")), "unknown field \"root_motoin\" (did you mean 'root_motion'?)"),
+    (map_files.with_repeated_key(preset_file_dict("mixamo"), "bones", "Head", value="neck"),
+     "'bones'.'Head' is given twice; give each key once (JSON would keep only the last one)"),
+    (map_files.with_repeated_key(preset_file_dict("mixamo"), "copies", "LeftHandIndex1", value="LeftHandRing1"),
+     "'copies'.'LeftHandIndex1' is given twice"),
 ]
 
 

@@ -45,6 +45,7 @@ from the source's full forward kinematics.
 from __future__ import annotations
 
 import codecs
+import difflib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,11 +74,48 @@ class JointMapError(KinectSynthError):
 
 
 _MAP_KINDS = {"source": ("joint map", "for a mocap library"), "target": ("bone map", "for a character")}
+# the fields each kind of map file has (anything else is a typo: "bone_mpa" must not be ignored)
+MAP_KEYS = {"source": ("name", "kind", "description", "up", "forward", "units", "joints", "rest", "spread"),
+            "target": ("name", "kind", "description", "prefixes", "mirror", "root_bone", "root_motion", "bones",
+                       "copies")}
+
+
+class _RepeatedKeys(dict):
+    """A JSON object of a map file that gives a key twice (``repeated``); JSON itself keeps the last value."""
+
+    repeated: tuple = ()
+
+
+def _map_object(pairs):
+    """``json.loads``' object_pairs_hook for map files: a dict that remembers the keys given twice."""
+    d = dict(pairs)
+    if len(d) < len(pairs):
+        seen, repeated = set(), []
+        for k, _ in pairs:
+            if k in seen and k not in repeated:
+                repeated.append(k)
+            seen.add(k)
+        d = _RepeatedKeys(d)
+        d.repeated = tuple(repeated)
+    return d
+
+
+def _repeated_key(value, keys=()):
+    """The keys leading to the first key a map file gives twice in one object (``('bones', 'Head')``), or None."""
+    if isinstance(value, dict):
+        if getattr(value, "repeated", ()):
+            return keys + (value.repeated[0],)
+        for k, v in value.items():
+            found = _repeated_key(v, keys + (k,))
+            if found:
+                return found
+    return None
 
 
 def check_map_kind(d: dict, where: str, kind: str) -> None:
     """A map file's ``kind`` is ``kind`` ("source": a mocap library's joint map, the default of one; "target":
-    a character's bone map): the other kind, or anything else, is an error naming ``where``."""
+    a character's bone map): the other kind, or anything else, is an error naming ``where``; so is a field
+    this kind of map does not have (a typo) and a key given twice in one object (JSON keeps the last one)."""
     other = "target" if kind == "source" else "source"
     got = d.get("kind", kind)
     (what, of), (other_what, other_of) = _MAP_KINDS[kind], _MAP_KINDS[other]
@@ -86,6 +124,16 @@ def check_map_kind(d: dict, where: str, kind: str) -> None:
                             f"(kind \"{kind}\")")
     if got != kind:
         raise JointMapError(f"{where}: 'kind' must be \"{kind}\" for a {what}, got {_shown(got)}")
+    unknown = [k for k in d if k not in MAP_KEYS[kind]]
+    if unknown:
+        close = difflib.get_close_matches(str(unknown[0]), MAP_KEYS[kind], n=1)
+        raise JointMapError(f"{where}: unknown field {_shown(unknown[0])}"
+                            + (f" (did you mean {close[0]!r}?)" if close else "")
+                            + f"; a {what} has {', '.join(MAP_KEYS[kind])}")
+    repeated = _repeated_key(d)
+    if repeated:
+        raise JointMapError(f"{where}: {_field(*repeated)} is given twice; give each key once (JSON would keep "
+                            f"only the last one)")
 
 
 def _shown(value) -> str:
@@ -301,8 +349,9 @@ class JointMap:
 def _read_json(path: Path):
     """The JSON value of a map file: UTF-8 text, a leading byte-order mark allowed.
 
-    Only reads; :meth:`JointMap.from_dict` / :meth:`BoneMap.from_dict` check
-    what the value holds.
+    Only reads (each object remembering the keys it gives twice, which JSON
+    would drop silently); :meth:`JointMap.from_dict` / :meth:`BoneMap.from_dict`
+    check what the value holds (:func:`check_map_kind` first).
     """
     try:
         raw = path.read_bytes()
@@ -320,7 +369,7 @@ def _read_json(path: Path):
                                     f"text in another encoding such as Latin-1; save the map file as UTF-8)",
                               line) from None
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_map_object)
     except json.JSONDecodeError as e:
         raise MotionFileError(path, f"not valid JSON: {e.msg}", e.lineno) from None
 
