@@ -310,3 +310,45 @@ def test_unreal_root_motion_in_blender(scene, bpy, tmp_path):
                       if fc.data_path == f'pose.bones["{bone}"].rotation_quaternion'), key=lambda fc: fc.array_index)
         q = np.array([[fc.evaluate(f + 1) for fc in fcs] for f in range(len(m))])
         assert np.einsum("ti,ti->t", q[1:], q[:-1]).min() > 0.9
+
+
+def test_bake_onto_a_tilted_armature_object_stands_upright(scene, bpy):
+    """A Mixamo character as Blender's FBX importer leaves it: its armature data Y-up in centimetres, the object
+    turned 90 degrees about X and scaled 0.01 (or the data Y-up under a turned parent). The baked take stands
+    and walks in the world exactly as on the same character built upright (it lay on its back, walking up)."""
+    from mathutils import Matrix
+
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+    from kinect_synth_addon.core.retarget import TargetSkeleton
+
+    m = load_motion(require_data(*BANDAI_KICK)).slice(0, 60)
+    skel = mixamo_rig()
+    Rx = np.array(Matrix.Rotation(np.pi / 2, 3, "X"))
+
+    def y_up(k):  # the same character with its data turned to Y up, k file units per metre
+        return TargetSkeleton(skel.names, skel.parents, skel.heads @ Rx * k, skel.tails @ Rx * k, Rx.T @ skel.rest)
+
+    upright = build_armature(bpy, skel, "Upright")
+    fbx = build_armature(bpy, y_up(100.0), "FromFBX")
+    fbx.matrix_world = Matrix.Rotation(np.pi / 2, 4, "X") @ Matrix.Diagonal((0.01, 0.01, 0.01, 1.0))
+    parent = bpy.data.objects.new("Turned", None)
+    scene.collection.objects.link(parent)
+    parent.matrix_world = Matrix.Rotation(np.pi / 2, 4, "X")
+    child = build_armature(bpy, y_up(1.0), "UnderTurned")
+    child.parent = parent
+    bpy.context.view_layer.update()
+    for obj in (upright, fbx, child):
+        res = bake_retargeted(obj, m)
+        assert res.action["kinect_synth_bone_map"] == "mixamo"
+    names = list(MIXAMO_NAMES.values())
+
+    def world(obj, f):
+        scene.frame_set(f)
+        return np.array([tuple(obj.matrix_world @ obj.pose.bones[n].head) for n in names])
+
+    head = names.index(MIXAMO_NAMES["head"])
+    for f in (1, 30, 60):
+        ref = world(upright, f)
+        assert ref[head, 2] > 1.3  # standing
+        for obj in (fbx, child):
+            np.testing.assert_allclose(world(obj, f), ref, atol=1e-4, err_msg=f"{obj.name} frame {f}")

@@ -33,8 +33,21 @@ from .bake import ActionChannels, BakeResult, write_keys
 from .convert import _escape
 
 
+def upright(obj) -> np.ndarray:
+    """The rotation (3, 3) that turns ``obj``'s armature space so its up is the world's up: the tilt of the
+    object (and its parents), such as the 90 degrees about X of a Y-up FBX import (Mixamo, Unreal), its heading
+    (a turn about the world's Z) left to follow the object; the identity for an object standing upright."""
+    from ..core.jointmap import swing
+
+    up = np.array(obj.matrix_world.to_quaternion().to_matrix()).T @ (0.0, 0.0, 1.0)  # world up, armature axes
+    if np.linalg.norm(up - (0.0, 0.0, 1.0)) < 1e-6:
+        return np.eye(3)
+    return swing(up, (0.0, 0.0, 1.0))
+
+
 def read_target(obj) -> TargetSkeleton:
-    """An armature object's rest pose as a :class:`TargetSkeleton` (bones parents first)."""
+    """An armature object's rest pose as a :class:`TargetSkeleton` (bones parents first), turned :func:`upright`
+    (the retarget's up is +Z; the pose keys it gives are the bones' own, whatever the turn)."""
     if obj is None or obj.type != "ARMATURE":
         raise KinectSynthError("the retarget target must be an armature object")
     bones = list(obj.data.bones)
@@ -50,9 +63,10 @@ def read_target(obj) -> TargetSkeleton:
     bones.sort(key=depth)  # stable: parents before children
     index = {b.name: i for i, b in enumerate(bones)}
     parents = [index[b.parent.name] if b.parent is not None else -1 for b in bones]
-    heads = np.array([tuple(b.head_local) for b in bones])
-    tails = np.array([tuple(b.tail_local) for b in bones])
-    rest = np.array([[list(r) for r in b.matrix_local.to_3x3()] for b in bones])
+    U = upright(obj)
+    heads = np.array([tuple(b.head_local) for b in bones]) @ U.T
+    tails = np.array([tuple(b.tail_local) for b in bones]) @ U.T
+    rest = U @ np.array([[list(r) for r in b.matrix_local.to_3x3()] for b in bones])
     return TargetSkeleton([b.name for b in bones], parents, heads, tails, rest, name=obj.name)
 
 
