@@ -251,6 +251,29 @@ def test_no_bone_flips(rig_name):
                                    g[:, idx["DEF-thigh.L"]], g[:, idx["DEF-thigh.L.001"]], atol=1e-9)
 
 
+@pytest.mark.parametrize("quarter_turns", [1, 2, 3])
+def test_a_rig_built_facing_another_way_gets_the_same_pose_turned(quarter_turns):
+    """A character whose rest pose faces +Y (or +-X) in its armature space, not the engine's -Y: every bone gets the
+    pose (and the quaternion keys) of the same character built facing -Y, turned with it; its path too. (It was
+    retargeted as if it faced -Y: the knees bent forwards, the arms crossed, up to 0.9 m off.)"""
+    rig = mixamo_hand_rig()  # with the fingers' copies, under a take with finger joints
+    a = np.pi / 2 * quarter_turns
+    R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    turned = TargetSkeleton(rig.names, rig.parents, rig.heads @ R.T, rig.tails @ R.T, R @ rig.rest, name="turned")
+    bm = load_bone_map("mixamo")
+    m = take("cmu").slice(0, 240)
+    ref, got = retarget(m, rig, bm), retarget(m, turned, bm)
+    np.testing.assert_allclose(got.quats, ref.quats, atol=1e-9)
+    np.testing.assert_allclose(got.location, ref.location, atol=1e-9)
+    np.testing.assert_allclose(target_fk(turned, got), target_fk(rig, ref) @ R.T, atol=1e-9)
+    np.testing.assert_allclose(got.world_rotations, R @ ref.world_rotations @ R.T, atol=1e-9)
+    ue = unreal_rig(root_roll=0.4)  # ground root motion: the root bone slides and turns as on the -Y rig
+    ue_turned = TargetSkeleton(ue.names, ue.parents, ue.heads @ R.T, ue.tails @ R.T, R @ ue.rest, name="ue")
+    ref, got = (retarget(m, r, load_bone_map("unreal"), root_motion="ground") for r in (ue, ue_turned))
+    np.testing.assert_allclose(got.motion_location, ref.motion_location, atol=1e-9)
+    np.testing.assert_allclose(target_fk(ue_turned, got), target_fk(ue, ref) @ R.T, atol=1e-9)
+
+
 def test_rest_pose_lands_on_the_engine_rest():
     """An A-pose Rigify rig retargeted at the engine's rest pose has its arms raised to the engine's."""
     rig = rigify_rig()

@@ -63,11 +63,10 @@ def read_target(obj) -> TargetSkeleton:
     bones.sort(key=depth)  # stable: parents before children
     index = {b.name: i for i, b in enumerate(bones)}
     parents = [index[b.parent.name] if b.parent is not None else -1 for b in bones]
-    U = upright(obj)
-    heads = np.array([tuple(b.head_local) for b in bones]) @ U.T
-    tails = np.array([tuple(b.tail_local) for b in bones]) @ U.T
-    rest = U @ np.array([[list(r) for r in b.matrix_local.to_3x3()] for b in bones])
-    return TargetSkeleton([b.name for b in bones], parents, heads, tails, rest, name=obj.name)
+    heads = np.array([tuple(b.head_local) for b in bones])
+    tails = np.array([tuple(b.tail_local) for b in bones])
+    rest = np.array([[list(r) for r in b.matrix_local.to_3x3()] for b in bones])
+    return TargetSkeleton([b.name for b in bones], parents, heads, tails, rest, name=obj.name).turned(upright(obj))
 
 
 def check_animatable(obj):

@@ -92,6 +92,14 @@ class TargetSkeleton:
     def index(self) -> dict:
         return {n: i for i, n in enumerate(self.names)}
 
+    def turned(self, U) -> "TargetSkeleton":
+        """The same skeleton with its armature space turned by the rotation ``U`` (itself for the identity)."""
+        U = np.asarray(U, dtype=np.float64)
+        if np.array_equal(U, np.eye(3)):
+            return self
+        return TargetSkeleton(self.names, self.parents, self.heads @ U.T, self.tails @ U.T, U @ self.rest,
+                              U @ self.tpose @ U.T, self.name)
+
     def children(self, b: int) -> list[int]:
         return [int(c) for c in np.flatnonzero(self.parents == b)]
 
@@ -419,6 +427,26 @@ def _alignment(target: TargetSkeleton, mapping: dict, skeleton, copies: dict | N
     return C
 
 
+def facing_turn(target: TargetSkeleton, mapping: dict) -> np.ndarray:
+    """The turn about Z, a multiple of 90 degrees, that makes a rig built facing another way in its armature
+    space (+Y, +X or -X) face the engine's way (-Y, its left at +X): from its hips, else its shoulders (the
+    bones ``mapping`` gives them, in its T-pose); the identity when it faces -Y already or shows no sides."""
+    H, _ = target.tpose_points()
+    by_joint = {}
+    for b, j in mapping.items():
+        by_joint.setdefault(j, target.index[b])
+    for l, r in (("lfemur", "rfemur"), ("lhumerus", "rhumerus"), ("lclavicle", "rclavicle")):
+        if l in by_joint and r in by_joint:
+            left = H[by_joint[l]] - H[by_joint[r]]
+            if np.hypot(left[0], left[1]) > 1e-6 * max(1.0, float(np.abs(H).max())):
+                break
+    else:
+        return np.eye(3)
+    k = int(np.round(np.arctan2(left[1], left[0]) / (np.pi / 2))) % 4  # the rig's left is k quarter turns from +X
+    c, s = ((1, 0), (0, -1), (-1, 0), (0, 1))[k]  # cos, sin of -k quarter turns: exact
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float64)
+
+
 def has_finger_motion(motion, side: str, tol: float = 1e-5) -> bool:
     """True when the take moves the engine's hand, fingers or thumb joints (``FINGER_JOINTS``) of ``side``
     ("l"/"r", either case); a source without finger joints leaves them at identity all through."""
@@ -488,6 +516,9 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
             raise KinectSynthError(f"root motion bone {root_bone!r} is also mapped to engine joint "
                                    f"{JOINTS[by_bone.get(motion_b, by_bone.get(copy_of.get(motion_b)))]!r}")
 
+    U = facing_turn(target, mapping)  # a rig facing +Y (or +-X) is retargeted facing the engine's -Y, then turned back
+    armature = target
+    target = target.turned(U)
     if scale == "auto":
         lt = target.leg_length(mapping)
         scale = lt / engine_leg_length(motion.skeleton) if lt else 1.0
@@ -540,6 +571,8 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
         motion_loc = (P_r - target.heads[motion_b]) @ target.rest[motion_b]  # its parents stay at rest
         d = p - P_r - off  # what is left for the pelvis: its height above the root, in armature space
         loc = np.einsum("tji,tj->ti", gp[:, root_b], d) @ target.rest[root_b]  # B^T g_parent^T d
+    if target is not armature:  # the world rotations in the rig's own armature space (the keys are the bones' own)
+        g = U.T @ g @ U
     return RetargetResult([target.names[b] for b in keep], q, target.names[root_b], loc, scale, g, root_motion,
                           target.names[motion_b] if motion_b is not None else None, motion_loc)
 
