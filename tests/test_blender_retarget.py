@@ -352,3 +352,46 @@ def test_bake_onto_a_tilted_armature_object_stands_upright(scene, bpy):
         assert ref[head, 2] > 1.3  # standing
         for obj in (fbx, child):
             np.testing.assert_allclose(world(obj, f), ref, atol=1e-4, err_msg=f"{obj.name} frame {f}")
+
+
+CMU_BVH_WALK = ("mocap", "cmu", "bvh", "02_01.bvh")
+
+
+def import_cmu_bvh(bpy, scale):
+    """A CMU BVH through Blender's own importer: an armature with the CMU BVH names and the file's animation."""
+    bpy.ops.import_anim.bvh(filepath=str(require_data(*CMU_BVH_WALK)), global_scale=scale)
+    return next(o for o in bpy.context.scene.objects if o.type == "ARMATURE")
+
+
+def world_heads(bpy, obj, names, frames):
+    out = []
+    for f in frames:
+        bpy.context.scene.frame_set(f)
+        out.append([tuple(obj.matrix_world @ obj.pose.bones[n].head) for n in names])
+    return np.array(out)
+
+
+def test_bake_onto_a_cmu_bvh_import_keys_its_bones_directly(scene, bpy):
+    """An armature from Blender's BVH importer on a CMU file has the CMU BVH names, which Live poses directly:
+    Bake (Auto or Kinect Synth Rig) keys its bones directly too (it was refused: "no bone map preset fits this
+    armature", "does not have the engine's joint names"), and the take lands where the importer's own
+    animation of the same file has it (within the hip joints' fold, 2.5 cm)."""
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.blender.retarget_bake import bake_take, take_target
+    from kinect_synth_addon.core.bvh import UNIT_SCALES
+
+    obj = import_cmu_bvh(bpy, UNIT_SCALES["cmu"])  # in metres
+    names = ["Hips", "Head", "LeftHand", "RightHand", "LeftFoot", "RightToeBase"]
+    frames = [1, 100, 300]
+    imported = world_heads(bpy, obj, names, frames)
+    obj.animation_data.action = None
+    for pb in obj.pose.bones:
+        pb.matrix_basis.identity()
+    m = load_motion(require_data(*CMU_BVH_WALK))
+    for bone_map in ("AUTO", "ENGINE"):
+        assert take_target(obj, bone_map) is None  # keyed directly, no retarget
+        res = bake_take(obj, m, "walk_" + bone_map, bone_map=bone_map, fps=m.fps)[0]
+        assert obj.animation_data.action == res.action and res.n_curves == 119
+        assert len(action_fcurves(res.action, obj)) == 119
+        got = world_heads(bpy, obj, names, frames)
+        assert np.linalg.norm(got - imported, axis=-1).max() < 0.025

@@ -65,7 +65,8 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
     bone_map: EnumProperty(
         name="Bone Map",
         items=[("AUTO", "Auto", "The engine's joint names, else a preset detected from the bone names"),
-               ("ENGINE", "Kinect Synth Rig", "Bones named as the engine's joints (the sample rig)"),
+               ("ENGINE", "Kinect Synth Rig", "Bones named as the engine's joints (the sample rig) or as CMU's BVH "
+                                               "joints (Blender's BVH importer on a CMU file)"),
                ("rigify", "Rigify", "Rigify DEF-/ORG- bones, .L/.R"),
                ("mixamo", "Mixamo", "mixamorig: names"),
                ("unreal", "Unreal Mannequin", "UE mannequin names")],

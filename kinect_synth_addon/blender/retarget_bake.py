@@ -204,10 +204,11 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
 
 
 def has_engine_bones(obj) -> bool:
-    """True for an armature with the engine's joint names (the sample rig, or one made like it)."""
-    from ..core.naming import JOINTS
+    """True for an armature with the engine's joint names (the sample rig, or one made like it) or the CMU BVH
+    names (Blender's BVH importer on a CMU file): the armatures a take is keyed on directly, as Live poses them."""
+    from .convert import resolve_bone_names
 
-    return set(JOINTS) <= set(obj.data.bones.keys())
+    return not resolve_bone_names(obj.data.bones.keys())[1]
 
 
 def take_target(obj, bone_map="AUTO", root_motion="AUTO", onto="AUTO") -> TargetPlan | None:
