@@ -391,7 +391,45 @@ def test_bake_onto_a_cmu_bvh_import_keys_its_bones_directly(scene, bpy):
     for bone_map in ("AUTO", "ENGINE"):
         assert take_target(obj, bone_map) is None  # keyed directly, no retarget
         res = bake_take(obj, m, "walk_" + bone_map, bone_map=bone_map, fps=m.fps)[0]
-        assert obj.animation_data.action == res.action and res.n_curves == 119
-        assert len(action_fcurves(res.action, obj)) == 119
+        # the 29 joints' quaternions and the root's location; the hip joints (LHipJoint, RHipJoint: bones the
+        # engine folds) keyed at rest in their own rotation mode
+        assert obj.animation_data.action == res.action and res.n_curves == 119 + 2 * 6
+        paths = {fc.data_path for fc in action_fcurves(res.action, obj)}
+        assert {'pose.bones["LHipJoint"].rotation_euler', 'pose.bones["RHipJoint"].location'} <= paths
         got = world_heads(bpy, obj, names, frames)
         assert np.linalg.norm(got - imported, axis=-1).max() < 0.025
+
+
+def test_bones_the_bake_does_not_move_are_keyed_at_rest(scene, bpy):
+    """A bone above the ones a bake keys holds whatever pose it was left in unless it is keyed: the CMU BVH's hip
+    joints in the importer's animation at the scene's frame (the legs were 6-12 cm off), a bone above a
+    Mixamo character's hips that was posed. They are keyed at rest, so the take is the same whatever came
+    before."""
+    from mathutils import Matrix
+
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted, bake_take, read_target
+    from kinect_synth_addon.core.bvh import UNIT_SCALES
+    from kinect_synth_addon.core.retarget import TargetSkeleton
+
+    obj = import_cmu_bvh(bpy, UNIT_SCALES["cmu"])
+    names = ["Hips", "LeftUpLeg", "LeftFoot", "RightFoot", "RightToeBase"]
+    frames = [1, 100, 300]
+    imported = world_heads(bpy, obj, names, frames)
+    scene.frame_set(300)  # the importer's Action still on: its pose at frame 300 is what is left on unkeyed bones
+    m = load_motion(require_data(*CMU_BVH_WALK))
+    bake_take(obj, m, "walk", fps=m.fps)
+    assert np.linalg.norm(world_heads(bpy, obj, names, frames) - imported, axis=-1).max() < 0.025
+
+    skel = mixamo_rig()  # under a bone of its own ("Root", not mapped), posed 40 degrees before the bake
+    with_root = TargetSkeleton(["Root"] + skel.names, [-1] + [p + 1 for p in skel.parents],
+                               np.vstack([[0.0, 0.0, 0.0], skel.heads]), np.vstack([[0.0, 0.0, 0.2], skel.tails]),
+                               np.concatenate([np.eye(3)[None], skel.rest]), name="rooted")
+    rig = build_armature(bpy, with_root, "Rooted")
+    rig.pose.bones["Root"].rotation_mode = "XYZ"
+    rig.pose.bones["Root"].matrix_basis = Matrix.Rotation(0.7, 4, "Z") @ Matrix.Translation((0.3, 0.0, 0.1))
+    walk = load_motion(require_data(*BANDAI_KICK)).slice(0, 60)
+    bake_retargeted(rig, walk)
+    target = read_target(rig)
+    expect = target_fk(target, retarget(walk, target, detect_bone_map(target.names)[0]))
+    got = posed_heads(bpy, rig, target.names, [1, 30, 60])
+    np.testing.assert_allclose(got, expect[[0, 29, 59]], atol=2e-4)

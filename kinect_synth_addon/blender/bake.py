@@ -23,7 +23,7 @@ import numpy as np
 import bpy
 
 from ..core.errors import KinectSynthError
-from .convert import RigBinding, channel_array, pose_channels
+from .convert import RigBinding, _escape, channel_array, pose_channels
 from .rig import bind_armature, prepare_pose_bones
 
 LAYERED = bpy.app.version >= (4, 4, 0)
@@ -153,6 +153,42 @@ class BakeResult:
     kept: str | None = None  # what became of the Action this one replaced (see keep_action)
 
 
+def rest_curves(pb, names, T):
+    """Curves keying bones at rest (rotation in each bone's own rotation mode, location; scale too for the
+    finger masters, whose Y scale curls the finger)."""
+    curves = []
+    for n in names:
+        mode = pb[n].rotation_mode
+        if mode == "QUATERNION":
+            rot = ("rotation_quaternion", (1.0, 0.0, 0.0, 0.0))
+        elif mode == "AXIS_ANGLE":
+            rot = ("rotation_axis_angle", (0.0, 0.0, 1.0, 0.0))
+        else:
+            rot = ("rotation_euler", (0.0, 0.0, 0.0))
+        channels = [rot, ("location", (0.0, 0.0, 0.0))]
+        if n.endswith(("_master.L", "_master.R")):
+            channels.append(("scale", (1.0, 1.0, 1.0)))
+        for what, values in channels:
+            for i, v in enumerate(values):
+                curves.append((f'pose.bones["{_escape(n)}"].{what}', i, n, np.full(T, v)))
+    return curves
+
+
+def unkeyed_ancestors(obj, keyed) -> list:
+    """The bones above the ``keyed`` ones that a bake does not key (the CMU BVH's hip joints, a bone above the
+    pelvis), in the armature's order: they are keyed at rest, so the take does not depend on the pose they
+    were left in (an imported animation's, at whatever frame the scene was on)."""
+    keyed = set(keyed)
+    above = set()
+    for n in keyed:
+        b = obj.data.bones[n].parent
+        while b is not None and b.name not in above:
+            if b.name not in keyed:
+                above.add(b.name)
+            b = b.parent
+    return [b.name for b in obj.data.bones if b.name in above]
+
+
 def bake_poses(obj, root_pos, rotvecs, action_name: str, frame_start: int = 1, *, binding: RigBinding | None = None,
                world_space: bool = False, assign: bool = True, fake_user: bool = True, source: str = "",
                meta: dict | None = None) -> BakeResult:
@@ -176,6 +212,7 @@ def bake_poses(obj, root_pos, rotvecs, action_name: str, frame_start: int = 1, *
     try:
         channels = ActionChannels(action, obj)
         curves = channel_array(binding, quats, loc)
+        curves += rest_curves(obj.pose.bones, unkeyed_ancestors(obj, binding.bone_names), len(rotvecs))
         write_keys(channels, curves, frames)
     except BaseException:  # no half-written Action left behind
         bpy.data.actions.remove(action)

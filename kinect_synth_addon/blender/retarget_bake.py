@@ -29,7 +29,7 @@ import numpy as np
 
 from ..core.errors import KinectSynthError
 from ..core.retarget import ROOT_MOTION_MODES, TargetSkeleton, detect_bone_map, load_bone_map, retarget
-from .bake import ActionChannels, BakeResult, write_keys
+from .bake import ActionChannels, BakeResult, rest_curves, unkeyed_ancestors, write_keys
 from .convert import _escape
 
 
@@ -188,6 +188,8 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
             path = f'pose.bones["{_escape(root_bone)}"].{what}'
             for i, v in enumerate(values):
                 curves.append((path, i, root_bone, rest + v))
+    keyed = set(res.bone_names) | set(res.locations) | ({root_bone} if root_bone else set())
+    curves += rest_curves(obj.pose.bones, unkeyed_ancestors(obj, keyed), len(motion))
     frames = frame_start + np.arange(len(motion), dtype=np.float64)
     import bpy
 
@@ -757,27 +759,6 @@ def _set_pose_channels(b, channels):
         setattr(b, c, v)
 
 
-def _rest_curves(pb, names, T):
-    """Curves keying bones at rest (rotation in each bone's own rotation mode, location; scale too for the
-    finger masters, whose Y scale curls the finger)."""
-    curves = []
-    for n in names:
-        mode = pb[n].rotation_mode
-        if mode == "QUATERNION":
-            rot = ("rotation_quaternion", (1.0, 0.0, 0.0, 0.0))
-        elif mode == "AXIS_ANGLE":
-            rot = ("rotation_axis_angle", (0.0, 0.0, 1.0, 0.0))
-        else:
-            rot = ("rotation_euler", (0.0, 0.0, 0.0))
-        channels = [rot, ("location", (0.0, 0.0, 0.0))]
-        if n.endswith(("_master.L", "_master.R")):
-            channels.append(("scale", (1.0, 1.0, 1.0)))
-        for what, values in channels:
-            for i, v in enumerate(values):
-                curves.append((f'pose.bones["{_escape(n)}"].{what}', i, n, np.full(T, v)))
-    return curves
-
-
 def rigify_root_path(obj, motion, P_pelvis, root=RIGIFY_ROOT):
     """Ground root motion for the rig's root control, as :func:`core.retarget.retarget` does it for a root bone:
     the root slides on its ground level under the pelvis and turns with the body's heading; its pose basis
@@ -1036,7 +1017,7 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
             path = f'pose.bones["{_escape(c)}"].location'
             for i in range(3):
                 curves.append((path, i, c, v[:, i]))
-        curves += _rest_curves(pb, at_rest, T)
+        curves += rest_curves(pb, at_rest, T)
         for n in RIGIFY_SWITCHES:
             curves.append((f'pose.bones["{_escape(n)}"]["IK_FK"]', 0, n, np.ones(T)))
         frames = frame_start + np.arange(T, dtype=np.float64)
