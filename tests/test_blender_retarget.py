@@ -400,6 +400,23 @@ def test_bake_onto_a_cmu_bvh_import_keys_its_bones_directly(scene, bpy):
         assert np.linalg.norm(got - imported, axis=-1).max() < 0.025
 
 
+def test_bake_onto_a_cmu_bvh_imported_in_its_own_units(scene, bpy):
+    """Blender's BVH importer keeps a file's units by default (scale 1: CMU units, 5.64 cm): the take's root path
+    and height go on in those units, so the character walks and stands where the importer's animation has it
+    (it sank into the floor, walking a 17th of the way)."""
+    from kinect_synth_addon.blender.retarget_bake import bake_take
+    from kinect_synth_addon.core.bvh import UNIT_SCALES
+
+    obj = import_cmu_bvh(bpy, 1.0)
+    names = ["Hips", "Head", "LeftHand", "LeftFoot", "RightToeBase"]
+    frames = [1, 100, 300]
+    imported = world_heads(bpy, obj, names, frames)
+    m = load_motion(require_data(*CMU_BVH_WALK))
+    bake_take(obj, m, "walk", fps=m.fps)
+    got = world_heads(bpy, obj, names, frames)
+    assert np.linalg.norm(got - imported, axis=-1).max() < 0.025 / UNIT_SCALES["cmu"]  # 2.5 cm, in CMU units
+
+
 def test_bones_the_bake_does_not_move_are_keyed_at_rest(scene, bpy):
     """A bone above the ones a bake keys holds whatever pose it was left in unless it is keyed: the CMU BVH's hip
     joints in the importer's animation at the scene's frame (the legs were 6-12 cm off), a bone above a

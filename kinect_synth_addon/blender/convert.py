@@ -38,6 +38,7 @@ class RigBinding:
     bone_names: tuple  # (29,) armature bone name for each engine joint
     rest: np.ndarray  # (29, 3, 3) bone rest rotations in armature space (bone.matrix_local 3x3)
     root_head: np.ndarray  # (3,) rest head of the root bone in armature space
+    units: float = 1.0  # armature units per metre (1 / 0.0564 for a CMU BVH imported in its own units)
 
     def __post_init__(self):
         self.rest = np.asarray(self.rest, dtype=np.float64).reshape(N_JOINTS, 3, 3)
@@ -95,7 +96,7 @@ def pose_channels(binding: RigBinding, root_pos: np.ndarray, rotvecs: np.ndarray
     rotation (every other local rotation is unchanged since the rig's rest pose
     is the engine's rest pose inside the object).
     """
-    root_pos = np.asarray(root_pos, dtype=np.float64).reshape(-1, 3)
+    root_pos = np.asarray(root_pos, dtype=np.float64).reshape(-1, 3) * binding.units  # metres -> the rig's units
     rotvecs = np.asarray(rotvecs, dtype=np.float64).reshape(-1, N_JOINTS, 3)
     q = rotvec_to_quat(rotvecs)  # (T, 29, 4)
     if world_matrix is not None:

@@ -17,6 +17,7 @@ import numpy as np
 
 import bpy
 
+from ..core.bvh import UNIT_SCALES, guess_unit
 from ..core.errors import KinectSynthError
 from ..core.naming import JOINTS, PARENTS
 from ..core.skeleton import Skeleton, default_skeleton
@@ -179,7 +180,10 @@ def bind_armature(obj) -> RigBinding:
         )
     rest = np.array([[list(r) for r in bones[n].matrix_local.to_3x3()] for n in names])
     root_head = np.array(bones[names[0]].head_local)
-    return RigBinding(names, rest, root_head)
+    # the rig's length unit from its size, as a BVH's is guessed (Blender's BVH importer keeps a CMU file's units)
+    ends = np.array([tuple(bones[n].head_local) for n in names] + [tuple(bones[n].tail_local) for n in names])
+    units = 1.0 / UNIT_SCALES[guess_unit(float((ends.max(axis=0) - ends.min(axis=0)).max()))]
+    return RigBinding(names, rest, root_head, units)
 
 
 def prepare_pose_bones(obj, binding: RigBinding):
