@@ -588,6 +588,11 @@ BAD_BONE_MAPS = [  # (a bone map file's contents, what the error says after "<fi
      "'bones'.'Head' is given twice; give each key once (JSON would keep only the last one)"),
     (map_files.with_repeated_key(preset_file_dict("mixamo"), "copies", "LeftHandIndex1", value="LeftHandRing1"),
      "'copies'.'LeftHandIndex1' is given twice"),
+    # 3ds Max biped names: the mirror made no right side, and the right leg silently followed the pelvis
+    ({"name": "biped", "kind": "target", "mirror": True,
+      "bones": {"Bip01 Pelvis": "root", "Bip01 Spine": "lowerback", "Bip01 L Thigh": "lfemur"}},
+     "'mirror' cannot name the other side of 'Bip01 L Thigh' ('lfemur'): it reads the sides .L/.R, _L/_R, _l/_r and "
+     "Left/Right; give the 'rfemur' bone too"),
 ]
 
 
@@ -598,6 +603,14 @@ def test_bad_bone_map_file_names_the_file_and_the_field(tmp_path, content, probl
     with pytest.raises(JointMapError) as e:
         load_bone_map(p)
     assert str(e.value).startswith(f"{p}: {problem}"), str(e.value)
+
+
+def test_bone_map_mirror_with_both_sides_of_an_unread_side_given(tmp_path):
+    """Names the mirror cannot read are fine when the map gives both sides itself."""
+    bm = load_bone_map(write_map(tmp_path, {"kind": "target", "mirror": True, "bones": {
+        "Bip01 Pelvis": "root", "Bip01 L Thigh": "lfemur", "Bip01 R Thigh": "rfemur", "Thigh.L": "lfemur"}}))
+    assert bm.bones == {"Bip01 Pelvis": "root", "Bip01 L Thigh": "lfemur", "Bip01 R Thigh": "rfemur",
+                        "Thigh.L": "lfemur", "Thigh.R": "rfemur"}
 
 
 def test_bone_map_prefixes_may_be_one_prefix(tmp_path):

@@ -198,6 +198,9 @@ class BoneMap:
                 mb, mj = mirror_bone_name(b), ENGINE_MIRROR[j] if j in ENGINE_MIRROR else j
                 if mb != b:
                     bones.setdefault(mb, mj)
+                elif mj != j and mj not in bones.values():  # a side the mirror cannot read: "Bip01 L Thigh"
+                    raise JointMapError(f"{where}: 'mirror' cannot name the other side of {b!r} ({j!r}): it reads "
+                                        f"the sides .L/.R, _L/_R, _l/_r and Left/Right; give the {mj!r} bone too")
         bad = sorted({j for j in bones.values() if j not in JOINT_INDEX})
         if bad:
             raise JointMapError(f"{where}: 'bones': unknown engine joints {', '.join(map(repr, bad))}; engine joints "
