@@ -450,3 +450,22 @@ def test_bones_the_bake_does_not_move_are_keyed_at_rest(scene, bpy):
     expect = target_fk(target, retarget(walk, target, detect_bone_map(target.names)[0]))
     got = posed_heads(bpy, rig, target.names, [1, 30, 60])
     np.testing.assert_allclose(got, expect[[0, 29, 59]], atol=2e-4)
+
+
+def test_a_bone_map_file_that_misses_a_main_joint_is_refused(scene, bpy, tmp_path):
+    """A user's bone map (the Mixamo preset copied) with one bone name misspelt: the thighs found no bone and the
+    legs followed the hips, rigid, with no word; now the plan names the file, the joints and the names it
+    looked for. The same file spelt right bakes."""
+    import map_files
+    from kinect_synth_addon.blender.retarget_bake import plan_target
+
+    obj = build_armature(bpy, mixamo_rig(), "Hero")
+    d = map_files.preset_json("mixamo", "target")
+    good = map_files.write_map(tmp_path, d, "hero.json")
+    assert plan_target(obj, str(good)).mapping["mixamorig:LeftUpLeg"] == "lfemur"
+    d["bones"]["LeftUppLeg"] = d["bones"].pop("LeftUpLeg")
+    bad = map_files.write_map(tmp_path, d, "hero_typo.json")
+    with pytest.raises(KinectSynthError) as e:
+        plan_target(obj, str(bad))
+    assert str(e.value).startswith(f"bone map 'mixamo' ({bad}) finds no bone on 'Hero' for lfemur ('LeftUppLeg'); "
+                                   f"rfemur ('RightUppLeg'); the main joints root, "), str(e.value)

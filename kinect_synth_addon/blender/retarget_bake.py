@@ -28,7 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.errors import KinectSynthError
-from ..core.retarget import ROOT_MOTION_MODES, TargetSkeleton, detect_bone_map, load_bone_map, retarget
+from ..core.retarget import (CORE_JOINTS, ROOT_MOTION_MODES, TargetSkeleton, detect_bone_map, load_bone_map,
+                             retarget)
 from .bake import ActionChannels, BakeResult, rest_curves, unkeyed_ancestors, write_keys
 from .convert import _escape
 
@@ -85,8 +86,17 @@ def resolve_map(obj, bone_map=None):
     bm = load_bone_map(bone_map)
     resolved, missing = bm.resolve(names)
     if "root" not in resolved.values():
-        raise KinectSynthError(f"bone map {bm.name!r} finds no bone for the engine root on {obj.name!r} "
+        raise KinectSynthError(f"bone map {bm.label} finds no bone for the engine root on {obj.name!r} "
                                f"(missing {', '.join(missing[:6])})")
+    lacking = [j for j in CORE_JOINTS if j not in set(resolved.values())]
+    if lacking:  # a misspelt bone name: that limb would follow its parent, rigid, without a word
+        def looked_for(j):
+            wanted = [b for b, bj in bm.bones.items() if bj == j]
+            return f"{j} ({', '.join(map(repr, wanted)) if wanted else 'the map names no bone for it'})"
+
+        raise KinectSynthError(f"bone map {bm.label} finds no bone on {obj.name!r} for "
+                               f"{'; '.join(looked_for(j) for j in lacking[:6])}; the main joints "
+                               f"{', '.join(CORE_JOINTS)} each need a bone")
     return bm, resolved
 
 

@@ -163,6 +163,13 @@ class BoneMap:
     description: str = ""
     root_motion: str = "none"  # default root motion when the armature has root_bone: "none" or "ground"
     copies: dict = field(default_factory=dict)  # preset bone -> the preset bone (in ``bones``) it copies
+    path: str = ""  # the file it was read from ("" for a map built in code)
+
+    @property
+    def label(self) -> str:
+        """The map in an error about an armature: its name and, for a user's file (not a preset), the file."""
+        user_file = self.path and Path(self.path).parent != PRESET_DIR / "target"
+        return f"{self.name!r} ({self.path})" if user_file else repr(self.name)
 
     @classmethod
     def from_dict(cls, d: dict, path: str = "") -> "BoneMap":
@@ -244,7 +251,7 @@ class BoneMap:
         root_motion = root_motion.lower()
         if root_motion != "none" and not root_bone:
             raise JointMapError(f"{where}: 'root_motion' {root_motion!r} needs a 'root_bone' (the ground-level bone)")
-        return cls(name, bones, tuple(prefixes), root_bone, d.get("description", ""), root_motion, copies)
+        return cls(name, bones, tuple(prefixes), root_bone, d.get("description", ""), root_motion, copies, path)
 
     def resolve_root_bone(self, bone_names) -> str | None:
         """The armature's bone for :attr:`root_bone` (exact, with a prefix, or by canonical name), or None."""
