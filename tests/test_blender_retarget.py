@@ -469,3 +469,30 @@ def test_a_bone_map_file_that_misses_a_main_joint_is_refused(scene, bpy, tmp_pat
         plan_target(obj, str(bad))
     assert str(e.value).startswith(f"bone map 'mixamo' ({bad}) finds no bone on 'Hero' for lfemur ('LeftUppLeg'); "
                                    f"rfemur ('RightUppLeg'); the main joints root, "), str(e.value)
+
+
+def test_bake_panel_takes_a_bone_map_file(addon, tmp_path):
+    """A character no preset fits (its bones "hero_Hips", ...): Auto says so, and the panel's Bone Map File bakes
+    it through the user's own bone map (the panel had no way to give one: only the batch and Python did)."""
+    import map_files
+    from kinect_synth_addon.core.retarget import TargetSkeleton
+
+    bpy = addon
+    skel = mixamo_rig()
+    hero = TargetSkeleton([n.replace("mixamorig:", "hero_") for n in skel.names], skel.parents, skel.heads,
+                          skel.tails, skel.rest)
+    obj = build_armature(bpy, hero, "Hero")
+    s = bpy.context.scene.kinect_synth
+    s.target, s.source_path, s.clip_mode, s.frame_end = obj, str(require_data(*BANDAI_KICK)), "clip", 30
+    with pytest.raises(RuntimeError, match="no bone map preset fits this armature"):
+        bpy.ops.ksynth.bake()
+    s.bone_map = "FILE"
+    with pytest.raises(RuntimeError, match="pick your bone map's JSON file in Bone Map File"):
+        bpy.ops.ksynth.bake()
+    d = map_files.preset_json("mixamo", "target")
+    d.update(name="hero", prefixes=["hero_"])
+    s.bone_map_file = str(map_files.write_map(tmp_path, d, "hero.json"))
+    s.action_name = "kick"
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    act = obj.animation_data.action
+    assert act.name == "kick" and act["kinect_synth_bone_map"] == "hero"

@@ -419,7 +419,12 @@ def bake_request(context) -> dict:
         raise KinectSynthError(f"end frame {s.frame_end} is before start frame {s.frame_start}")
     from .retarget_bake import take_target
 
-    take_target(obj, s.bone_map, s.root_motion, s.bake_onto)  # a map that does not fit stops it here, not after
+    bone_map = s.bone_map
+    if bone_map == "FILE":
+        if not s.bone_map_file.strip():
+            raise KinectSynthError("Bone Map is Bone Map File: pick your bone map's JSON file in Bone Map File")
+        bone_map = bpy.path.abspath(s.bone_map_file)
+    take_target(obj, bone_map, s.root_motion, s.bake_onto)  # a map that does not fit stops it here, not after
     return {"target": obj.as_pointer(), "target_name": obj.name, "scene": context.scene.as_pointer(), "path": path,
             "mode": mode,
             "db_sources": db_sources(context, s) if mode != "clip" else None, "cache": cache_path(context),
@@ -428,7 +433,7 @@ def bake_request(context) -> dict:
             "frame_start": s.frame_start, "frame_end": s.frame_end,
             "fps": _scene_fps(context.scene) if s.match_scene_fps else None,
             "action_name": s.action_name.replace("{name}", path.stem) if s.action_name.strip() else path.stem,
-            "world_space": s.world_space, "bone_map": s.bone_map, "foot_lock": s.foot_lock,
+            "world_space": s.world_space, "bone_map": bone_map, "foot_lock": s.foot_lock,
             "root_motion": s.root_motion, "onto": s.bake_onto}
 
 

@@ -89,6 +89,8 @@ class KSYNTH_PT_target(_Base, bpy.types.Panel):
         s, layout = self.settings_layout(context)
         layout.prop(s, "target")
         layout.prop(s, "bone_map")
+        if s.bone_map == "FILE":
+            layout.prop(s, "bone_map_file")
         layout.prop(s, "root_motion")
         layout.prop(s, "bake_onto")
         layout.prop(s, "world_space")

@@ -69,8 +69,12 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
                                                "joints (Blender's BVH importer on a CMU file)"),
                ("rigify", "Rigify", "Rigify DEF-/ORG- bones, .L/.R"),
                ("mixamo", "Mixamo", "mixamorig: names"),
-               ("unreal", "Unreal Mannequin", "UE mannequin names")],
+               ("unreal", "Unreal Mannequin", "UE mannequin names"),
+               ("FILE", "Bone Map File", "Your own bone map, a JSON file (README: Bring your own character)")],
         default="AUTO", description="How the take's 29 joints land on the armature's bones")
+    bone_map_file: StringProperty(name="Bone Map File", subtype="FILE_PATH",
+                                  description="Your bone map JSON file (\"bones\": {bone: engine joint}, ...), "
+                                              "used when Bone Map is Bone Map File")
     root_motion: EnumProperty(
         name="Root Motion",
         items=[("AUTO", "Auto", "The bone map's default: on for the Unreal mannequin when it has its 'root' bone"),
