@@ -239,10 +239,11 @@ def run(argv=None) -> int:
 
             obj, binding = load_target_rig(bpy, args), None
             # the bone map, root motion and keying checked once, before any take is solved
-            log("target: " + plan_target(obj, args.bone_map, args.root_motion, args.bake_onto).describe(obj))
+            plan = plan_target(obj, args.bone_map, args.root_motion, args.bake_onto)
+            log("target: " + plan.describe(obj))
         else:
             obj = load_rig(bpy, args)
-            binding = bind_armature(obj)
+            binding, plan = bind_armature(obj), None
     except KinectSynthError as e:
         log(f"batch_bake: error: {e}")
         return 1
@@ -270,10 +271,10 @@ def run(argv=None) -> int:
                                              smooth_strength=args.smooth_strength, quality=args.quality)
             name = action_name_for(args.action_name, f, len(files))
             takes = [(name, motion)]
-            if args.foot_lock:  # a cleaned take beside the raw one
-                from kinect_synth_addon.core.footlock import foot_lock
+            if args.foot_lock:  # a cleaned take beside the raw one, locked on the character's own legs
+                from kinect_synth_addon.blender.retarget_bake import foot_locked
 
-                takes.append((name + "_footlock", foot_lock(motion)[0]))
+                takes.append((name + "_footlock", foot_locked(obj, motion, plan)))
             results = []
             for take_name, take in takes:
                 if binding is None:  # retarget onto the user's character

@@ -496,3 +496,24 @@ def test_bake_panel_takes_a_bone_map_file(addon, tmp_path):
     assert bpy.ops.ksynth.bake() == {"FINISHED"}
     act = obj.animation_data.action
     assert act.name == "kick" and act["kinect_synth_bone_map"] == "hero"
+
+
+def test_foot_lock_pins_the_characters_own_feet(scene, bpy):
+    """Foot Lock onto a Mixamo character: its baked ankles stay put during the plants (the take was locked on
+    the engine's legs, and the character's, of other proportions, slid 3-4 cm/s); the raw take is kept beside
+    the locked one."""
+    from kinect_synth_addon.blender.retarget_bake import bake_take, read_target
+    from kinect_synth_addon.core.retarget import foot_lock_on, load_bone_map
+
+    obj = build_armature(bpy, mixamo_rig(), "MixamoRig")
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0)
+    raw, locked = bake_take(obj, m, "walk", foot_lock=True)
+    assert raw.action.name == "walk" and raw.action.use_fake_user and obj.animation_data.action == locked.action
+    plants = foot_lock_on(m, read_target(obj), load_bone_map("mixamo"))[1].plants
+    feet = ["mixamorig:LeftFoot", "mixamorig:RightFoot"]
+    frames = np.arange(len(m))
+    P = posed_heads(bpy, obj, feet, frames + locked.frame_start)
+    for k, side in enumerate(("left", "right")):
+        inner = plants[side][1:] & plants[side][:-1]
+        speed = np.linalg.norm(np.diff(P[:, k, :2], axis=0), axis=1)[inner] * m.fps
+        assert inner.sum() > 10 and speed.mean() < 0.005, (side, speed.mean())

@@ -85,3 +85,37 @@ def test_no_plants_leaves_the_take_alone():
     assert rep.max_moved < 1e-12
     with pytest.raises(KinectSynthError):
         foot_lock(m.slice(0, 2))
+
+
+def character_ankle_sliding(rig, feet, motion, plants):
+    """Mean ground-plane speed (m/s, the take's metres) of a character's ankles during plants, retargeted."""
+    from kinect_synth_addon.core.retarget import load_bone_map, retarget, target_fk
+
+    res = retarget(motion, rig, load_bone_map("mixamo"))
+    P = target_fk(rig, res) / res.scale
+    v = []
+    for side, bone in zip(LEGS, feet):
+        d = np.linalg.norm(np.diff(P[:, rig.index[bone], :2], axis=0), axis=1) * motion.fps
+        v.append(d[plants[side][1:] & plants[side][:-1]])
+    return float(np.concatenate(v).mean())
+
+
+@pytest.mark.parametrize("parts", [CLIPS[1], CLIPS[2]], ids=lambda p: p[-1])
+def test_foot_lock_on_the_characters_legs_pins_its_feet(parts):
+    """The take locked on the engine's legs still slides on a character of other proportions (the retarget keeps
+    the rotations): 2-4 cm/s on this Mixamo rig, a third of the raw take's. Locked on the character's legs,
+    its own ankles stay put, as the engine's do."""
+    from kinect_synth_addon.core.retarget import foot_lock_on, load_bone_map
+    from test_retarget import MIXAMO_NAMES, mixamo_rig
+
+    m = clip(parts)
+    rig, feet = mixamo_rig(), (MIXAMO_NAMES["foot.L"], MIXAMO_NAMES["foot.R"])
+    locked, rep = foot_lock_on(m, rig, load_bone_map("mixamo"))
+    np.testing.assert_allclose(locked.rotvecs[:, JOINT_INDEX["head"]], m.rotvecs[:, JOINT_INDEX["head"]], atol=1e-12)
+    assert locked.skeleton is m.skeleton and locked.name.endswith("_footlock")
+    raw = character_ankle_sliding(rig, feet, m, rep.plants)
+    on_engine = character_ankle_sliding(rig, feet, foot_lock(m, rep.plants)[0], rep.plants)
+    on_character = character_ankle_sliding(rig, feet, locked, rep.plants)
+    assert on_engine > 0.02 and on_engine > raw / 4, (raw, on_engine)
+    assert on_character < 0.005 and on_character < raw / 10, (raw, on_character)
+    assert abs(on_character - rep.sliding_after) < 0.002

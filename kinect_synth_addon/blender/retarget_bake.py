@@ -236,6 +236,18 @@ def take_target(obj, bone_map="AUTO", root_motion="AUTO", onto="AUTO") -> Target
     return plan_target(obj, None if bone_map == "AUTO" else bone_map, root_motion, onto)
 
 
+def foot_locked(obj, motion, plan: TargetPlan | None):
+    """The take foot-locked for ``obj`` (``plan``: :func:`take_target`'s): on the legs of the character it goes
+    on (:func:`core.retarget.foot_lock_on`), so that character's feet stay planted, not only the engine's."""
+    from ..core.footlock import foot_lock
+    from ..core.retarget import foot_lock_on
+
+    if plan is None:  # keyed directly: the take's own skeleton
+        return foot_lock(motion)[0]
+    target, mapping = rigify_org_target(obj)[:2] if plan.onto == "controls" else (plan.target, plan.mapping)
+    return foot_lock_on(motion, target, mapping)[0]
+
+
 def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | None = None,
               world_space: bool = False, bone_map: str = "AUTO", foot_lock: bool = False, root_motion="AUTO",
               onto="AUTO"):
@@ -259,10 +271,7 @@ def bake_take_steps(obj, motion, action_name: str, frame_start: int = 1, fps: fl
     plan = take_target(obj, bone_map, root_motion, onto)
     takes = [(action_name, motion)]
     if foot_lock:
-        from ..core.footlock import foot_lock as lock
-
-        locked, _report = lock(motion)
-        takes.append((action_name + "_footlock", locked))
+        takes.append((action_name + "_footlock", foot_locked(obj, motion, plan)))
     writes = []
     for k, (name, m) in enumerate(takes):
         if plan is None:
@@ -845,6 +854,21 @@ def bake_rigify_controls_steps(obj, motion, action_name: str | None = None, fram
     return write(assign, fake_user)
 
 
+def rigify_org_target(obj):
+    """What a generated Rigify rig's take is retargeted onto before its controls are solved: the ORG skeleton
+    (mapped bones, every finger bone and palm: unmapped ones follow their parent, as on DEF bones), the
+    rigify bone map on it and its copies (index, ring and pinky copy the middle finger)."""
+    org = BoneMap_with_prefix(load_bone_map("rigify"), "ORG-")
+    mapping, _ = org.resolve(obj.data.bones.keys())
+    finger_orgs = [o for _, ch in rigify_fingers(obj) for _, o in ch]
+    palms = [n for n in obj.data.bones.keys() if n.startswith("ORG-palm.")]
+    skel = org_skeleton(obj, list(mapping) + [n for n in palms + finger_orgs if n not in mapping])
+    mapping = {b: j for b, j in mapping.items() if b in skel.index}
+    copies = {c: src for c, src in org.resolve_copies(obj.data.bones.keys()).items()
+              if c in skel.index and src in mapping}
+    return skel, mapping, copies
+
+
 def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, proxy, root_motion, fingers):
     """The solve of :func:`bake_rigify_controls_steps`, returning ``write(assign, fake_user)``, which makes the
     Action (a bake of several takes solves them all before it writes any)."""
@@ -858,20 +882,11 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
         motion = motion.resampled(fps)
     if len(motion) == 0:
         raise KinectSynthError("nothing to bake: the take has no frames")
-    bm = load_bone_map("rigify")
-    org = BoneMap_with_prefix(bm, "ORG-")
-    mapping, _ = org.resolve(obj.data.bones.keys())
     finger_sides = "".join(side for side in "LR" if fingers and take_has_fingers(motion, side)
                            and rigify_fingers(obj, side))
     levels = RIGIFY_CONTROLS
     chains = rigify_fingers(obj, finger_sides)
-    # every finger bone and palm goes in the ORG skeleton (unmapped ones follow their parent, as on DEF bones)
-    finger_orgs = [o for _, ch in rigify_fingers(obj) for _, o in ch]
-    palms = [n for n in obj.data.bones.keys() if n.startswith("ORG-palm.")]
-    skel = org_skeleton(obj, list(mapping) + [n for n in palms + finger_orgs if n not in mapping])
-    mapping = {b: j for b, j in mapping.items() if b in skel.index}
-    copies = {c: src for c, src in org.resolve_copies(obj.data.bones.keys()).items()
-              if c in skel.index and src in mapping}  # index, ring and pinky copy the middle finger
+    skel, mapping, copies = rigify_org_target(obj)
     res = retarget(motion, skel, mapping, root_motion="none", copies=copies)
     P = target_fk(skel, res)
     idx = skel.index

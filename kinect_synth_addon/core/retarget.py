@@ -587,6 +587,44 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
                           target.names[motion_b] if motion_b is not None else None, motion_loc)
 
 
+def foot_lock_on(motion, target: TargetSkeleton, bone_map, **kw):
+    """:func:`.footlock.foot_lock` for the character the take goes on: the lock's leg IK runs on the take's
+    skeleton given the character's hips, thighs, shins and feet (its T-pose, in the take's metres: divided by
+    the retarget's scale), so the character's own ankles stay pinned, not only the engine's (the retarget
+    keeps the rotations, under which legs of other proportions slide).  ``bone_map`` as :func:`retarget` takes
+    it.  Returns the locked take, on the take's own skeleton, and the report (measured on those legs)."""
+    from .footlock import LEGS, foot_lock
+    from .motion import Motion
+    from .skeleton import Skeleton
+
+    mapping = bone_map.resolve(target.names)[0] if isinstance(bone_map, BoneMap) else dict(bone_map)
+    target = target.turned(facing_turn(target, mapping))
+    sk = motion.skeleton
+    lt = target.leg_length(mapping)
+    by_joint = {}
+    for b, j in mapping.items():
+        by_joint.setdefault(j, target.index[b])
+    if not lt or "root" not in by_joint:
+        return foot_lock(motion, **kw)
+    k = lt / engine_leg_length(sk)  # target units per take metre, as the retarget scales the root path
+    H, _ = target.tpose_points()
+    offsets = sk.offsets.copy()
+    for chain in LEGS.values():  # hip, knee, ankle, toe joints
+        for parent, joint in zip(("root",) + chain[:-1], chain):
+            if joint not in by_joint or parent not in by_joint:
+                break
+            d = H[by_joint[joint]] - H[by_joint[parent]]
+            if parent == "root":  # the hip where the character has it (the pelvis bone turns rigidly with the root)
+                offsets[JOINT_INDEX[joint]] = d / k
+            else:  # along the take's bone (the retarget aims the character's bone there), the character's length
+                e = sk.offsets[JOINT_INDEX[joint]]
+                offsets[JOINT_INDEX[joint]] = e / np.linalg.norm(e) * np.linalg.norm(d) / k
+    legs = Skeleton(offsets, sk.bone_vectors, sk.name, dict(sk.meta), dict(sk.markers))
+    locked, report = foot_lock(Motion(legs, motion.fps, motion.root_pos, motion.rotvecs, motion.name, motion.source,
+                                      dict(motion.meta)), **kw)
+    return Motion(sk, locked.fps, locked.root_pos, locked.rotvecs, locked.name, locked.source, locked.meta), report
+
+
 def engine_leg_length(skeleton) -> float:
     """Hip to knee to ankle bone lengths (mean of both legs), as :meth:`TargetSkeleton.leg_length` measures."""
     p = skeleton.rest_positions()
