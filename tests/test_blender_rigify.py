@@ -323,6 +323,42 @@ def test_rigify_ground_root_motion(bpy, rig):
     assert np.linalg.norm(pelvis[:, :2] - root[:, :2, 3], axis=1).max() < 0.25
 
 
+@pytest.mark.parametrize("root_motion", ["none", "ground"])
+def test_rigify_controls_on_a_tilted_rig_object(bpy, rig, root_motion):
+    """A generated rig whose armature data lies along Y, its object turned 90 degrees about X to stand (as a Y-up
+    FBX round trip leaves it): the controls bake puts every deformation bone where it is on the upright rig,
+    in the world (it lay on its back, 2-3 m off), root motion on the ground too."""
+    from mathutils import Matrix
+
+    from kinect_synth_addon.blender.retarget_bake import bake_rigify_controls
+
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 40)
+    frames = [1, 20, 40]
+
+    def world_ends():
+        names, heads, tails = bone_ends(bpy, rig, frames)
+        M = np.array(rig.matrix_world)
+        return np.concatenate([heads, tails], axis=1) @ M[:3, :3].T + M[:3, 3]
+
+    bake_rigify_controls(rig, m, "upright", root_motion=root_motion)
+    upright = world_ends()
+    rig.animation_data.action = None
+    for pb in rig.pose.bones:
+        pb.matrix_basis = Matrix.Identity(4)
+    bpy.context.view_layer.objects.active = rig
+    for o in bpy.context.selected_objects:
+        o.select_set(False)
+    rig.select_set(True)
+    rig.rotation_euler = (-np.pi / 2, 0.0, 0.0)
+    bpy.ops.object.transform_apply(location=False, rotation=True, scale=False)  # the data now lies along Y
+    rig.rotation_euler = (np.pi / 2, 0.0, 0.0)  # and the object stands it up
+    bpy.context.view_layer.update()
+    report = {}
+    bake_rigify_controls(rig, m, "tilted", report=report, root_motion=root_motion)
+    assert report["solved_on"] == "proxy", report
+    np.testing.assert_allclose(world_ends(), upright, atol=1e-4)
+
+
 def test_batch_bake_controls_onto_a_linked_rigify_character(bpy, rigify_blend, tmp_path):
     """batch_bake.py links the generated rig from its .blend (library override) and bakes onto its controls,
     with ground root motion: keys on the override's controls, and its deformation bones where a bake on the

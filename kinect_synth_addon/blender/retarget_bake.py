@@ -781,7 +781,8 @@ def _set_pose_channels(b, channels):
 def rigify_root_path(obj, motion, P_pelvis, root=RIGIFY_ROOT):
     """Ground root motion for the rig's root control, as :func:`core.retarget.retarget` does it for a root bone:
     the root slides on its ground level under the pelvis and turns with the body's heading; its pose basis
-    (quaternions (T, 4), locations (T, 3)) from the pelvis' armature-space path ``P_pelvis`` (T, 3)."""
+    (quaternions (T, 4), locations (T, 3)) from the pelvis' path ``P_pelvis`` (T, 3), in armature space turned
+    :func:`upright` (as :func:`rigify_org_target`'s skeleton is)."""
     from ..core.naming import JOINT_INDEX
     from ..core.rotations import heading_of, matrix_to_quat, yaw_matrix
 
@@ -790,9 +791,10 @@ def rigify_root_path(obj, motion, P_pelvis, root=RIGIFY_ROOT):
         raise KinectSynthError(f"ground root motion on {obj.name!r}: the rig has no {root!r} control")
     _, G = motion.skeleton.fk(motion.root_pos, motion.rotvecs, return_rotations=True)
     yaw = yaw_matrix(np.unwrap(heading_of(G[:, JOINT_INDEX["root"]])))
-    h_root = np.array(bones[root].head_local)
-    R_rest = np.array([list(r) for r in bones[root].matrix_local.to_3x3()])
-    off = yaw @ (np.array(bones["ORG-spine"].head_local) - h_root)
+    U = upright(obj)
+    h_root = U @ np.array(bones[root].head_local)
+    R_rest = U @ np.array([list(r) for r in bones[root].matrix_local.to_3x3()])
+    off = yaw @ (U @ np.array(bones["ORG-spine"].head_local) - h_root)
     P_r = P_pelvis - off
     P_r[:, 2] = h_root[2]  # the root stays on its ground level
     from ..core.retarget import continuous_quats
@@ -857,12 +859,13 @@ def bake_rigify_controls_steps(obj, motion, action_name: str | None = None, fram
 def rigify_org_target(obj):
     """What a generated Rigify rig's take is retargeted onto before its controls are solved: the ORG skeleton
     (mapped bones, every finger bone and palm: unmapped ones follow their parent, as on DEF bones), the
-    rigify bone map on it and its copies (index, ring and pinky copy the middle finger)."""
+    rigify bone map on it and its copies (index, ring and pinky copy the middle finger); the skeleton turned
+    :func:`upright`, as :func:`read_target`'s."""
     org = BoneMap_with_prefix(load_bone_map("rigify"), "ORG-")
     mapping, _ = org.resolve(obj.data.bones.keys())
     finger_orgs = [o for _, ch in rigify_fingers(obj) for _, o in ch]
     palms = [n for n in obj.data.bones.keys() if n.startswith("ORG-palm.")]
-    skel = org_skeleton(obj, list(mapping) + [n for n in palms + finger_orgs if n not in mapping])
+    skel = org_skeleton(obj, list(mapping) + [n for n in palms + finger_orgs if n not in mapping]).turned(upright(obj))
     mapping = {b: j for b, j in mapping.items() if b in skel.index}
     copies = {c: src for c, src in org.resolve_copies(obj.data.bones.keys()).items()
               if c in skel.index and src in mapping}
@@ -899,6 +902,9 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
     want[..., :3, :3] = res.world_rotations[:, rows] @ skel.rest[rows]
     want[..., :3, 3] = P[:, rows]
     want[..., 3, 3] = 1.0
+    U = upright(obj)
+    if not np.array_equal(U, np.eye(3)):  # the skeleton was turned upright: back into the rig's armature space
+        want[..., :3, :] = U.T @ want[..., :3, :]
     slot = {o: k for k, o in enumerate(placed)}
 
     def desired(o, t):
