@@ -310,3 +310,210 @@ def test_unreal_root_motion_in_blender(scene, bpy, tmp_path):
                       if fc.data_path == f'pose.bones["{bone}"].rotation_quaternion'), key=lambda fc: fc.array_index)
         q = np.array([[fc.evaluate(f + 1) for fc in fcs] for f in range(len(m))])
         assert np.einsum("ti,ti->t", q[1:], q[:-1]).min() > 0.9
+
+
+def test_bake_onto_a_tilted_armature_object_stands_upright(scene, bpy):
+    """A Mixamo character as Blender's FBX importer leaves it: its armature data Y-up in centimetres, the object
+    turned 90 degrees about X and scaled 0.01 (or the data Y-up under a turned parent). The baked take stands
+    and walks in the world exactly as on the same character built upright (it lay on its back, walking up)."""
+    from mathutils import Matrix
+
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+    from kinect_synth_addon.core.retarget import TargetSkeleton
+
+    m = load_motion(require_data(*BANDAI_KICK)).slice(0, 60)
+    skel = mixamo_rig()
+    Rx = np.array(Matrix.Rotation(np.pi / 2, 3, "X"))
+
+    def y_up(k):  # the same character with its data turned to Y up, k file units per metre
+        return TargetSkeleton(skel.names, skel.parents, skel.heads @ Rx * k, skel.tails @ Rx * k, Rx.T @ skel.rest)
+
+    upright = build_armature(bpy, skel, "Upright")
+    fbx = build_armature(bpy, y_up(100.0), "FromFBX")
+    fbx.matrix_world = Matrix.Rotation(np.pi / 2, 4, "X") @ Matrix.Diagonal((0.01, 0.01, 0.01, 1.0))
+    parent = bpy.data.objects.new("Turned", None)
+    scene.collection.objects.link(parent)
+    parent.matrix_world = Matrix.Rotation(np.pi / 2, 4, "X")
+    child = build_armature(bpy, y_up(1.0), "UnderTurned")
+    child.parent = parent
+    bpy.context.view_layer.update()
+    for obj in (upright, fbx, child):
+        res = bake_retargeted(obj, m)
+        assert res.action["kinect_synth_bone_map"] == "mixamo"
+    names = list(MIXAMO_NAMES.values())
+
+    def world(obj, f):
+        scene.frame_set(f)
+        return np.array([tuple(obj.matrix_world @ obj.pose.bones[n].head) for n in names])
+
+    head = names.index(MIXAMO_NAMES["head"])
+    for f in (1, 30, 60):
+        ref = world(upright, f)
+        assert ref[head, 2] > 1.3  # standing
+        for obj in (fbx, child):
+            np.testing.assert_allclose(world(obj, f), ref, atol=1e-4, err_msg=f"{obj.name} frame {f}")
+
+
+CMU_BVH_WALK = ("mocap", "cmu", "bvh", "02_01.bvh")
+
+
+def import_cmu_bvh(bpy, scale):
+    """A CMU BVH through Blender's own importer: an armature with the CMU BVH names and the file's animation."""
+    bpy.ops.import_anim.bvh(filepath=str(require_data(*CMU_BVH_WALK)), global_scale=scale)
+    return next(o for o in bpy.context.scene.objects if o.type == "ARMATURE")
+
+
+def world_heads(bpy, obj, names, frames):
+    out = []
+    for f in frames:
+        bpy.context.scene.frame_set(f)
+        out.append([tuple(obj.matrix_world @ obj.pose.bones[n].head) for n in names])
+    return np.array(out)
+
+
+def test_bake_onto_a_cmu_bvh_import_keys_its_bones_directly(scene, bpy):
+    """An armature from Blender's BVH importer on a CMU file has the CMU BVH names, which Live poses directly:
+    Bake (Auto or Kinect Synth Rig) keys its bones directly too (it was refused: "no bone map preset fits this
+    armature", "does not have the engine's joint names"), and the take lands where the importer's own
+    animation of the same file has it (within the hip joints' fold, 2.5 cm)."""
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.blender.retarget_bake import bake_take, take_target
+    from kinect_synth_addon.core.bvh import UNIT_SCALES
+
+    obj = import_cmu_bvh(bpy, UNIT_SCALES["cmu"])  # in metres
+    names = ["Hips", "Head", "LeftHand", "RightHand", "LeftFoot", "RightToeBase"]
+    frames = [1, 100, 300]
+    imported = world_heads(bpy, obj, names, frames)
+    obj.animation_data.action = None
+    for pb in obj.pose.bones:
+        pb.matrix_basis.identity()
+    m = load_motion(require_data(*CMU_BVH_WALK))
+    for bone_map in ("AUTO", "ENGINE"):
+        assert take_target(obj, bone_map) is None  # keyed directly, no retarget
+        res = bake_take(obj, m, "walk_" + bone_map, bone_map=bone_map, fps=m.fps)[0]
+        # the 29 joints' quaternions and the root's location; the hip joints (LHipJoint, RHipJoint: bones the
+        # engine folds) keyed at rest in their own rotation mode
+        assert obj.animation_data.action == res.action and res.n_curves == 119 + 2 * 6
+        paths = {fc.data_path for fc in action_fcurves(res.action, obj)}
+        assert {'pose.bones["LHipJoint"].rotation_euler', 'pose.bones["RHipJoint"].location'} <= paths
+        got = world_heads(bpy, obj, names, frames)
+        assert np.linalg.norm(got - imported, axis=-1).max() < 0.025
+
+
+def test_bake_onto_a_cmu_bvh_imported_in_its_own_units(scene, bpy):
+    """Blender's BVH importer keeps a file's units by default (scale 1: CMU units, 5.64 cm): the take's root path
+    and height go on in those units, so the character walks and stands where the importer's animation has it
+    (it sank into the floor, walking a 17th of the way)."""
+    from kinect_synth_addon.blender.retarget_bake import bake_take
+    from kinect_synth_addon.core.bvh import UNIT_SCALES
+
+    obj = import_cmu_bvh(bpy, 1.0)
+    names = ["Hips", "Head", "LeftHand", "LeftFoot", "RightToeBase"]
+    frames = [1, 100, 300]
+    imported = world_heads(bpy, obj, names, frames)
+    m = load_motion(require_data(*CMU_BVH_WALK))
+    bake_take(obj, m, "walk", fps=m.fps)
+    got = world_heads(bpy, obj, names, frames)
+    assert np.linalg.norm(got - imported, axis=-1).max() < 0.025 / UNIT_SCALES["cmu"]  # 2.5 cm, in CMU units
+
+
+def test_bones_the_bake_does_not_move_are_keyed_at_rest(scene, bpy):
+    """A bone above the ones a bake keys holds whatever pose it was left in unless it is keyed: the CMU BVH's hip
+    joints in the importer's animation at the scene's frame (the legs were 6-12 cm off), a bone above a
+    Mixamo character's hips that was posed. They are keyed at rest, so the take is the same whatever came
+    before."""
+    from mathutils import Matrix
+
+    from kinect_synth_addon.blender.retarget_bake import bake_retargeted, bake_take, read_target
+    from kinect_synth_addon.core.bvh import UNIT_SCALES
+    from kinect_synth_addon.core.retarget import TargetSkeleton
+
+    obj = import_cmu_bvh(bpy, UNIT_SCALES["cmu"])
+    names = ["Hips", "LeftUpLeg", "LeftFoot", "RightFoot", "RightToeBase"]
+    frames = [1, 100, 300]
+    imported = world_heads(bpy, obj, names, frames)
+    scene.frame_set(300)  # the importer's Action still on: its pose at frame 300 is what is left on unkeyed bones
+    m = load_motion(require_data(*CMU_BVH_WALK))
+    bake_take(obj, m, "walk", fps=m.fps)
+    assert np.linalg.norm(world_heads(bpy, obj, names, frames) - imported, axis=-1).max() < 0.025
+
+    skel = mixamo_rig()  # under a bone of its own ("Root", not mapped), posed 40 degrees before the bake
+    with_root = TargetSkeleton(["Root"] + skel.names, [-1] + [p + 1 for p in skel.parents],
+                               np.vstack([[0.0, 0.0, 0.0], skel.heads]), np.vstack([[0.0, 0.0, 0.2], skel.tails]),
+                               np.concatenate([np.eye(3)[None], skel.rest]), name="rooted")
+    rig = build_armature(bpy, with_root, "Rooted")
+    rig.pose.bones["Root"].rotation_mode = "XYZ"
+    rig.pose.bones["Root"].matrix_basis = Matrix.Rotation(0.7, 4, "Z") @ Matrix.Translation((0.3, 0.0, 0.1))
+    walk = load_motion(require_data(*BANDAI_KICK)).slice(0, 60)
+    bake_retargeted(rig, walk)
+    target = read_target(rig)
+    expect = target_fk(target, retarget(walk, target, detect_bone_map(target.names)[0]))
+    got = posed_heads(bpy, rig, target.names, [1, 30, 60])
+    np.testing.assert_allclose(got, expect[[0, 29, 59]], atol=2e-4)
+
+
+def test_a_bone_map_file_that_misses_a_main_joint_is_refused(scene, bpy, tmp_path):
+    """A user's bone map (the Mixamo preset copied) with one bone name misspelt: the thighs found no bone and the
+    legs followed the hips, rigid, with no word; now the plan names the file, the joints and the names it
+    looked for. The same file spelt right bakes."""
+    import map_files
+    from kinect_synth_addon.blender.retarget_bake import plan_target
+
+    obj = build_armature(bpy, mixamo_rig(), "Hero")
+    d = map_files.preset_json("mixamo", "target")
+    good = map_files.write_map(tmp_path, d, "hero.json")
+    assert plan_target(obj, str(good)).mapping["mixamorig:LeftUpLeg"] == "lfemur"
+    d["bones"]["LeftUppLeg"] = d["bones"].pop("LeftUpLeg")
+    bad = map_files.write_map(tmp_path, d, "hero_typo.json")
+    with pytest.raises(KinectSynthError) as e:
+        plan_target(obj, str(bad))
+    assert str(e.value).startswith(f"bone map 'mixamo' ({bad}) finds no bone on 'Hero' for lfemur ('LeftUppLeg'); "
+                                   f"rfemur ('RightUppLeg'); the main joints root, "), str(e.value)
+
+
+def test_bake_panel_takes_a_bone_map_file(addon, tmp_path):
+    """A character no preset fits (its bones "hero_Hips", ...): Auto says so, and the panel's Bone Map File bakes
+    it through the user's own bone map (the panel had no way to give one: only the batch and Python did)."""
+    import map_files
+    from kinect_synth_addon.core.retarget import TargetSkeleton
+
+    bpy = addon
+    skel = mixamo_rig()
+    hero = TargetSkeleton([n.replace("mixamorig:", "hero_") for n in skel.names], skel.parents, skel.heads,
+                          skel.tails, skel.rest)
+    obj = build_armature(bpy, hero, "Hero")
+    s = bpy.context.scene.kinect_synth
+    s.target, s.source_path, s.clip_mode, s.frame_end = obj, str(require_data(*BANDAI_KICK)), "clip", 30
+    with pytest.raises(RuntimeError, match="no bone map preset fits this armature"):
+        bpy.ops.ksynth.bake()
+    s.bone_map = "FILE"
+    with pytest.raises(RuntimeError, match="pick your bone map's JSON file in Bone Map File"):
+        bpy.ops.ksynth.bake()
+    d = map_files.preset_json("mixamo", "target")
+    d.update(name="hero", prefixes=["hero_"])
+    s.bone_map_file = str(map_files.write_map(tmp_path, d, "hero.json"))
+    s.action_name = "kick"
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    act = obj.animation_data.action
+    assert act.name == "kick" and act["kinect_synth_bone_map"] == "hero"
+
+
+def test_foot_lock_pins_the_characters_own_feet(scene, bpy):
+    """Foot Lock onto a Mixamo character: its baked ankles stay put during the plants (the take was locked on
+    the engine's legs, and the character's, of other proportions, slid 3-4 cm/s); the raw take is kept beside
+    the locked one."""
+    from kinect_synth_addon.blender.retarget_bake import bake_take, read_target
+    from kinect_synth_addon.core.retarget import foot_lock_on, load_bone_map
+
+    obj = build_armature(bpy, mixamo_rig(), "MixamoRig")
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0)
+    raw, locked = bake_take(obj, m, "walk", foot_lock=True)
+    assert raw.action.name == "walk" and raw.action.use_fake_user and obj.animation_data.action == locked.action
+    plants = foot_lock_on(m, read_target(obj), load_bone_map("mixamo"))[1].plants
+    feet = ["mixamorig:LeftFoot", "mixamorig:RightFoot"]
+    frames = np.arange(len(m))
+    P = posed_heads(bpy, obj, feet, frames + locked.frame_start)
+    for k, side in enumerate(("left", "right")):
+        inner = plants[side][1:] & plants[side][:-1]
+        speed = np.linalg.norm(np.diff(P[:, k, :2], axis=0), axis=1)[inner] * m.fps
+        assert inner.sum() > 10 and speed.mean() < 0.005, (side, speed.mean())

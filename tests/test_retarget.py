@@ -251,6 +251,29 @@ def test_no_bone_flips(rig_name):
                                    g[:, idx["DEF-thigh.L"]], g[:, idx["DEF-thigh.L.001"]], atol=1e-9)
 
 
+@pytest.mark.parametrize("quarter_turns", [1, 2, 3])
+def test_a_rig_built_facing_another_way_gets_the_same_pose_turned(quarter_turns):
+    """A character whose rest pose faces +Y (or +-X) in its armature space, not the engine's -Y: every bone gets the
+    pose (and the quaternion keys) of the same character built facing -Y, turned with it; its path too. (It was
+    retargeted as if it faced -Y: the knees bent forwards, the arms crossed, up to 0.9 m off.)"""
+    rig = mixamo_hand_rig()  # with the fingers' copies, under a take with finger joints
+    a = np.pi / 2 * quarter_turns
+    R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    turned = TargetSkeleton(rig.names, rig.parents, rig.heads @ R.T, rig.tails @ R.T, R @ rig.rest, name="turned")
+    bm = load_bone_map("mixamo")
+    m = take("cmu").slice(0, 240)
+    ref, got = retarget(m, rig, bm), retarget(m, turned, bm)
+    np.testing.assert_allclose(got.quats, ref.quats, atol=1e-9)
+    np.testing.assert_allclose(got.location, ref.location, atol=1e-9)
+    np.testing.assert_allclose(target_fk(turned, got), target_fk(rig, ref) @ R.T, atol=1e-9)
+    np.testing.assert_allclose(got.world_rotations, R @ ref.world_rotations @ R.T, atol=1e-9)
+    ue = unreal_rig(root_roll=0.4)  # ground root motion: the root bone slides and turns as on the -Y rig
+    ue_turned = TargetSkeleton(ue.names, ue.parents, ue.heads @ R.T, ue.tails @ R.T, R @ ue.rest, name="ue")
+    ref, got = (retarget(m, r, load_bone_map("unreal"), root_motion="ground") for r in (ue, ue_turned))
+    np.testing.assert_allclose(got.motion_location, ref.motion_location, atol=1e-9)
+    np.testing.assert_allclose(target_fk(ue_turned, got), target_fk(ue, ref) @ R.T, atol=1e-9)
+
+
 def test_rest_pose_lands_on_the_engine_rest():
     """An A-pose Rigify rig retargeted at the engine's rest pose has its arms raised to the engine's."""
     rig = rigify_rig()
@@ -556,6 +579,20 @@ BAD_BONE_MAPS = [  # (a bone map file's contents, what the error says after "<fi
     (mixamo_with(_set("root_bone", value=5)), "'root_bone' must be a bone name (a string) or null, got 5"),
     (mixamo_with(_set("root_motion", value=["ground"])), "'root_motion' must be one of none, ground, got [\"ground\"]"),
     (preset_file_dict("bandai", "source"), "this is a joint map for a mocap library (kind \"source\"), not a bone map"),
+    # a misspelt field was ignored (the preset's mapping used, or none); a key given twice kept the last one silently
+    (mixamo_with(_set("bone_mpa", value={"Hips": "root"})),
+     "unknown field \"bone_mpa\" (did you mean 'bones'?); a bone map has name, kind, description, prefixes, mirror, "
+     "root_bone, root_motion, bones, copies"),
+    (mixamo_with(_set("root_motoin", value="ground")), "unknown field \"root_motoin\" (did you mean 'root_motion'?)"),
+    (map_files.with_repeated_key(preset_file_dict("mixamo"), "bones", "Head", value="neck"),
+     "'bones'.'Head' is given twice; give each key once (JSON would keep only the last one)"),
+    (map_files.with_repeated_key(preset_file_dict("mixamo"), "copies", "LeftHandIndex1", value="LeftHandRing1"),
+     "'copies'.'LeftHandIndex1' is given twice"),
+    # 3ds Max biped names: the mirror made no right side, and the right leg silently followed the pelvis
+    ({"name": "biped", "kind": "target", "mirror": True,
+      "bones": {"Bip01 Pelvis": "root", "Bip01 Spine": "lowerback", "Bip01 L Thigh": "lfemur"}},
+     "'mirror' cannot name the other side of 'Bip01 L Thigh' ('lfemur'): it reads the sides .L/.R, _L/_R, _l/_r and "
+     "Left/Right; give the 'rfemur' bone too"),
 ]
 
 
@@ -566,6 +603,14 @@ def test_bad_bone_map_file_names_the_file_and_the_field(tmp_path, content, probl
     with pytest.raises(JointMapError) as e:
         load_bone_map(p)
     assert str(e.value).startswith(f"{p}: {problem}"), str(e.value)
+
+
+def test_bone_map_mirror_with_both_sides_of_an_unread_side_given(tmp_path):
+    """Names the mirror cannot read are fine when the map gives both sides itself."""
+    bm = load_bone_map(write_map(tmp_path, {"kind": "target", "mirror": True, "bones": {
+        "Bip01 Pelvis": "root", "Bip01 L Thigh": "lfemur", "Bip01 R Thigh": "rfemur", "Thigh.L": "lfemur"}}))
+    assert bm.bones == {"Bip01 Pelvis": "root", "Bip01 L Thigh": "lfemur", "Bip01 R Thigh": "rfemur",
+                        "Thigh.L": "lfemur", "Thigh.R": "rfemur"}
 
 
 def test_bone_map_prefixes_may_be_one_prefix(tmp_path):

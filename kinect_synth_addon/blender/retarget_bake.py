@@ -28,13 +28,27 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.errors import KinectSynthError
-from ..core.retarget import ROOT_MOTION_MODES, TargetSkeleton, detect_bone_map, load_bone_map, retarget
-from .bake import ActionChannels, BakeResult, write_keys
+from ..core.retarget import (CORE_JOINTS, ROOT_MOTION_MODES, TargetSkeleton, detect_bone_map, load_bone_map,
+                             retarget)
+from .bake import ActionChannels, BakeResult, rest_curves, unkeyed_ancestors, write_keys
 from .convert import _escape
 
 
+def upright(obj) -> np.ndarray:
+    """The rotation (3, 3) that turns ``obj``'s armature space so its up is the world's up: the tilt of the
+    object (and its parents), such as the 90 degrees about X of a Y-up FBX import (Mixamo, Unreal), its heading
+    (a turn about the world's Z) left to follow the object; the identity for an object standing upright."""
+    from ..core.jointmap import swing
+
+    up = np.array(obj.matrix_world.to_quaternion().to_matrix()).T @ (0.0, 0.0, 1.0)  # world up, armature axes
+    if np.linalg.norm(up - (0.0, 0.0, 1.0)) < 1e-6:
+        return np.eye(3)
+    return swing(up, (0.0, 0.0, 1.0))
+
+
 def read_target(obj) -> TargetSkeleton:
-    """An armature object's rest pose as a :class:`TargetSkeleton` (bones parents first)."""
+    """An armature object's rest pose as a :class:`TargetSkeleton` (bones parents first), turned :func:`upright`
+    (the retarget's up is +Z; the pose keys it gives are the bones' own, whatever the turn)."""
     if obj is None or obj.type != "ARMATURE":
         raise KinectSynthError("the retarget target must be an armature object")
     bones = list(obj.data.bones)
@@ -53,7 +67,7 @@ def read_target(obj) -> TargetSkeleton:
     heads = np.array([tuple(b.head_local) for b in bones])
     tails = np.array([tuple(b.tail_local) for b in bones])
     rest = np.array([[list(r) for r in b.matrix_local.to_3x3()] for b in bones])
-    return TargetSkeleton([b.name for b in bones], parents, heads, tails, rest, name=obj.name)
+    return TargetSkeleton([b.name for b in bones], parents, heads, tails, rest, name=obj.name).turned(upright(obj))
 
 
 def check_animatable(obj):
@@ -72,8 +86,17 @@ def resolve_map(obj, bone_map=None):
     bm = load_bone_map(bone_map)
     resolved, missing = bm.resolve(names)
     if "root" not in resolved.values():
-        raise KinectSynthError(f"bone map {bm.name!r} finds no bone for the engine root on {obj.name!r} "
+        raise KinectSynthError(f"bone map {bm.label} finds no bone for the engine root on {obj.name!r} "
                                f"(missing {', '.join(missing[:6])})")
+    lacking = [j for j in CORE_JOINTS if j not in set(resolved.values())]
+    if lacking:  # a misspelt bone name: that limb would follow its parent, rigid, without a word
+        def looked_for(j):
+            wanted = [b for b, bj in bm.bones.items() if bj == j]
+            return f"{j} ({', '.join(map(repr, wanted)) if wanted else 'the map names no bone for it'})"
+
+        raise KinectSynthError(f"bone map {bm.label} finds no bone on {obj.name!r} for "
+                               f"{'; '.join(looked_for(j) for j in lacking[:6])}; the main joints "
+                               f"{', '.join(CORE_JOINTS)} each need a bone")
     return bm, resolved
 
 
@@ -175,6 +198,8 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
             path = f'pose.bones["{_escape(root_bone)}"].{what}'
             for i, v in enumerate(values):
                 curves.append((path, i, root_bone, rest + v))
+    keyed = set(res.bone_names) | set(res.locations) | ({root_bone} if root_bone else set())
+    curves += rest_curves(obj.pose.bones, unkeyed_ancestors(obj, keyed), len(motion))
     frames = frame_start + np.arange(len(motion), dtype=np.float64)
     import bpy
 
@@ -191,10 +216,11 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
 
 
 def has_engine_bones(obj) -> bool:
-    """True for an armature with the engine's joint names (the sample rig, or one made like it)."""
-    from ..core.naming import JOINTS
+    """True for an armature with the engine's joint names (the sample rig, or one made like it) or the CMU BVH
+    names (Blender's BVH importer on a CMU file): the armatures a take is keyed on directly, as Live poses them."""
+    from .convert import resolve_bone_names
 
-    return set(JOINTS) <= set(obj.data.bones.keys())
+    return not resolve_bone_names(obj.data.bones.keys())[1]
 
 
 def take_target(obj, bone_map="AUTO", root_motion="AUTO", onto="AUTO") -> TargetPlan | None:
@@ -208,6 +234,18 @@ def take_target(obj, bone_map="AUTO", root_motion="AUTO", onto="AUTO") -> Target
     if has_engine_bones(obj) and bone_map in ("AUTO", "ENGINE", "", None):
         return None
     return plan_target(obj, None if bone_map == "AUTO" else bone_map, root_motion, onto)
+
+
+def foot_locked(obj, motion, plan: TargetPlan | None):
+    """The take foot-locked for ``obj`` (``plan``: :func:`take_target`'s): on the legs of the character it goes
+    on (:func:`core.retarget.foot_lock_on`), so that character's feet stay planted, not only the engine's."""
+    from ..core.footlock import foot_lock
+    from ..core.retarget import foot_lock_on
+
+    if plan is None:  # keyed directly: the take's own skeleton
+        return foot_lock(motion)[0]
+    target, mapping = rigify_org_target(obj)[:2] if plan.onto == "controls" else (plan.target, plan.mapping)
+    return foot_lock_on(motion, target, mapping)[0]
 
 
 def bake_take(obj, motion, action_name: str, frame_start: int = 1, fps: float | None = None,
@@ -233,10 +271,7 @@ def bake_take_steps(obj, motion, action_name: str, frame_start: int = 1, fps: fl
     plan = take_target(obj, bone_map, root_motion, onto)
     takes = [(action_name, motion)]
     if foot_lock:
-        from ..core.footlock import foot_lock as lock
-
-        locked, _report = lock(motion)
-        takes.append((action_name + "_footlock", locked))
+        takes.append((action_name + "_footlock", foot_locked(obj, motion, plan)))
     writes = []
     for k, (name, m) in enumerate(takes):
         if plan is None:
@@ -743,31 +778,11 @@ def _set_pose_channels(b, channels):
         setattr(b, c, v)
 
 
-def _rest_curves(pb, names, T):
-    """Curves keying bones at rest (rotation in each bone's own rotation mode, location; scale too for the
-    finger masters, whose Y scale curls the finger)."""
-    curves = []
-    for n in names:
-        mode = pb[n].rotation_mode
-        if mode == "QUATERNION":
-            rot = ("rotation_quaternion", (1.0, 0.0, 0.0, 0.0))
-        elif mode == "AXIS_ANGLE":
-            rot = ("rotation_axis_angle", (0.0, 0.0, 1.0, 0.0))
-        else:
-            rot = ("rotation_euler", (0.0, 0.0, 0.0))
-        channels = [rot, ("location", (0.0, 0.0, 0.0))]
-        if n.endswith(("_master.L", "_master.R")):
-            channels.append(("scale", (1.0, 1.0, 1.0)))
-        for what, values in channels:
-            for i, v in enumerate(values):
-                curves.append((f'pose.bones["{_escape(n)}"].{what}', i, n, np.full(T, v)))
-    return curves
-
-
 def rigify_root_path(obj, motion, P_pelvis, root=RIGIFY_ROOT):
     """Ground root motion for the rig's root control, as :func:`core.retarget.retarget` does it for a root bone:
     the root slides on its ground level under the pelvis and turns with the body's heading; its pose basis
-    (quaternions (T, 4), locations (T, 3)) from the pelvis' armature-space path ``P_pelvis`` (T, 3)."""
+    (quaternions (T, 4), locations (T, 3)) from the pelvis' path ``P_pelvis`` (T, 3), in armature space turned
+    :func:`upright` (as :func:`rigify_org_target`'s skeleton is)."""
     from ..core.naming import JOINT_INDEX
     from ..core.rotations import heading_of, matrix_to_quat, yaw_matrix
 
@@ -776,9 +791,10 @@ def rigify_root_path(obj, motion, P_pelvis, root=RIGIFY_ROOT):
         raise KinectSynthError(f"ground root motion on {obj.name!r}: the rig has no {root!r} control")
     _, G = motion.skeleton.fk(motion.root_pos, motion.rotvecs, return_rotations=True)
     yaw = yaw_matrix(np.unwrap(heading_of(G[:, JOINT_INDEX["root"]])))
-    h_root = np.array(bones[root].head_local)
-    R_rest = np.array([list(r) for r in bones[root].matrix_local.to_3x3()])
-    off = yaw @ (np.array(bones["ORG-spine"].head_local) - h_root)
+    U = upright(obj)
+    h_root = U @ np.array(bones[root].head_local)
+    R_rest = U @ np.array([list(r) for r in bones[root].matrix_local.to_3x3()])
+    off = yaw @ (U @ np.array(bones["ORG-spine"].head_local) - h_root)
     P_r = P_pelvis - off
     P_r[:, 2] = h_root[2]  # the root stays on its ground level
     from ..core.retarget import continuous_quats
@@ -840,6 +856,22 @@ def bake_rigify_controls_steps(obj, motion, action_name: str | None = None, fram
     return write(assign, fake_user)
 
 
+def rigify_org_target(obj):
+    """What a generated Rigify rig's take is retargeted onto before its controls are solved: the ORG skeleton
+    (mapped bones, every finger bone and palm: unmapped ones follow their parent, as on DEF bones), the
+    rigify bone map on it and its copies (index, ring and pinky copy the middle finger); the skeleton turned
+    :func:`upright`, as :func:`read_target`'s."""
+    org = BoneMap_with_prefix(load_bone_map("rigify"), "ORG-")
+    mapping, _ = org.resolve(obj.data.bones.keys())
+    finger_orgs = [o for _, ch in rigify_fingers(obj) for _, o in ch]
+    palms = [n for n in obj.data.bones.keys() if n.startswith("ORG-palm.")]
+    skel = org_skeleton(obj, list(mapping) + [n for n in palms + finger_orgs if n not in mapping]).turned(upright(obj))
+    mapping = {b: j for b, j in mapping.items() if b in skel.index}
+    copies = {c: src for c, src in org.resolve_copies(obj.data.bones.keys()).items()
+              if c in skel.index and src in mapping}
+    return skel, mapping, copies
+
+
 def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, proxy, root_motion, fingers):
     """The solve of :func:`bake_rigify_controls_steps`, returning ``write(assign, fake_user)``, which makes the
     Action (a bake of several takes solves them all before it writes any)."""
@@ -853,20 +885,11 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
         motion = motion.resampled(fps)
     if len(motion) == 0:
         raise KinectSynthError("nothing to bake: the take has no frames")
-    bm = load_bone_map("rigify")
-    org = BoneMap_with_prefix(bm, "ORG-")
-    mapping, _ = org.resolve(obj.data.bones.keys())
     finger_sides = "".join(side for side in "LR" if fingers and take_has_fingers(motion, side)
                            and rigify_fingers(obj, side))
     levels = RIGIFY_CONTROLS
     chains = rigify_fingers(obj, finger_sides)
-    # every finger bone and palm goes in the ORG skeleton (unmapped ones follow their parent, as on DEF bones)
-    finger_orgs = [o for _, ch in rigify_fingers(obj) for _, o in ch]
-    palms = [n for n in obj.data.bones.keys() if n.startswith("ORG-palm.")]
-    skel = org_skeleton(obj, list(mapping) + [n for n in palms + finger_orgs if n not in mapping])
-    mapping = {b: j for b, j in mapping.items() if b in skel.index}
-    copies = {c: src for c, src in org.resolve_copies(obj.data.bones.keys()).items()
-              if c in skel.index and src in mapping}  # index, ring and pinky copy the middle finger
+    skel, mapping, copies = rigify_org_target(obj)
     res = retarget(motion, skel, mapping, root_motion="none", copies=copies)
     P = target_fk(skel, res)
     idx = skel.index
@@ -879,6 +902,9 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
     want[..., :3, :3] = res.world_rotations[:, rows] @ skel.rest[rows]
     want[..., :3, 3] = P[:, rows]
     want[..., 3, 3] = 1.0
+    U = upright(obj)
+    if not np.array_equal(U, np.eye(3)):  # the skeleton was turned upright: back into the rig's armature space
+        want[..., :3, :] = U.T @ want[..., :3, :]
     slot = {o: k for k, o in enumerate(placed)}
 
     def desired(o, t):
@@ -1022,7 +1048,7 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
             path = f'pose.bones["{_escape(c)}"].location'
             for i in range(3):
                 curves.append((path, i, c, v[:, i]))
-        curves += _rest_curves(pb, at_rest, T)
+        curves += rest_curves(pb, at_rest, T)
         for n in RIGIFY_SWITCHES:
             curves.append((f'pose.bones["{_escape(n)}"]["IK_FK"]', 0, n, np.ones(T)))
         frames = frame_start + np.arange(T, dtype=np.float64)

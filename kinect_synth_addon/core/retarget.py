@@ -92,6 +92,14 @@ class TargetSkeleton:
     def index(self) -> dict:
         return {n: i for i, n in enumerate(self.names)}
 
+    def turned(self, U) -> "TargetSkeleton":
+        """The same skeleton with its armature space turned by the rotation ``U`` (itself for the identity)."""
+        U = np.asarray(U, dtype=np.float64)
+        if np.array_equal(U, np.eye(3)):
+            return self
+        return TargetSkeleton(self.names, self.parents, self.heads @ U.T, self.tails @ U.T, U @ self.rest,
+                              U @ self.tpose @ U.T, self.name)
+
     def children(self, b: int) -> list[int]:
         return [int(c) for c in np.flatnonzero(self.parents == b)]
 
@@ -155,6 +163,13 @@ class BoneMap:
     description: str = ""
     root_motion: str = "none"  # default root motion when the armature has root_bone: "none" or "ground"
     copies: dict = field(default_factory=dict)  # preset bone -> the preset bone (in ``bones``) it copies
+    path: str = ""  # the file it was read from ("" for a map built in code)
+
+    @property
+    def label(self) -> str:
+        """The map in an error about an armature: its name and, for a user's file (not a preset), the file."""
+        user_file = self.path and Path(self.path).parent != PRESET_DIR / "target"
+        return f"{self.name!r} ({self.path})" if user_file else repr(self.name)
 
     @classmethod
     def from_dict(cls, d: dict, path: str = "") -> "BoneMap":
@@ -190,6 +205,9 @@ class BoneMap:
                 mb, mj = mirror_bone_name(b), ENGINE_MIRROR[j] if j in ENGINE_MIRROR else j
                 if mb != b:
                     bones.setdefault(mb, mj)
+                elif mj != j and mj not in bones.values():  # a side the mirror cannot read: "Bip01 L Thigh"
+                    raise JointMapError(f"{where}: 'mirror' cannot name the other side of {b!r} ({j!r}): it reads "
+                                        f"the sides .L/.R, _L/_R, _l/_r and Left/Right; give the {mj!r} bone too")
         bad = sorted({j for j in bones.values() if j not in JOINT_INDEX})
         if bad:
             raise JointMapError(f"{where}: 'bones': unknown engine joints {', '.join(map(repr, bad))}; engine joints "
@@ -233,7 +251,7 @@ class BoneMap:
         root_motion = root_motion.lower()
         if root_motion != "none" and not root_bone:
             raise JointMapError(f"{where}: 'root_motion' {root_motion!r} needs a 'root_bone' (the ground-level bone)")
-        return cls(name, bones, tuple(prefixes), root_bone, d.get("description", ""), root_motion, copies)
+        return cls(name, bones, tuple(prefixes), root_bone, d.get("description", ""), root_motion, copies, path)
 
     def resolve_root_bone(self, bone_names) -> str | None:
         """The armature's bone for :attr:`root_bone` (exact, with a prefix, or by canonical name), or None."""
@@ -419,6 +437,26 @@ def _alignment(target: TargetSkeleton, mapping: dict, skeleton, copies: dict | N
     return C
 
 
+def facing_turn(target: TargetSkeleton, mapping: dict) -> np.ndarray:
+    """The turn about Z, a multiple of 90 degrees, that makes a rig built facing another way in its armature
+    space (+Y, +X or -X) face the engine's way (-Y, its left at +X): from its hips, else its shoulders (the
+    bones ``mapping`` gives them, in its T-pose); the identity when it faces -Y already or shows no sides."""
+    H, _ = target.tpose_points()
+    by_joint = {}
+    for b, j in mapping.items():
+        by_joint.setdefault(j, target.index[b])
+    for l, r in (("lfemur", "rfemur"), ("lhumerus", "rhumerus"), ("lclavicle", "rclavicle")):
+        if l in by_joint and r in by_joint:
+            left = H[by_joint[l]] - H[by_joint[r]]
+            if np.hypot(left[0], left[1]) > 1e-6 * max(1.0, float(np.abs(H).max())):
+                break
+    else:
+        return np.eye(3)
+    k = int(np.round(np.arctan2(left[1], left[0]) / (np.pi / 2))) % 4  # the rig's left is k quarter turns from +X
+    c, s = ((1, 0), (0, -1), (-1, 0), (0, 1))[k]  # cos, sin of -k quarter turns: exact
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float64)
+
+
 def has_finger_motion(motion, side: str, tol: float = 1e-5) -> bool:
     """True when the take moves the engine's hand, fingers or thumb joints (``FINGER_JOINTS``) of ``side``
     ("l"/"r", either case); a source without finger joints leaves them at identity all through."""
@@ -488,6 +526,9 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
             raise KinectSynthError(f"root motion bone {root_bone!r} is also mapped to engine joint "
                                    f"{JOINTS[by_bone.get(motion_b, by_bone.get(copy_of.get(motion_b)))]!r}")
 
+    U = facing_turn(target, mapping)  # a rig facing +Y (or +-X) is retargeted facing the engine's -Y, then turned back
+    armature = target
+    target = target.turned(U)
     if scale == "auto":
         lt = target.leg_length(mapping)
         scale = lt / engine_leg_length(motion.skeleton) if lt else 1.0
@@ -540,8 +581,48 @@ def retarget(motion, target: TargetSkeleton, bone_map, scale: float | str = "aut
         motion_loc = (P_r - target.heads[motion_b]) @ target.rest[motion_b]  # its parents stay at rest
         d = p - P_r - off  # what is left for the pelvis: its height above the root, in armature space
         loc = np.einsum("tji,tj->ti", gp[:, root_b], d) @ target.rest[root_b]  # B^T g_parent^T d
+    if target is not armature:  # the world rotations in the rig's own armature space (the keys are the bones' own)
+        g = U.T @ g @ U
     return RetargetResult([target.names[b] for b in keep], q, target.names[root_b], loc, scale, g, root_motion,
                           target.names[motion_b] if motion_b is not None else None, motion_loc)
+
+
+def foot_lock_on(motion, target: TargetSkeleton, bone_map, **kw):
+    """:func:`.footlock.foot_lock` for the character the take goes on: the lock's leg IK runs on the take's
+    skeleton given the character's hips, thighs, shins and feet (its T-pose, in the take's metres: divided by
+    the retarget's scale), so the character's own ankles stay pinned, not only the engine's (the retarget
+    keeps the rotations, under which legs of other proportions slide).  ``bone_map`` as :func:`retarget` takes
+    it.  Returns the locked take, on the take's own skeleton, and the report (measured on those legs)."""
+    from .footlock import LEGS, foot_lock
+    from .motion import Motion
+    from .skeleton import Skeleton
+
+    mapping = bone_map.resolve(target.names)[0] if isinstance(bone_map, BoneMap) else dict(bone_map)
+    target = target.turned(facing_turn(target, mapping))
+    sk = motion.skeleton
+    lt = target.leg_length(mapping)
+    by_joint = {}
+    for b, j in mapping.items():
+        by_joint.setdefault(j, target.index[b])
+    if not lt or "root" not in by_joint:
+        return foot_lock(motion, **kw)
+    k = lt / engine_leg_length(sk)  # target units per take metre, as the retarget scales the root path
+    H, _ = target.tpose_points()
+    offsets = sk.offsets.copy()
+    for chain in LEGS.values():  # hip, knee, ankle, toe joints
+        for parent, joint in zip(("root",) + chain[:-1], chain):
+            if joint not in by_joint or parent not in by_joint:
+                break
+            d = H[by_joint[joint]] - H[by_joint[parent]]
+            if parent == "root":  # the hip where the character has it (the pelvis bone turns rigidly with the root)
+                offsets[JOINT_INDEX[joint]] = d / k
+            else:  # along the take's bone (the retarget aims the character's bone there), the character's length
+                e = sk.offsets[JOINT_INDEX[joint]]
+                offsets[JOINT_INDEX[joint]] = e / np.linalg.norm(e) * np.linalg.norm(d) / k
+    legs = Skeleton(offsets, sk.bone_vectors, sk.name, dict(sk.meta), dict(sk.markers))
+    locked, report = foot_lock(Motion(legs, motion.fps, motion.root_pos, motion.rotvecs, motion.name, motion.source,
+                                      dict(motion.meta)), **kw)
+    return Motion(sk, locked.fps, locked.root_pos, locked.rotvecs, locked.name, locked.source, locked.meta), report
 
 
 def engine_leg_length(skeleton) -> float:
