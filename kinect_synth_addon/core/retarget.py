@@ -111,12 +111,17 @@ class TargetSkeleton:
         T = H + np.einsum("bij,bj->bi", self.tpose, self.tails - self.heads)
         return H, T
 
-    def leg_length(self, bone_map: dict) -> float | None:
-        H, _ = self.tpose_points()
+    def bones_by_joint(self, bone_map: dict) -> dict:
+        """Engine joint -> index of the first bone ``bone_map`` (bone name -> engine joint) maps onto it."""
         idx = self.index
         by_joint = {}
         for b, j in bone_map.items():
             by_joint.setdefault(j, idx[b])
+        return by_joint
+
+    def leg_length(self, bone_map: dict) -> float | None:
+        H, _ = self.tpose_points()
+        by_joint = self.bones_by_joint(bone_map)
         out = []
         for s in "lr":
             chain = [s + "femur", s + "tibia", s + "foot"]
@@ -442,9 +447,7 @@ def facing_turn(target: TargetSkeleton, mapping: dict) -> np.ndarray:
     space (+Y, +X or -X) face the engine's way (-Y, its left at +X): from its hips, else its shoulders (the
     bones ``mapping`` gives them, in its T-pose); the identity when it faces -Y already or shows no sides."""
     H, _ = target.tpose_points()
-    by_joint = {}
-    for b, j in mapping.items():
-        by_joint.setdefault(j, target.index[b])
+    by_joint = target.bones_by_joint(mapping)
     for l, r in (("lfemur", "rfemur"), ("lhumerus", "rhumerus"), ("lclavicle", "rclavicle")):
         if l in by_joint and r in by_joint:
             left = H[by_joint[l]] - H[by_joint[r]]
@@ -601,9 +604,7 @@ def foot_lock_on(motion, target: TargetSkeleton, bone_map, **kw):
     target = target.turned(facing_turn(target, mapping))
     sk = motion.skeleton
     lt = target.leg_length(mapping)
-    by_joint = {}
-    for b, j in mapping.items():
-        by_joint.setdefault(j, target.index[b])
+    by_joint = target.bones_by_joint(mapping)
     if not lt or "root" not in by_joint:
         return foot_lock(motion, **kw)
     k = lt / engine_leg_length(sk)  # target units per take metre, as the retarget scales the root path
