@@ -498,6 +498,28 @@ def test_bake_panel_takes_a_bone_map_file(addon, tmp_path):
     assert act.name == "kick" and act["kinect_synth_bone_map"] == "hero"
 
 
+def test_world_space_on_a_character_says_it_is_not_used(addon, capfd):
+    """World Space places the Kinect Synth rig's take; a character's path is its Root Motion's, so the
+    report says the setting was not used there (it was ignored in silence), and the keys are the same."""
+    from kinect_synth_addon.blender.bake import action_fcurves
+
+    bpy = addon
+    obj = build_armature(bpy, mixamo_rig(), "MixamoRig")
+    s = bpy.context.scene.kinect_synth
+    s.target, s.source_path, s.clip_mode, s.frame_end = obj, str(require_data(*BANDAI_KICK)), "clip", 10
+    keys = {}
+    for world in (False, True):
+        s.world_space, s.action_name = world, f"kick_{world}"
+        capfd.readouterr()
+        assert bpy.ops.ksynth.bake() == {"FINISHED"}
+        out = capfd.readouterr()
+        said = "World Space is for the Kinect Synth rig: on 'MixamoRig' the take follows the armature object"
+        assert (said in out.out + out.err) == world
+        keys[world] = sorted((fc.data_path, fc.array_index, tuple(k.co[1] for k in fc.keyframe_points))
+                             for fc in action_fcurves(obj.animation_data.action, obj))
+    assert keys[True] == keys[False]
+
+
 def test_foot_lock_pins_the_characters_own_feet(scene, bpy):
     """Foot Lock onto a Mixamo character: its baked ankles stay put during the plants (the take was locked on
     the engine's legs, and the character's, of other proportions, slid 3-4 cm/s); the raw take is kept beside

@@ -424,7 +424,11 @@ def bake_request(context) -> dict:
         if not s.bone_map_file.strip():
             raise KinectSynthError("Bone Map is Bone Map File: pick your bone map's JSON file in Bone Map File")
         bone_map = bpy.path.abspath(s.bone_map_file)
-    take_target(obj, bone_map, s.root_motion, s.bake_onto)  # a map that does not fit stops it here, not after
+    plan = take_target(obj, bone_map, s.root_motion, s.bake_onto)  # a map that does not fit stops it here
+    notes = []
+    if s.world_space and plan is not None:  # a character's path is its Root Motion's
+        notes.append(f"World Space is for the Kinect Synth rig: on {obj.name!r} the take follows the armature "
+                     f"object (Root Motion sets its path)")
     return {"target": obj.as_pointer(), "target_name": obj.name, "scene": context.scene.as_pointer(), "path": path,
             "mode": mode,
             "db_sources": db_sources(context, s) if mode != "clip" else None, "cache": cache_path(context),
@@ -434,7 +438,7 @@ def bake_request(context) -> dict:
             "fps": _scene_fps(context.scene) if s.match_scene_fps else None,
             "action_name": s.action_name.replace("{name}", path.stem) if s.action_name.strip() else path.stem,
             "world_space": s.world_space, "bone_map": bone_map, "foot_lock": s.foot_lock,
-            "root_motion": s.root_motion, "onto": s.bake_onto}
+            "root_motion": s.root_motion, "onto": s.bake_onto, "notes": notes}
 
 
 def bake_motion(req: dict, progress=None, cancel=None):
@@ -494,12 +498,12 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
             return False
         return not BAKE_JOB.busy
 
-    def _report_done(self, results, motion):
+    def _report_done(self, req, results, motion):
         res = results[-1]
         names = " and ".join(repr(r.action.name) for r in results)
         msg = f"baked {names}: frames {res.frame_start}-{res.frame_end}, {res.n_curves} curves"
         msg += "".join(f"; {r.kept}" for r in results if r.kept)
-        self.report(*_with_warnings(msg, motion.meta.get("warnings", [])))
+        self.report(*_with_warnings(msg, req["notes"] + motion.meta.get("warnings", [])))
         return {"FINISHED"}
 
     def execute(self, context):  # synchronous (scripts, background)
@@ -509,7 +513,7 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
             req = bake_request(context)
             motion = bake_motion(req, progress=lambda f, msg="": wm.progress_update(int(100 * f)))
             results = bake_finish(req, motion)
-            return self._report_done(results, motion)
+            return self._report_done(req, results, motion)
         except Exception as e:
             return _fail(self, e)
         finally:
@@ -538,7 +542,7 @@ class KSYNTH_OT_bake(_JobOperator, bpy.types.Operator):
     cancelled_text = "nothing keyed, the armature is as it was"
 
     def finished(self, context, results):
-        return self._report_done(results, BAKE_JOB.result)
+        return self._report_done(self._req, results, BAKE_JOB.result)
 
 
 class KSYNTH_OT_cancel_bake(_CancelJob, bpy.types.Operator):

@@ -92,7 +92,8 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
         default="AUTO", description="Where the keys go: a generated Rigify rig's DEF/ORG bones are driven by its "
                                     "controls, so keys on them would be overridden")
     world_space: BoolProperty(name="World Space", default=False,
-                              description="Place the take in world space instead of following the armature object")
+                              description="Place the take in world space instead of following the armature object "
+                                          "(the Kinect Synth rig; a character's path is its Root Motion)")
     # -- Live
     record: BoolProperty(name="Record", default=True,
                          description="Keep every synthesized frame; Stop writes the take as an Action")
