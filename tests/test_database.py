@@ -112,6 +112,11 @@ def test_cache_round_trip_and_rebuild(files, tmp_path):
     os.utime(local[0], ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     b = MotionDatabase.load_or_build([src], cache=cache)
     assert not b.meta["from_cache"] and len(b) == len(a)
+    # so does the skeleton (.asf) the AMC files are read with (its bone lengths are the clips')
+    assert MotionDatabase.load_or_build([src], cache=cache).meta["from_cache"]
+    st = os.stat(local[2])
+    os.utime(local[2], ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert not MotionDatabase.load_or_build([src], cache=cache).meta["from_cache"]
 
 
 def test_stale_version_rejected(db, tmp_path, monkeypatch):

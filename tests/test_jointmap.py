@@ -250,6 +250,54 @@ def test_database_accepts_mixed_sources(tmp_path):
     assert db.clip_origins == ["cmu", "bandai", "bandai", "cmu_daz"]
 
 
+def test_a_library_folder_with_its_own_joint_map(tmp_path):
+    """A library whose names no preset knows goes into the database through its own map file in its folder
+    (kinect_synth_joint_map.json, for every BVH below it); the cache is rebuilt when the map changes."""
+    import os
+
+    from kinect_synth_addon.core.database import MotionDatabase
+    from kinect_synth_addon.core.jointmap import LIBRARY_MAP_FILE
+
+    d = load_joint_map("bandai").to_dict()
+    names = sorted({n for n in d["joints"].values() if n} | set(d.get("rest", {})), key=len, reverse=True)
+    ours = {n: f"hero_{i:02d}" for i, n in enumerate(names)}  # no preset knows these names
+
+    def rename(text):
+        return re.sub(r"\b(" + "|".join(map(re.escape, names)) + r")\b", lambda m: ours[m.group(1)], text)
+
+    lib = tmp_path / "studio_library"
+    (lib / "walks").mkdir(parents=True)
+    srcs = [require_data(*BANDAI1, "dataset-1_walk_normal_001.bvh"), require_data(*BANDAI1, "dataset-1_run_normal_001.bvh")]
+    for src in srcs:
+        (lib / "walks" / src.name).write_text(rename(src.read_text()))
+    with pytest.raises(MotionFileError, match="no joint map fits this skeleton"):
+        load_motion(lib / "walks" / srcs[0].name)
+    d["name"] = "studio"
+    d["joints"] = {j: ours.get(n) if n else None for j, n in d["joints"].items()}
+    d["rest"] = {ours[n]: axes for n, axes in d.get("rest", {}).items()}
+    (lib / LIBRARY_MAP_FILE).write_text(json.dumps(d))
+    m = load_motion(lib / "walks" / srcs[0].name)  # the map in the folder above applies
+    ref = load_motion(srcs[0])
+    assert m.meta["joint_map"] == "studio"
+    np.testing.assert_allclose(m.positions(), ref.positions(), atol=1e-9)
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    db = MotionDatabase.load_or_build([lib, require_data(*CMU_BVH)], cache=cache)
+    assert db.clip_origins == ["studio", "studio", "cmu"] and not db.meta.get("from_cache")
+    assert MotionDatabase.load_or_build([lib, require_data(*CMU_BVH)], cache=cache).meta.get("from_cache")
+    # the map edited: the cache is not used, the clips are read again with it
+    d["description"] = "edited"
+    (lib / LIBRARY_MAP_FILE).write_text(json.dumps(d))
+    st = (lib / LIBRARY_MAP_FILE).stat()
+    os.utime(lib / LIBRARY_MAP_FILE, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))
+    assert not MotionDatabase.load_or_build([lib, require_data(*CMU_BVH)], cache=cache).meta.get("from_cache")
+    # a map that does not fit a file under it names the map file
+    (lib / "walks" / "other.bvh").write_text(src.read_text())
+    with pytest.raises(MotionFileError) as e:
+        load_motion(lib / "walks" / "other.bvh")
+    assert "other.bvh" in str(e.value) and f"'studio' ({lib / LIBRARY_MAP_FILE}) needs joints" in str(e.value)
+
+
 def test_bandai_missing_joints_are_the_same_identity_in_database_and_test_clips():
     """What a held-out Bandai evaluation compares against: the DOFs Bandai's 22 joints lack (lower back,
     upper neck, hands, fingers, thumbs) are exactly identity, the spine is not spread (lowerback rigid with

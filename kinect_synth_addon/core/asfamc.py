@@ -9,6 +9,7 @@ Parse, then map onto the engine's skeleton.  An ASF bone's motion is
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from dataclasses import dataclass, field
@@ -415,6 +416,13 @@ def _motion_from_amc(asf: Asf, skel: Skeleton, vals, frames, angle_deg, amc_path
     return Motion(skel, fps, root_pos, rotvecs, p.stem, str(p), {"frames": frames, "asf": asf.path})
 
 
+@functools.lru_cache(maxsize=64)
+def _folder_asfs(folder: Path, mtime_ns: int) -> dict:
+    """The .asf files of a folder by stem (remembered while the folder is unchanged: a database's
+    hundreds of AMC files share a few folders)."""
+    return {q.stem: q for q in folder.iterdir() if q.suffix.lower() == ".asf"}
+
+
 def find_asf(amc_path) -> Path:
     """The skeleton of an AMC file: ``HDM_<actor>.asf`` for ``HDM_<actor>_*.amc``,
     ``<subject>.asf`` for ``<subject>_<trial>.amc``, else the only ASF in its folder."""
@@ -428,7 +436,7 @@ def find_asf(amc_path) -> Path:
     m = re.match(r"^(\d+)_\d+", stem)
     if m:
         cands += [m.group(1), m.group(1).lstrip("0") or "0", m.group(1).zfill(2)]
-    asfs = {q.stem: q for q in folder.iterdir() if q.suffix.lower() == ".asf"} if folder.is_dir() else {}
+    asfs = _folder_asfs(folder, folder.stat().st_mtime_ns) if folder.is_dir() else {}
     for c in cands:
         if c in asfs:
             return asfs[c]

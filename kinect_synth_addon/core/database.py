@@ -85,12 +85,31 @@ def collect_motion_files(sources, what: str = "database source") -> list[Path]:
     return uniq
 
 
+def file_dependencies(path, folders: dict | None = None) -> list[Path]:
+    """The files a motion file is read with: an AMC's skeleton (.asf), a BVH's library joint map
+    (``folders``: as :func:`.jointmap.find_library_map` takes it)."""
+    from .asfamc import find_asf
+    from .jointmap import find_library_map
+
+    p = Path(path)
+    if p.suffix.lower() == ".amc":
+        try:
+            return [find_asf(p)]
+        except MotionFileError:  # reported when the file is loaded
+            return []
+    found = find_library_map(p, folders) if p.suffix.lower() == ".bvh" else None
+    return [found] if found else []
+
+
 def sources_key(files, settings: dict) -> str:
+    """A cache key: the settings, and each motion file and the files it is read with (path, size, time)."""
     h = hashlib.sha256()
     h.update(json.dumps({"version": DB_VERSION, **settings}, sort_keys=True).encode())
+    folders = {}
     for p in files:
-        st = Path(p).stat()
-        h.update(f"{Path(p).resolve()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+        for q in (p, *file_dependencies(p, folders)):
+            st = Path(q).stat()
+            h.update(f"{Path(q).resolve()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
     return h.hexdigest()[:20]
 
 

@@ -47,6 +47,7 @@ from __future__ import annotations
 import codecs
 import difflib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -386,6 +387,24 @@ def preset_path(name_or_path, kind: str = "source") -> Path:
     if q.is_file():
         return q
     raise JointMapError(f"no {kind} preset or file {name_or_path!r}; presets: {', '.join(preset_names(kind))}")
+
+
+# A library's own joint map: a file of this name in a BVH's folder, or in a folder above it (the nearest
+# wins), maps every BVH below it that is loaded without a joint map given (the database's sources too).
+LIBRARY_MAP_FILE = "kinect_synth_joint_map.json"
+
+
+def find_library_map(bvh_path, folders: dict | None = None) -> Path | None:
+    """The library joint map (:data:`LIBRARY_MAP_FILE`) that applies to ``bvh_path``, or None
+    (``folders``: a dict to remember each folder's answer in, over many files)."""
+    folder = Path(os.path.abspath(bvh_path)).parent  # the folders as the path names them
+    if folders is not None and folder in folders:
+        return folders[folder]
+    q = folder / LIBRARY_MAP_FILE
+    found = q if q.is_file() else None if folder.parent == folder else find_library_map(folder, folders)
+    if folders is not None:
+        folders[folder] = found
+    return found
 
 
 def load_joint_map(name_or_path) -> JointMap:

@@ -96,7 +96,9 @@ def load_motion(path, asf=None, joint_map=None, **kw) -> Motion:
 
     A BVH of another skeleton (Bandai, Daz, Mixamo, Rokoko...) goes through a
     joint map (:mod:`.jointmap`): ``joint_map`` names a preset or a JSON file;
-    when None the preset is detected from the file's joint names.
+    when None, the library's own map file in the BVH's folder or one above it
+    (:func:`.jointmap.find_library_map`), else the preset detected from the
+    file's joint names.
     """
     from pathlib import Path
 
@@ -106,8 +108,10 @@ def load_motion(path, asf=None, joint_map=None, **kw) -> Motion:
     ext = p.suffix.lower()
     if ext == ".bvh":
         from .bvh import load_bvh
-        from .jointmap import load_mapped_bvh
+        from .jointmap import find_library_map, load_mapped_bvh
 
+        if joint_map is None:
+            joint_map = find_library_map(p)
         if joint_map is not None:
             return load_mapped_bvh(p, joint_map, **kw)
         try:
