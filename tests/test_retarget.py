@@ -593,6 +593,12 @@ BAD_BONE_MAPS = [  # (a bone map file's contents, what the error says after "<fi
       "bones": {"Bip01 Pelvis": "root", "Bip01 Spine": "lowerback", "Bip01 L Thigh": "lfemur"}},
      "'mirror' cannot name the other side of 'Bip01 L Thigh' ('lfemur'): it reads the sides .L/.R, _L/_R, _l/_r and "
      "Left/Right; give the 'rfemur' bone too"),
+    # ... and a copy on a side it cannot read was left out on the other side, silently
+    ({"name": "biped", "kind": "target", "mirror": True,
+      "bones": {"Bip01 Pelvis": "root", "Bip01 L Finger0": "lthumb", "Bip01 R Finger0": "rthumb"},
+      "copies": {"Bip01 L Finger1": "Bip01 L Finger0"}},
+     "'mirror' cannot name the other side of the copy 'Bip01 L Finger1' (of 'Bip01 L Finger0', 'lthumb'): it reads "
+     "the sides .L/.R, _L/_R, _l/_r and Left/Right; give the other side's copy too"),
 ]
 
 
@@ -611,6 +617,10 @@ def test_bone_map_mirror_with_both_sides_of_an_unread_side_given(tmp_path):
         "Bip01 Pelvis": "root", "Bip01 L Thigh": "lfemur", "Bip01 R Thigh": "rfemur", "Thigh.L": "lfemur"}}))
     assert bm.bones == {"Bip01 Pelvis": "root", "Bip01 L Thigh": "lfemur", "Bip01 R Thigh": "rfemur",
                         "Thigh.L": "lfemur", "Thigh.R": "rfemur"}
+    both = {"Bip01 L Finger1": "Bip01 L Finger0", "Bip01 R Finger1": "Bip01 R Finger0"}
+    bm = load_bone_map(write_map(tmp_path, {"kind": "target", "mirror": True, "copies": both, "bones": {
+        "Bip01 Pelvis": "root", "Bip01 L Finger0": "lthumb", "Bip01 R Finger0": "rthumb"}}))
+    assert bm.copies == both
 
 
 def test_bone_map_prefixes_may_be_one_prefix(tmp_path):

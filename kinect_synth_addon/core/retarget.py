@@ -230,8 +230,14 @@ class BoneMap:
         if mirror:
             for c, src in list(copies.items()):
                 mc = mirror_bone_name(c)
+                j = bones.get(src)
+                mj = ENGINE_MIRROR.get(j, j)
                 if mc != c:
                     copies.setdefault(mc, mirror_bone_name(src))
+                elif mj != j and not any(bones.get(s) == mj for s in copies.values()):  # "Bip01 L Finger1"
+                    raise JointMapError(f"{where}: 'mirror' cannot name the other side of the copy {c!r} (of {src!r}, "
+                                        f"{j!r}): it reads the sides .L/.R, _L/_R, _l/_r and Left/Right; give the "
+                                        f"other side's copy too")
         for c, src in copies.items():
             if c in bones:
                 raise JointMapError(f"{where}: {c!r} is both mapped to {bones[c]!r} and a copy of {src!r}")
