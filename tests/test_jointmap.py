@@ -385,6 +385,10 @@ BAD_JOINT_MAPS = [  # (a map file's contents, what the error says after "<file>:
     (bandai_with(_set("spread", value=["lowerback", 7])), "'spread' lists 7, which is not an engine joint"),
     (bandai_with(_set("spread", value="thorax")), "'spread' joint 'thorax' must be an engine joint without a source "
                                                   "joint (it has 'Chest')"),
+    # a thumb spread from the wrist, whose chain goes on to the hand: it was left rigid, silently
+    (bandai_with(lambda d: (set_field("joints", "lthumb", value=None)(d), set_field("spread", value=["lthumb"])(d))),
+     "'spread' joint 'lthumb' must continue a chain from a mapped joint (its parent 'lwrist' mapped or spread too, "
+     "and 'lthumb' that parent's chain child, not 'lhand'); it would be left rigid"),
     # the left thigh given the right one's name: both legs would hang from one hip
     (bandai_with(_set("joints", "lfemur", value="UpperLeg_R")),
      "'joints': 'UpperLeg_R' is given for both 'lfemur' and 'rfemur'; a source joint drives one engine joint"),

@@ -304,6 +304,12 @@ class JointMap:
             if self.joints[j]:
                 raise JointMapError(f"{w}: 'spread' joint {j!r} must be an engine joint without a source joint "
                                     f"(it has {self.joints[j]!r})")
+        for j in spread:  # it shares the rotation down a chain from a mapped joint (engine_globals)
+            parent = JOINTS[PARENTS[JOINT_INDEX[j]]] if PARENTS[JOINT_INDEX[j]] >= 0 else None
+            if parent is None or MAIN_CHILD.get(parent) != j or not (self.joints.get(parent) or parent in spread):
+                raise JointMapError(f"{w}: 'spread' joint {j!r} must continue a chain from a mapped joint (its "
+                                    f"parent {parent!r} mapped or spread too, and {j!r} that parent's chain child, "
+                                    f"not {MAIN_CHILD.get(parent)!r}); it would be left rigid")
         self.spread = tuple(spread)
         rest = {} if isinstance(self.rest, str) and self.rest == "tpose" else self.rest
         if not isinstance(rest, dict):
