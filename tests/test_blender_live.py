@@ -609,3 +609,42 @@ def test_start_waits_for_a_database_build_in_progress(addon, small_db, monkeypat
     assert session.wait_ready(30.0) and session.error is None
     assert bpy.ops.ksynth.live_stop() == {"FINISHED"} and session.finished
     operators.DB_JOB.result = None
+
+
+def test_the_rig_renamed_mid_take_keeps_the_take_and_no_other_rig_is_posed(bpy, engine):
+    """The session holds its armature by address, not by name: renaming the rig mid-take (the Outliner) goes
+    on posing it and the take is written onto it; a second rig that takes the old name is never touched."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.blender.rig import build_rig
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    src = FakeSensor(seq.__class__(seq.timestamps[:90], seq.positions[:90], seq.confidence[:90], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, speed=4.0)
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj.name,
+                                          action_name="renamed_take"), use_timer=False)
+    while session.applied < 5 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    old = obj.name
+    obj.name = "Puppet"
+    other = build_rig(bpy.context)  # another rig, under the name the first one had
+    assert other.name == old and other != obj
+    rest = [tuple(b.rotation_quaternion) for b in other.pose.bones]
+    _drive(session)
+    assert session.error is None and session.source_done, session.message
+    assert "renamed_take" in session.message and len(session.recorded) == 90
+    assert obj.animation_data.action.name == "renamed_take"
+    assert other.animation_data is None and [tuple(b.rotation_quaternion) for b in other.pose.bones] == rest
+
+    # an armature removed mid-take is still an error that says so, by the name it has now
+    src = FakeSensor(seq, fps=30.0, speed=4.0)
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj,
+                                          action_name="orphan"), use_timer=False)
+    while session.applied < 2 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    bpy.data.objects.remove(obj)
+    _drive(session)
+    assert "target armature 'Puppet' is gone" in session.error and "orphan" not in bpy.data.actions
+    assert other.animation_data is None

@@ -25,8 +25,9 @@ before an error are kept.  With ``raw_path`` the worker also writes every
 sensor frame it reads to a Kinect Synth take file (flushed frame by frame), so
 the take survives whatever happens to the Action: a failed bake, a file
 loaded mid-take, a crash; Bake can solve that file again onto any character.
-The session holds bpy objects only by name, and a ``load_pre`` handler stops
-it before another file replaces the scene.
+The session holds its armature by address (a rename mid-take changes nothing)
+and no other bpy object, and a ``load_pre`` handler stops it before another
+file replaces the scene.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from bpy.app.handlers import persistent
 
 from ..core.errors import KinectSynthError
 from .convert import pose_channels, resample_timed
-from .rig import bind_armature, prepare_pose_bones
+from .rig import bind_armature, object_at, prepare_pose_bones
 
 TIMER_INTERVAL = 1.0 / 120.0  # how often the consumer looks for a new pose
 
@@ -61,7 +62,7 @@ class LivePose:
 class LiveSession:
     """One take: source -> worker thread (synthesis) -> main-thread consumer -> armature (+ recorded take)."""
 
-    def __init__(self, source, step, target_name: str, record: bool = True, action_name: str = "KinectSynthLive",
+    def __init__(self, source, step, target, record: bool = True, action_name: str = "KinectSynthLive",
                  frame_start: int = 1, fps: float | None = None, world_space: bool = False, scene_name: str | None = None,
                  raw_path=None, prepare=None):
         self.source = source
@@ -69,7 +70,14 @@ class LiveSession:
         # prepare(progress, cancelled) -> (source, step), run in the worker before the first frame: pure engine
         # work (no bpy); progress(text) says what it does, cancelled() is true once the take is stopped
         self.prepare = prepare
-        self.target_name = target_name
+        # the armature (an Object, or its name in bpy.data.objects), held by address: see _target
+        if isinstance(target, str):
+            obj = bpy.data.objects.get(target)
+            if obj is None or obj.type != "ARMATURE":
+                raise KinectSynthError(f"target armature {target!r} is gone")
+            target = obj
+        self.target_name = target.name
+        self.target_pointer = target.as_pointer()
         self.scene_name = scene_name
         self.record = record
         self.action_name = action_name
@@ -119,9 +127,14 @@ class LiveSession:
 
     # ------------------------------------------------------------------ bpy lookups (never cached)
     def _target(self):
+        """The take's armature, found by address: renamed mid-take it is still the one posed and keyed, and an
+        object that takes its old name is never touched."""
         obj = bpy.data.objects.get(self.target_name)
+        if obj is None or obj.as_pointer() != self.target_pointer:
+            obj = object_at(self.target_pointer)
         if obj is None or obj.type != "ARMATURE":
             raise KinectSynthError(f"target armature {self.target_name!r} is gone")
+        self.target_name = obj.name
         return obj
 
     # ------------------------------------------------------------------ worker

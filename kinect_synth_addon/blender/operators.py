@@ -462,7 +462,9 @@ def bake_finish_steps(req: dict, motion):
     controls are solved a step at a time: :func:`.retarget_bake.bake_take_steps`); returns the bake results."""
     from .retarget_bake import bake_take_steps
 
-    obj = next((o for o in bpy.data.objects if o.as_pointer() == req["target"]), None)
+    from .rig import object_at
+
+    obj = object_at(req["target"])
     if obj is None:
         raise KinectSynthError(f"the target armature {req['target_name']!r} was removed during the bake")
     _check_in_scene(obj, next((sc for sc in bpy.data.scenes if sc.as_pointer() == req["scene"]), None))
@@ -622,7 +624,7 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         raw = None
         if s.record and s.source_kind == "SENSOR":  # a file source is its own recording
             raw = recordings_path(context) / f"{bpy.path.clean_name(name)}_{time.strftime('%Y%m%d-%H%M%S')}.csv"
-        return live.LiveSession(None, None, obj.name, record=s.record, action_name=name,
+        return live.LiveSession(None, None, obj, record=s.record, action_name=name,
                                 frame_start=s.frame_start, world_space=s.world_space, scene_name=context.scene.name,
                                 raw_path=raw, prepare=prepare)
 

@@ -165,6 +165,14 @@ def _build_body(arm_obj, heads, tails, collection):
     return body
 
 
+def object_at(pointer):
+    """The object at address ``pointer`` (``obj.as_pointer()``), or None once it is removed.  Work that outlives
+    one call (a live take, a panel bake) holds its armature this way, never by name: a rename keeps the
+    address (so does an undo step), and another object that takes the name, or a linked one of the same name,
+    is never mistaken for it."""
+    return next((o for o in bpy.data.objects if o.as_pointer() == pointer), None)
+
+
 def bind_armature(obj) -> RigBinding:
     """Read an armature's bones for the engine's joints (see :func:`convert.resolve_bone_names`)."""
     if obj is None or obj.type != "ARMATURE":
