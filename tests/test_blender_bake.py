@@ -329,6 +329,52 @@ def test_bake_keeps_the_hand_keyed_action_it_replaces(addon, tmp_path, capfd):
     np.testing.assert_allclose(np.array(rig.pose.bones["lhumerus"].rotation_quaternion), q_take, atol=1e-6)
 
 
+def _tweak_a_strip(bpy, rig, name="Blocking"):
+    """An Action of the rig's pushed down to an NLA strip, and the strip entered in tweak mode (Tab in the NLA
+    Editor): the rig's active Action is then the strip's."""
+    from kinect_synth_addon.blender.bake import bake_poses
+
+    res = bake_poses(rig, np.zeros((5, 3)), np.zeros((5, 29, 3)), name)
+    ad = rig.animation_data
+    ad.nla_tracks.new().strips.new(name, 1, res.action)
+    ad.action = None
+    ad.use_tweak_mode = True
+    assert ad.use_tweak_mode and ad.action == res.action
+    return res.action
+
+
+def test_bake_in_nla_tweak_mode_is_refused_and_changes_nothing(addon):
+    """The rig's strip being edited in the NLA (tweak mode): its Action cannot be replaced, so Bake says so
+    and what to do before any work, both when pressed and when a panel bake ends; no Action is made and the
+    strip's is untouched.  Out of tweak mode the same bake goes through."""
+    from kinect_synth_addon.blender import operators
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    bpy = addon
+    bpy.ops.ksynth.add_rig()
+    s = bpy.context.scene.kinect_synth
+    rig = s.target
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
+    s.clip_mode, s.frame_end, s.action_name = "clip", 10, "take"
+    req = operators.bake_request(bpy.context)
+    motion = operators.bake_motion(req)
+    strip_action = _tweak_a_strip(bpy, rig)
+    n_actions, n_keys = len(bpy.data.actions), len(action_fcurves(strip_action)[0].keyframe_points)
+    msg = (r"'KinectSynthRig' is in NLA tweak mode, editing the strip Action 'Blocking': exit tweak mode first "
+           r"\(Tab in the NLA Editor\)")
+    with pytest.raises(RuntimeError, match=msg):
+        bpy.ops.ksynth.bake()
+    with pytest.raises(KinectSynthError, match=msg):  # tweak mode entered while the panel's bake ran
+        operators.bake_finish(req, motion)
+    assert len(bpy.data.actions) == n_actions and "take" not in bpy.data.actions
+    ad = rig.animation_data
+    assert ad.use_tweak_mode and ad.action == strip_action
+    assert len(action_fcurves(strip_action)[0].keyframe_points) == n_keys
+    ad.use_tweak_mode = False
+    assert bpy.ops.ksynth.bake() == {"FINISHED"} and ad.action.name == "take"
+
+
 def test_a_deleted_target_is_not_baked(addon):
     """Deleting the armature leaves it alive in the Target field (a user): Bake refuses it, and so does the
     end of a panel bake whose armature was deleted meanwhile; nothing is keyed."""

@@ -648,3 +648,40 @@ def test_the_rig_renamed_mid_take_keeps_the_take_and_no_other_rig_is_posed(bpy, 
     _drive(session)
     assert "target armature 'Puppet' is gone" in session.error and "orphan" not in bpy.data.actions
     assert other.animation_data is None
+
+
+def test_live_and_nla_tweak_mode(bpy, engine):
+    """A rig whose NLA strip is being edited (tweak mode) cannot take the take's Action: Live refuses to start
+    on it, saying what to do; tweak mode entered mid-take keeps the take, written with its fake user but not
+    assigned (the strip's Action stays the one being edited, untouched), and the message says so."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from test_blender_bake import _tweak_a_strip
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    strip_action = _tweak_a_strip(bpy, obj)
+    step = pipeline.make_synthesizer(db, "six", "nn").step
+    with pytest.raises(KinectSynthError, match=r"'KinectSynthRig' is in NLA tweak mode, editing the strip Action "
+                                               r"'Blocking': exit tweak mode first \(Tab in the NLA Editor\)"):
+        live.LiveSession(FakeSensor(seq), step, obj.name)
+    assert live.current() is None
+
+    ad = obj.animation_data
+    ad.use_tweak_mode = False
+    src = FakeSensor(seq.__class__(seq.timestamps[:60], seq.positions[:60], seq.confidence[:60], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, speed=4.0)
+    session = live.begin(live.LiveSession(src, step, obj, action_name="tweaked_take"), use_timer=False)
+    while session.applied < 3 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    ad.use_tweak_mode = True  # the animator tabs into the strip mid-take
+    n_keys = len(action_fcurves(strip_action)[0].keyframe_points)
+    _drive(session)
+    assert session.error is None and "take 'tweaked_take': 60 frames recorded" in session.message
+    assert "'KinectSynthRig' is in NLA tweak mode, editing the strip Action 'Blocking': the take is not " \
+           "assigned" in session.message
+    take = bpy.data.actions["tweaked_take"]
+    assert take.use_fake_user and len(action_fcurves(take)[0].keyframe_points) == session.result.frame_end
+    assert ad.use_tweak_mode and ad.action == strip_action
+    assert len(action_fcurves(strip_action)[0].keyframe_points) == n_keys

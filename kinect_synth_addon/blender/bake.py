@@ -64,13 +64,28 @@ class ActionChannels:
 
     def assign(self, obj) -> str | None:
         """Make the Action the object's active one; the Action it replaces is kept (:func:`keep_action`).
-        Returns what became of that one, for the report (None: there was none to keep)."""
+        Returns what became of that one, for the report (None: there was none to keep).  In NLA tweak mode
+        (entered after the bake was checked, say mid-take) the active Action is the strip's, which Blender
+        will not let go: the new one is left unassigned, with its fake user, and the text says so."""
+        tweaking = nla_tweak_mode(obj)
+        if tweaking:
+            return f"{tweaking}: the take is not assigned (exit tweak mode, then pick it in the Action Editor)"
         ad = obj.animation_data or obj.animation_data_create()
         kept = keep_action(ad, self.action)
         ad.action = self.action
         if LAYERED and self.slot is not None and ad.action_slot != self.slot:
             ad.action_slot = self.slot
         return kept
+
+
+def nla_tweak_mode(obj) -> str | None:
+    """What an object in NLA tweak mode is editing ("'Rig' is in NLA tweak mode, editing the strip Action
+    'Walk'"), or None.  Its active Action is then the strip's and cannot be replaced."""
+    ad = getattr(obj, "animation_data", None)
+    if ad is None or not ad.use_tweak_mode:
+        return None
+    what = f", editing the strip Action {ad.action.name!r}" if ad.action is not None else ""
+    return f"{obj.name!r} is in NLA tweak mode{what}"
 
 
 def action_fcurves(action, obj=None):

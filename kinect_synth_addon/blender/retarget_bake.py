@@ -29,7 +29,7 @@ import numpy as np
 
 from ..core.errors import KinectSynthError
 from ..core.retarget import ROOT_MOTION_MODES, TargetSkeleton, detect_bone_map, load_bone_map, retarget
-from .bake import ActionChannels, BakeResult, write_keys
+from .bake import ActionChannels, BakeResult, nla_tweak_mode, write_keys
 from .convert import _escape
 
 
@@ -57,11 +57,17 @@ def read_target(obj) -> TargetSkeleton:
 
 
 def check_animatable(obj):
-    """A plain linked object cannot hold keys of this file (they would be lost on save): refuse it."""
+    """A plain linked object cannot hold keys of this file (they would be lost on save): refuse it.  Nor can an
+    object in NLA tweak mode take a new Action (its active one is the strip's being edited): refuse that too,
+    before any work, rather than key the strip's Action or leave an unassigned take behind."""
     if obj.library is not None and obj.override_library is None:
         raise KinectSynthError(
             f"{obj.name!r} is linked from {obj.library.filepath!r} and cannot be keyed: make a library override "
             f"first (Object > Library Override > Make)")
+    tweaking = nla_tweak_mode(obj)
+    if tweaking:
+        raise KinectSynthError(f"{tweaking}: exit tweak mode first (Tab in the NLA Editor), so the take gets an "
+                               f"Action of its own")
 
 
 def resolve_map(obj, bone_map=None):
