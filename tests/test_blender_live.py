@@ -685,3 +685,38 @@ def test_live_and_nla_tweak_mode(bpy, engine):
     assert take.use_fake_user and len(action_fcurves(take)[0].keyframe_points) == session.result.frame_end
     assert ad.use_tweak_mode and ad.action == strip_action
     assert len(action_fcurves(strip_action)[0].keyframe_points) == n_keys
+
+
+def test_take_files_are_never_overwritten(addon, tmp_path, monkeypatch):
+    """Start names a recorded Depth Sensor take's file after the Action and the second it starts in; two
+    takes started in the same second (a false start, then the real one) each keep their own file (_2), each
+    named in its message and on its Action, the first one's frames untouched."""
+    from kinect_synth_addon.blender import live, operators, pipeline
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    bpy = addon
+    monkeypatch.setenv("KINECT_SYNTH_CACHE", str(tmp_path / "cache"))  # where a checkout's recordings go
+    s = bpy.context.scene.kinect_synth
+    s.source_kind, s.record, s.action_name = "SENSOR", True, "shot"
+    monkeypatch.setattr(operators.time, "strftime", lambda fmt, *a: "20261218-002400")  # one second
+    seq = load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt"))
+    db = pipeline.load_database([require_data("mocap", "cmu", "asfamc")], tmp_path / "db")
+    sessions = []
+    for n in (40, 25):
+        made = operators.KSYNTH_OT_live_start._session(None, bpy.context)
+        assert made.raw_path == tmp_path / "cache" / "recordings" / "shot_20261218-002400.csv"
+        session = live.LiveSession(FakeSensor(seq.__class__(seq.timestamps[:n], seq.positions[:n],
+                                                            seq.confidence[:n], seq.joint_names, seq.source, seq.fps),
+                                              fps=30.0, speed=4.0),
+                                   pipeline.make_synthesizer(db, "six", "nn").step, made.target_name,
+                                   action_name=made.action_name, raw_path=made.raw_path)
+        live.begin(session, use_timer=True)
+        _drive(session)
+        assert session.error is None
+        sessions.append(session)
+    first, second = sessions
+    assert first.raw_path.name == "shot_20261218-002400.csv" and second.raw_path.name == "shot_20261218-002400_2.csv"
+    assert f"40 sensor frames saved in {first.raw_path}" in first.message
+    assert f"25 sensor frames saved in {second.raw_path}" in second.message
+    assert len(load_recording(first.raw_path)) == 40 and len(load_recording(second.raw_path)) == 25
+    assert bpy.data.actions[second.result.action.name]["kinect_synth_recording"] == str(second.raw_path)

@@ -221,9 +221,15 @@ class LiveSession:
                 from ..sources.ksynth_format import SkeletonWriter
 
                 self.raw_path.parent.mkdir(parents=True, exist_ok=True)
-                self._raw = SkeletonWriter(self.raw_path, fps=getattr(self.source, "fps", None) or 30.0,
-                                           joints=frame.joint_names,
-                                           meta={"source": getattr(self.source, "name", "live")})
+                base, n = self.raw_path, 1
+                while self._raw is None:  # never over an earlier take (one started the same second): _2, _3, ...
+                    try:
+                        self._raw = SkeletonWriter(self.raw_path, fps=getattr(self.source, "fps", None) or 30.0,
+                                                   joints=frame.joint_names, exclusive=True,
+                                                   meta={"source": getattr(self.source, "name", "live")})
+                    except FileExistsError:
+                        n += 1
+                        self.raw_path = base.with_name(f"{base.stem}_{n}{base.suffix}")
             if float(frame.timestamp) > self._raw.last_t:  # the format wants increasing times
                 self._raw.write(frame)
                 self.raw_frames += 1

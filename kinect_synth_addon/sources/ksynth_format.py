@@ -453,11 +453,12 @@ class SkeletonWriter:
     :class:`SkeletonFrame` or ``write(t, positions, confidence)``; ``close()``
     (or use it as a context manager).  ``append=True`` continues an existing
     file of the same format and joints (a finished or an interrupted one:
-    an incomplete last frame is cut off first).
+    an incomplete last frame is cut off first).  ``exclusive=True`` never
+    replaces a file: one that exists raises ``FileExistsError``.
     """
 
     def __init__(self, path, fps: float = 30.0, joints: Sequence[str] = KINECT_V1_JOINTS, fmt: Optional[str] = None,
-                 meta: Optional[dict] = None, append: bool = False):
+                 meta: Optional[dict] = None, append: bool = False, exclusive: bool = False):
         self.path = Path(path)
         self.fmt = _format_of(path, fmt)
         self.fps = float(fps)
@@ -469,11 +470,11 @@ class SkeletonWriter:
         if append and self.path.exists() and self.path.stat().st_size > 0:
             self._open_append()
         else:
-            self._open_new()
+            self._open_new("x" if exclusive else "w")
 
     # -- opening
-    def _open_new(self):
-        self._fh = open(self.path, "w", encoding="utf-8", newline="\n")
+    def _open_new(self, mode="w"):
+        self._fh = open(self.path, mode, encoding="utf-8", newline="\n")
         if self.fmt == "csv":
             settings = {"version": VERSION, "fps": f"{self.fps:g}", "units": "m", "frame": "blender-world"}
             settings.update({k: str(v).replace(" ", "_") for k, v in self.meta.items()})
