@@ -23,9 +23,10 @@ class FakeSensor(Source):
 
     name = "fake sensor"
 
-    def __init__(self, seq, fps=30.0, fail_at=None, speed=1.0):
+    def __init__(self, seq, fps=30.0, fail_at=None, speed=1.0, gap=None):
         super().__init__()
         self.seq, self.fps, self.fail_at, self.speed = seq, fps, fail_at, speed
+        self.gap = gap  # (start, seconds): the sensor sends nothing then, and those frames never come
         self.i = 0
         self.closed = False
 
@@ -37,7 +38,13 @@ class FakeSensor(Source):
         return self.i >= len(self.seq)
 
     def _read_latest(self):
-        due = int((time.perf_counter() - self.t0) * self.fps * self.speed)
+        t = (time.perf_counter() - self.t0) * self.speed
+        due = int(t * self.fps)
+        if self.gap is not None:
+            if self.gap[0] <= t < self.gap[0] + self.gap[1]:
+                return None
+            if t >= self.gap[0] + self.gap[1]:
+                self.i = max(self.i, due)
         if self.i >= len(self.seq) or due < self.i:
             return None
         if self.fail_at is not None and self.i >= self.fail_at:
@@ -720,3 +727,36 @@ def test_take_files_are_never_overwritten(addon, tmp_path, monkeypatch):
     assert f"25 sensor frames saved in {second.raw_path}" in second.message
     assert len(load_recording(first.raw_path)) == 40 and len(load_recording(second.raw_path)) == 25
     assert bpy.data.actions[second.result.action.name]["kinect_synth_recording"] == str(second.raw_path)
+
+
+def test_the_status_line_says_when_the_sensor_sends_nothing(bpy, engine):
+    """The status line's figures are measured now: a sensor that sends nothing for a while (the performer out
+    of view, a loose cable) shows as such, not as the frame rate of a second ago; frames back, the rate is
+    back.  The take keeps every frame at its own time: the keys span the gap."""
+    from kinect_synth_addon.blender import live, pipeline
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    n = 90
+    src = FakeSensor(seq.__class__(seq.timestamps[:n], seq.positions[:n], seq.confidence[:n], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, gap=(0.8, 1.6))
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj,
+                                          action_name="gappy"), use_timer=False)
+    t0, seen = time.perf_counter(), []
+    while not session.finished and time.perf_counter() - t0 < 30.0:
+        session.tick()
+        seen.append((time.perf_counter() - t0, session.status()))
+        time.sleep(1 / 120)
+    before = [st for t, st in seen if 0.5 < t < 0.75]
+    stalled = [st for t, st in seen if 2.0 < t < 2.3]
+    after = [st for t, st in seen if t > 2.4 + 0.4 and "fps" in st]
+    assert before and all(" fps, latency " in st for st in before), before
+    assert stalled and all(st.startswith("no frame from the source for ") for st in stalled), stalled
+    assert after, seen[-5:]
+    fps = float(after[-1].split(" fps")[0])
+    assert 15 <= fps <= 45, after[-1]  # the sensor's 30 fps (this machine is shared: loosely)
+    assert session.error is None and session.source_done
+    ts = np.array([r.timestamp for r in session.recorded])
+    assert np.diff(ts).max() > 1.0 and len(ts) < n  # the gap's frames never came
+    res = session.result
+    assert res.frame_end - res.frame_start == round((ts[-1] - ts[0]) * 30)  # one key per 1/30 s, gap included

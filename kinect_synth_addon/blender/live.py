@@ -48,6 +48,8 @@ from .convert import pose_channels, resample_timed
 from .rig import bind_armature, object_at, prepare_pose_bones
 
 TIMER_INTERVAL = 1.0 / 120.0  # how often the consumer looks for a new pose
+RATE_WINDOW = 1.0  # the status line's fps: poses applied in the last second
+STALL_SECONDS = 1.0  # no pose applied for this long: the status line says the source sends nothing
 
 
 @dataclass
@@ -118,6 +120,7 @@ class LiveSession:
         self.synth_ms: deque = deque(maxlen=2000)
         self._latency: deque = deque(maxlen=60)
         self._applied_times: deque = deque(maxlen=120)
+        self._ready_at: float | None = None  # when the worker began reading frames
         self._last_tracked = 0
         self._thread: threading.Thread | None = None
         self._timer_registered = False
@@ -174,6 +177,7 @@ class LiveSession:
         try:
             if not self._prepare():
                 return  # stopped while preparing: nothing to read (finally closes what was opened)
+            self._ready_at = time.perf_counter()
             self.preparing = False
             self.prep_status = ""
             self.ready.set()
@@ -332,12 +336,15 @@ class LiveSession:
             return self.message
         if self.preparing:
             return f"preparing: {self.prep_status} (Stop or Esc cancels)"
-        fps = 0.0
-        if len(self._applied_times) > 1:
-            span = self._applied_times[-1] - self._applied_times[0]
-            fps = (len(self._applied_times) - 1) / span if span > 0 else 0.0
-        lat = float(np.mean(self._latency)) if self._latency else 0.0
         rec = f", rec {len(self.recorded)}" if self.record else ""
+        now = time.perf_counter()
+        applied = list(self._applied_times)
+        quiet = now - (applied[-1] if applied else self._ready_at or now)
+        if quiet >= STALL_SECONDS:  # a sensor that lost the performer or its cable: say so, not the old rate
+            return f"no frame from the source for {quiet:.0f} s{rec}"
+        recent = [t for t in applied if now - t <= RATE_WINDOW]
+        fps = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
+        lat = float(np.mean(self._latency)) if self._latency else 0.0
         return f"{fps:.0f} fps, latency {lat:.0f} ms, {self._last_tracked} joints{rec}"
 
     def stats(self) -> dict:
