@@ -702,7 +702,12 @@ def test_take_files_are_never_overwritten(addon, tmp_path, monkeypatch):
     from kinect_synth_addon.sources.recordings import load_recording
 
     bpy = addon
+    from kinect_synth_addon.sources.nite import NITE_LIB
+
     monkeypatch.setenv("KINECT_SYNTH_CACHE", str(tmp_path / "cache"))  # where a checkout's recordings go
+    (tmp_path / "nite").mkdir()
+    (tmp_path / "nite" / NITE_LIB).touch()  # a NiTE2 folder for Start's check (the test's sensor is a fake)
+    monkeypatch.setenv("NITE2_REDIST64", str(tmp_path / "nite"))
     s = bpy.context.scene.kinect_synth
     s.source_kind, s.record, s.action_name = "SENSOR", True, "shot"
     monkeypatch.setattr(operators.time, "strftime", lambda fmt, *a: "20261218-002400")  # one second
@@ -760,3 +765,26 @@ def test_the_status_line_says_when_the_sensor_sends_nothing(bpy, engine):
     assert np.diff(ts).max() > 1.0 and len(ts) < n  # the gap's frames never came
     res = session.result
     assert res.frame_end - res.frame_start == round((ts[-1] - ts[0]) * 30)  # one key per 1/30 s, gap included
+
+
+def test_live_from_depth_without_nite2_says_so_at_start(addon, tmp_path, monkeypatch):
+    """Depth (a sensor, or an .oni played as one) has no skeleton without NiTE2: Start says so and what to
+    do, before loading anything, instead of running a take whose frames have no joint tracked."""
+    from kinect_synth_addon.blender import live
+    from kinect_synth_addon.sources.oni import write_oni
+
+    bpy = addon
+    monkeypatch.delenv("NITE2_REDIST64", raising=False)
+    monkeypatch.delenv("NITE2_REDIST", raising=False)
+    s = bpy.context.scene.kinect_synth
+    s.db_sources = str(require_data("mocap", "cmu", "asfamc"))
+    s.source_kind = "SENSOR"
+    with pytest.raises(RuntimeError, match="NiTE2 skeleton tracking is not available: no usable libNiTE2"):
+        bpy.ops.ksynth.live_start()
+    assert live.current() is None
+    files = sorted(require_data("depth", "skeltrack").glob("depth-data-*"))[:3]
+    depth = np.stack([np.fromfile(f, dtype="<u2").reshape(480, 640) for f in files])
+    s.source_kind, s.source_path = "FILE", str(write_oni(tmp_path / "take.oni", depth, fov=(1.0145, 0.7898)))
+    with pytest.raises(RuntimeError, match="NiTE2 skeleton tracking is not available"):
+        bpy.ops.ksynth.live_start()
+    assert live.current() is None

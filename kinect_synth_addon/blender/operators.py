@@ -555,15 +555,18 @@ def live_source_factory(context, settings):
     p = get_prefs(context)
     redist = (p.openni_redist or None) if p else None
     nite = (p.nite_redist or None) if p else None
-    if settings.source_kind == "SENSOR":
-        from ..sources.openni_device import OpenNI2Source
-
-        return lambda: OpenNI2Source(redist=redist, nite=nite)
-    path = _source_file(settings)
+    sensor = settings.source_kind == "SENSOR"
+    path = None if sensor else _source_file(settings)
     realtime = bool(settings.realtime)
-    if path.suffix.lower() == ".oni":
+    if sensor or path.suffix.lower() == ".oni":
+        from ..sources.nite import find_nite2
         from ..sources.openni_device import OpenNI2Source
 
+        # depth has no skeleton without NiTE2: said at Start, not a take of untracked frames (the preference,
+        # else NITE2_REDIST64)
+        nite = find_nite2(nite)
+        if sensor:
+            return lambda: OpenNI2Source(redist=redist, nite=nite)
         return lambda: OpenNI2Source(file=path, redist=redist, nite=nite, stepping=not realtime)
     noise_cm = float(settings.noise_cm)
     return lambda: RecordingSource(pipeline.load_signal(path, noise_cm=noise_cm), realtime=realtime)
