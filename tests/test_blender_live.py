@@ -788,3 +788,40 @@ def test_live_from_depth_without_nite2_says_so_at_start(addon, tmp_path, monkeyp
     with pytest.raises(RuntimeError, match="NiTE2 skeleton tracking is not available"):
         bpy.ops.ksynth.live_start()
     assert live.current() is None
+
+
+def test_an_oni_played_live_keeps_only_its_last_frames(addon, tmp_path, monkeypatch):
+    """Live plays an .oni with Real Time off frame by frame (OpenNI2's stepping): the source keeps the last
+    frames only, as a live device does, not every depth image of the take (0.6 MB each at 640x480)."""
+    from kinect_synth_addon.blender import operators
+    from kinect_synth_addon.sources import openni_device as od
+    from kinect_synth_addon.sources.nite import NITE_LIB
+    from kinect_synth_addon.sources.oni import write_oni
+
+    try:
+        od.check_openni_package()
+        od.find_openni2()
+    except od.OpenNI2Error as e:
+        pytest.skip(str(e))
+    bpy = addon
+    (tmp_path / "nite").mkdir()
+    (tmp_path / "nite" / NITE_LIB).touch()  # passes Start's check; not loaded below (no NiTE2 here)
+    monkeypatch.setenv("NITE2_REDIST64", str(tmp_path / "nite"))
+    files = sorted(require_data("depth", "skeltrack").glob("depth-data-*"))
+    depth = np.stack([np.fromfile(f, dtype="<u2").reshape(480, 640) for f in files])
+    n = 100
+    oni = write_oni(tmp_path / "long.oni", depth[np.arange(n) % len(depth)], fov=(1.0145, 0.7898))
+    s = bpy.context.scene.kinect_synth
+    s.source_kind, s.source_path, s.realtime = "FILE", str(oni), False
+    src = operators.make_live_source(bpy.context, s)
+    assert src.stepping
+    src.nite = None  # depth only: the frames are what is kept
+    read = 0
+    with src:
+        t_end = time.perf_counter() + 60.0
+        while not src.finished and time.perf_counter() < t_end:  # as the live worker polls it
+            if src.read_latest() is not None:
+                read += 1
+            else:
+                time.sleep(0.001)
+    assert read == n and len(src.frames) <= 64

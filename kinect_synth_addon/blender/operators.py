@@ -567,7 +567,9 @@ def live_source_factory(context, settings):
         nite = find_nite2(nite)
         if sensor:
             return lambda: OpenNI2Source(redist=redist, nite=nite)
-        return lambda: OpenNI2Source(file=path, redist=redist, nite=nite, stepping=not realtime)
+        # the last frames only, as a device keeps them: stepping keeps every depth frame by default (for a
+        # bake), 0.6 MB each at 640x480, gigabytes over a long take that Live never looks at again
+        return lambda: OpenNI2Source(file=path, redist=redist, nite=nite, stepping=not realtime, keep_frames=64)
     noise_cm = float(settings.noise_cm)
     return lambda: RecordingSource(pipeline.load_signal(path, noise_cm=noise_cm), realtime=realtime)
 
