@@ -825,3 +825,28 @@ def test_an_oni_played_live_keeps_only_its_last_frames(addon, tmp_path, monkeypa
             else:
                 time.sleep(0.001)
     assert read == n and len(src.frames) <= 64
+
+
+def test_record_is_set_before_start_and_the_status_line_says_which(addon, engine):
+    """Record is read at Start (a take records all of it or none): while a session runs the panel greys the
+    toggle out, so nobody turns it on mid-take believing the rest is recorded (Stop would write nothing), and
+    the status line says when the session is not recording."""
+    from kinect_synth_addon.blender import live, panels, pipeline
+    from test_blender_panels import draw
+
+    bpy = addon
+    db, seq, _ = engine
+    s = bpy.context.scene.kinect_synth
+    s.record = False
+    assert draw(panels.KSYNTH_PT_live, bpy.context).props_enabled["record"] is True
+    session = live.begin(live.LiveSession(FakeSensor(seq, fps=30.0), pipeline.make_synthesizer(db, "six", "nn").step,
+                                          s.target, record=s.record, action_name="rehearsal"), use_timer=False)
+    while session.applied < 3 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    layout = draw(panels.KSYNTH_PT_live, bpy.context)
+    assert layout.props_enabled["record"] is False and "ksynth.live_stop" in layout.operators()
+    assert session.status().endswith(" joints, not recording"), session.status()
+    session.stop()
+    assert draw(panels.KSYNTH_PT_live, bpy.context).props_enabled["record"] is True
+    assert "rehearsal" not in bpy.data.actions

@@ -12,6 +12,7 @@ class Layout:
     def __init__(self, root=None, enabled=True):
         self._root = root or self
         self.items = [] if root is None else None
+        self.props_enabled = {} if root is None else None  # property name -> drawn enabled (not greyed out)
         self.enabled = enabled
         self.active = True
         self.use_property_split = self.use_property_decorate = False
@@ -27,6 +28,7 @@ class Layout:
 
     def prop(self, data, name, **kw):
         self._root.items.append(("prop", name, kw.get("text")))
+        self._root.props_enabled[name] = self.enabled
 
     def operator(self, idname, text=None, icon="NONE", **kw):
         self._root.items.append(("operator", idname, self.enabled))

@@ -336,7 +336,7 @@ class LiveSession:
             return self.message
         if self.preparing:
             return f"preparing: {self.prep_status} (Stop or Esc cancels)"
-        rec = f", rec {len(self.recorded)}" if self.record else ""
+        rec = f", rec {len(self.recorded)}" if self.record else ", not recording"
         now = time.perf_counter()
         applied = list(self._applied_times)
         quiet = now - (applied[-1] if applied else self._ready_at or now)

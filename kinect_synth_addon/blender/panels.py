@@ -109,7 +109,9 @@ class KSYNTH_PT_live(_Base, bpy.types.Panel):
             row.operator("ksynth.live_stop", icon="SNAP_FACE")
         else:
             row.operator("ksynth.live_start", icon="PLAY")
-        row.prop(s, "record", toggle=True, icon="REC")
+        sub = row.row(align=True)
+        sub.enabled = not running  # read at Start: a take records all of it or none (the status line says which)
+        sub.prop(s, "record", toggle=True, icon="REC")
         layout.prop(s, "realtime")
         layout.prop(s, "live_lag")
         target = s.target

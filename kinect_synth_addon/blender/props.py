@@ -90,7 +90,8 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
                               description="Place the take in world space instead of following the armature object")
     # -- Live
     record: BoolProperty(name="Record", default=True,
-                         description="Keep every synthesized frame; Stop writes the take as an Action")
+                         description="Keep every synthesized frame; Stop writes the take as an Action (set before "
+                                     "Start: a take records all of it or none)")
     realtime: BoolProperty(name="Real Time", default=True,
                            description="Files: play at their own pace (off: as fast as synthesis goes)")
     live_lag: IntProperty(name="Smoothing Lag", default=3, min=0, max=15,
