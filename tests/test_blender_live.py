@@ -850,3 +850,26 @@ def test_record_is_set_before_start_and_the_status_line_says_which(addon, engine
     session.stop()
     assert draw(panels.KSYNTH_PT_live, bpy.context).props_enabled["record"] is True
     assert "rehearsal" not in bpy.data.actions
+
+
+def test_the_scene_renamed_mid_take_still_times_the_take(addon, engine):
+    """Start holds its scene by address as it does the rig: renamed mid-take, its frame rate still times the
+    take's keys (before, the take was not written: the scene was looked up by its old name)."""
+    from kinect_synth_addon.blender import live, pipeline, prefs
+
+    bpy = addon
+    db, _, _ = engine
+    scene = bpy.context.scene
+    scene.render.fps = 60
+    s = _live_settings(bpy, require_data("mocap", "cmu", "asfamc"), require_data("mocap", "cmu", "asfamc", "35_01.amc"),
+                       action="scene_take")
+    pipeline.keep_database(db, prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context))
+    assert bpy.ops.ksynth.live_start() == {"FINISHED"}
+    session = live.current()
+    assert session.wait_ready(30.0) and session.error is None
+    scene.name = "Shot 010"
+    _drive(session)
+    assert session.error is None and "take 'scene_take'" in session.message, session.message
+    ts = np.array([r.timestamp for r in session.recorded])
+    res = session.result
+    assert res.frame_end - res.frame_start == int(np.floor((ts[-1] - ts[0]) * 60 + 1e-6))  # 60 keys a second

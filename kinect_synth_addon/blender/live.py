@@ -65,7 +65,7 @@ class LiveSession:
     """One take: source -> worker thread (synthesis) -> main-thread consumer -> armature (+ recorded take)."""
 
     def __init__(self, source, step, target, record: bool = True, action_name: str = "KinectSynthLive",
-                 frame_start: int = 1, fps: float | None = None, world_space: bool = False, scene_name: str | None = None,
+                 frame_start: int = 1, fps: float | None = None, world_space: bool = False, scene=None,
                  raw_path=None, prepare=None):
         self.source = source
         self.step = step  # frame -> object with root_pos, rotvecs (core.synthesis.Pose)
@@ -80,7 +80,7 @@ class LiveSession:
             target = obj
         self.target_name = target.name
         self.target_pointer = target.as_pointer()
-        self.scene_name = scene_name
+        self.scene_pointer = scene.as_pointer() if scene is not None else None  # its fps, read at Stop
         self.record = record
         self.action_name = action_name
         self.frame_start = frame_start
@@ -440,7 +440,8 @@ class LiveSession:
         ts = np.array([r.timestamp for r in rec])
         root = np.stack([r.root_pos for r in rec])
         rv = np.stack([r.rotvecs for r in rec])
-        scene = bpy.data.scenes.get(self.scene_name) if self.scene_name else bpy.context.scene
+        scene = object_at(self.scene_pointer, bpy.data.scenes) if self.scene_pointer is not None else None
+        scene = scene or bpy.context.scene  # renamed, it is found; removed, the take still gets the scene shown
         fps = self.fps or (scene.render.fps / scene.render.fps_base)
         root, rv = resample_timed(ts, root, rv, fps)
         return bake_poses(self._target(), root, rv, self.action_name, self.frame_start, binding=self.binding,

@@ -467,7 +467,7 @@ def bake_finish_steps(req: dict, motion):
     obj = object_at(req["target"])
     if obj is None:
         raise KinectSynthError(f"the target armature {req['target_name']!r} was removed during the bake")
-    _check_in_scene(obj, next((sc for sc in bpy.data.scenes if sc.as_pointer() == req["scene"]), None))
+    _check_in_scene(obj, object_at(req["scene"], bpy.data.scenes))
     return (yield from bake_take_steps(obj, motion, req["action_name"], req["frame_start"], fps=req["fps"],
                                        world_space=req["world_space"], bone_map=req["bone_map"],
                                        foot_lock=req["foot_lock"], root_motion=req["root_motion"], onto=req["onto"]))
@@ -630,7 +630,7 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         if s.record and s.source_kind == "SENSOR":  # a file source is its own recording
             raw = recordings_path(context) / f"{bpy.path.clean_name(name)}_{time.strftime('%Y%m%d-%H%M%S')}.csv"
         return live.LiveSession(None, None, obj, record=s.record, action_name=name,
-                                frame_start=s.frame_start, world_space=s.world_space, scene_name=context.scene.name,
+                                frame_start=s.frame_start, world_space=s.world_space, scene=context.scene,
                                 raw_path=raw, prepare=prepare)
 
     def execute(self, context):  # no window: drive the consumer from bpy.app.timers

@@ -165,12 +165,13 @@ def _build_body(arm_obj, heads, tails, collection):
     return body
 
 
-def object_at(pointer):
-    """The object at address ``pointer`` (``obj.as_pointer()``), or None once it is removed.  Work that outlives
-    one call (a live take, a panel bake) holds its armature this way, never by name: a rename keeps the
-    address (so does an undo step), and another object that takes the name, or a linked one of the same name,
-    is never mistaken for it."""
-    return next((o for o in bpy.data.objects if o.as_pointer() == pointer), None)
+def object_at(pointer, ids=None):
+    """The object (or, with ``ids``, the data-block of that collection, e.g. ``bpy.data.scenes``) at address
+    ``pointer`` (``as_pointer()``), or None once it is removed.  Work that outlives one call (a live take, a
+    panel bake) holds its armature and scene this way, never by name: a rename keeps the address (so does an
+    undo step), and another one that takes the name, or a linked one of the same name, is never mistaken for
+    it."""
+    return next((o for o in (bpy.data.objects if ids is None else ids) if o.as_pointer() == pointer), None)
 
 
 def bind_armature(obj) -> RigBinding:
