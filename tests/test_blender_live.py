@@ -873,3 +873,29 @@ def test_the_scene_renamed_mid_take_still_times_the_take(addon, engine):
     ts = np.array([r.timestamp for r in session.recorded])
     res = session.result
     assert res.frame_end - res.frame_start == int(np.floor((ts[-1] - ts[0]) * 60 + 1e-6))  # 60 keys a second
+
+
+def test_a_frame_change_does_not_replace_the_live_pose_with_the_rigs_action(addon, engine):
+    """From the second take on the rig has an Action (the last take): a frame change (the timeline playing or
+    scrubbed during the take) evaluates it over the live pose; the session shows its live pose again at once,
+    so the rig does not flicker back to the old take between two sensor frames."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.blender.bake import bake_poses
+
+    bpy = addon
+    db, seq, _ = engine
+    rig = bpy.context.scene.kinect_synth.target
+    bake_poses(rig, np.zeros((20, 3)), np.zeros((20, 29, 3)), "last_take")  # the rest pose, keyed
+    session = live.begin(live.LiveSession(FakeSensor(seq, fps=30.0), pipeline.make_synthesizer(db, "six", "nn").step,
+                                          rig, action_name="second_take"), use_timer=False)
+    while session.applied < 3 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    shown = np.array([b.rotation_quaternion for b in rig.pose.bones])
+    assert np.abs(shown[:, 0]).min() < 0.999  # a live pose, not the rest pose
+    for frame in (5, 6, 7):  # playback, with no new sensor pose in between
+        bpy.context.scene.frame_set(frame)
+        np.testing.assert_allclose(np.array([b.rotation_quaternion for b in rig.pose.bones]), shown, atol=1e-6)
+    session.stop()
+    bpy.context.scene.frame_set(3)  # the take over, the rig plays its (new) Action again
+    assert rig.animation_data.action.name == "second_take"

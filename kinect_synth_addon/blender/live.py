@@ -101,6 +101,7 @@ class LiveSession:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._mailbox: LivePose | None = None
+        self._shown: LivePose | None = None  # the pose the rig shows now (main thread)
         self._received: dict = {}  # frame timestamp -> when the worker read it
         self.recorded: list[LivePose] = []
         self.produced = 0
@@ -288,6 +289,7 @@ class LiveSession:
             except KinectSynthError as e:
                 self.error = self.error or str(e)
             else:
+                self._shown = item
                 now = time.perf_counter()
                 self.main_ms.append((now - t0) * 1000.0)
                 self._latency.append((now - item.received) * 1000.0)
@@ -299,6 +301,15 @@ class LiveSession:
             return None
         self._redraw()
         return TIMER_INTERVAL
+
+    def reapply(self):
+        """A frame change (the timeline playing, a scrub) evaluated the rig's Action (the last take) over the
+        live pose: show the live pose again, at once (main thread: the frame_change_post handler)."""
+        if self._shown is not None and not self.finished:
+            try:
+                self._apply(self._shown)
+            except KinectSynthError:
+                pass  # the rig is gone or changed: the next tick ends the take and says so
 
     def _thread_alive(self):
         return self._thread is not None and (self._thread.is_alive() or self._mailbox is not None)
@@ -548,12 +559,26 @@ def _on_load_pre(*_args):
     BAKE_JOB.cancel.set()
 
 
+@persistent
+def _on_frame_change(*_args):
+    s = _SESSION
+    if s is not None and not bpy.app.is_job_running("RENDER"):  # a render's frames may change in its own thread
+        s.reapply()
+
+
+_HANDLERS = (("load_pre", _on_load_pre), ("frame_change_post", _on_frame_change))
+
+
 def register():
-    if _on_load_pre not in bpy.app.handlers.load_pre:
-        bpy.app.handlers.load_pre.append(_on_load_pre)
+    for kind, fn in _HANDLERS:
+        handlers = getattr(bpy.app.handlers, kind)
+        if fn not in handlers:
+            handlers.append(fn)
 
 
 def unregister():
     end()  # the add-on is disabled mid-take: the scene is still there, keep the take
-    if _on_load_pre in bpy.app.handlers.load_pre:
-        bpy.app.handlers.load_pre.remove(_on_load_pre)
+    for kind, fn in _HANDLERS:
+        handlers = getattr(bpy.app.handlers, kind)
+        if fn in handlers:
+            handlers.remove(fn)
