@@ -899,3 +899,31 @@ def test_a_frame_change_does_not_replace_the_live_pose_with_the_rigs_action(addo
     session.stop()
     bpy.context.scene.frame_set(3)  # the take over, the rig plays its (new) Action again
     assert rig.animation_data.action.name == "second_take"
+
+
+def test_frames_that_come_during_the_calibration_are_not_lost(bpy, engine, tmp_path):
+    """The performer's calibration pauses the live worker (here about half a second, a second or more on the
+    default database) while a real-time source goes on: those frames are caught up on, so the take has no
+    hole (its keys slerped across it) and the take file has every sensor frame."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.sources.base import RecordingSource
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    db, _, _ = engine
+    obj = _new_scene(bpy)
+    sig = pipeline.load_signal(require_data("kinect", "utkinect", "joints_s01_e01.txt"))  # 30 fps, real Kinect
+    n = 150
+    sig = sig.__class__(sig.timestamps[:n], sig.positions[:n], sig.confidence[:n], sig.joint_names, sig.source,
+                        sig.fps)
+    raw = tmp_path / "calibrated.csv"
+    session = live.begin(live.LiveSession(RecordingSource(sig, realtime=True),
+                                          pipeline.make_live_step(db, "auto", "local", calibrate_frames=30, lag=3),
+                                          obj, action_name="calibrated", raw_path=raw), use_timer=True)
+    _drive(session)
+    assert session.error is None and session.source_done
+    assert max(session.synth_ms) > 150  # the calibration held the worker for many frames' time
+    ts = np.array([r.timestamp for r in session.recorded])
+    assert len(ts) == n and np.diff(ts).max() < 1.5 / 30
+    kept = load_recording(raw)
+    assert len(kept) == n and np.diff(kept.timestamps).max() < 1.5 / 30
+    assert session.result.frame_end - session.result.frame_start == n - 1

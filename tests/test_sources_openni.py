@@ -218,6 +218,24 @@ def test_dummy_live_frames_reach_consumer(native):
     assert src.returncode == 0 and src.worker_stats["frames"] >= len(got)
 
 
+def test_dummy_live_read_new_catches_up_on_a_busy_second(native):
+    """A consumer busy for a second (the live worker calibrating the performer): read_new gives every frame
+    the device sent meanwhile, oldest first, where read_latest gives only the newest."""
+    with OpenNI2Source(uri="Dummy") as src:
+        t0 = time.monotonic()
+        while not src.read_new() and time.monotonic() - t0 < 5.0:  # the stream is running
+            time.sleep(0.005)
+        time.sleep(1.0)
+        t = time.monotonic()
+        got = src.read_new()
+        assert time.monotonic() - t < 0.25  # never blocks
+        assert 20 <= len(got) <= 40  # the Dummy's 30 fps, none dropped
+        ts = [f.timestamp for f in got]
+        assert all(0.02 < b - a < 0.05 for a, b in zip(ts, ts[1:]))
+        time.sleep(0.5)
+        assert src.read_latest() is not None and src.read_new() == []  # read_latest takes the newest, drops the rest
+
+
 def test_start_stop_twenty_times_leaks_nothing(native):
     for k in range(20):
         t = time.monotonic()

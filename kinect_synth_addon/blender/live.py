@@ -8,7 +8,10 @@
   then it opens the source (a device may take a while to answer); meanwhile
   the session is *preparing* (:attr:`LiveSession.preparing`, its status says
   what it waits for) and Stop or Esc cancels it, leaving nothing behind;
-* then the worker polls ``source.read_latest()``,
+* then the worker polls ``source.read_new()`` (every frame since the last
+  poll: one, or the second's worth that came while the worker calibrated the
+  performer, caught up on when synthesis is fast enough, else only the newest
+  is synthesized), writes them all to the take file when there is one,
   runs the synthesizer's ``step`` on each new frame, puts the result in a
   one-slot mailbox (a newer pose replaces an older one that was never shown:
   stale frames are dropped, the viewport never lags behind) and, when
@@ -182,21 +185,29 @@ class LiveSession:
             self.preparing = False
             self.prep_status = ""
             self.ready.set()
+            read_new = getattr(self.source, "read_new", None)  # a duck-typed source may have read_latest only
             while not self._stop.is_set():
-                frame = self.source.read_latest()
-                if frame is None:
+                if read_new is not None:
+                    frames = read_new()
+                else:
+                    frames = [f for f in (self.source.read_latest(),) if f is not None]
+                if not frames:
                     if self.source.finished:
                         self.source_done = True
                         break
                     time.sleep(0.001)
                     continue
-                received = time.perf_counter()
-                self._write_raw(frame)
-                self._received[float(frame.timestamp)] = received
-                pose = self.step(frame)
-                self.synth_ms.append((time.perf_counter() - received) * 1000.0)
-                if pose is not None:  # None: a smoothing step holding the frame back
-                    self._post(pose, frame, received)
+                for frame in frames:  # every sensor frame goes to the take file, even those not synthesized
+                    self._write_raw(frame)
+                if len(frames) > 1 and not self._keeps_up(frames):
+                    frames = frames[-1:]  # synthesis is slower than the sensor: the newest only, latency stays low
+                for frame in frames:  # several: the ones that came while the worker was busy (the calibration)
+                    received = time.perf_counter()
+                    self._received[float(frame.timestamp)] = received
+                    pose = self.step(frame)
+                    self.synth_ms.append((time.perf_counter() - received) * 1000.0)
+                    if pose is not None:  # None: a smoothing step holding the frame back
+                        self._post(pose, frame, received)
         except Exception as e:  # the worker must never die silently
             if self.preparing and self._stop.is_set():
                 pass  # the preparation's own "cancelled" error: the user stopped it, nothing failed
@@ -216,6 +227,16 @@ class LiveSession:
                 self.error = self.error or f"closing the source: {e}"
             self._close_raw()
             self.ready.set()
+
+    def _keeps_up(self, frames) -> bool:
+        """True when synthesis (its usual frame: the median, not a calibration's pause) takes under half the
+        sensor's frame time, so the frames that came meanwhile can be caught up on without falling behind."""
+        if len(self.synth_ms) < 5:
+            return True
+        recent = list(self.synth_ms)[-30:]
+        span = float(frames[-1].timestamp) - float(frames[0].timestamp)
+        period = span / (len(frames) - 1) if span > 0 else 1.0 / (getattr(self.source, "fps", None) or 30.0)
+        return float(np.median(recent)) / 1000.0 < 0.5 * period
 
     def _write_raw(self, frame):
         """The sensor frame into the take file (worker thread); a failing disk ends the file, not the take."""

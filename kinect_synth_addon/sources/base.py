@@ -76,6 +76,14 @@ class Source:
             raise SourceError(f"{self.name}: read_latest() called on a source that is not open")
         return self._read_latest()
 
+    def read_new(self) -> list:
+        """Every frame not returned yet, oldest first, as far as the source keeps them (a device: the last
+        seconds' worth; by default only the newest); ``[]`` when there is nothing new; never blocks.  For a
+        consumer that was busy for a while (the live worker calibrating the performer) and catches up."""
+        if not self._is_open:
+            raise SourceError(f"{self.name}: read_new() called on a source that is not open")
+        return self._read_new()
+
     def close(self) -> None:
         if self._is_open:
             try:
@@ -101,6 +109,10 @@ class Source:
 
     def _read_latest(self) -> Optional[SkeletonFrame]:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def _read_new(self) -> list:
+        f = self._read_latest()
+        return [] if f is None else [f]
 
     def _close(self) -> None:
         pass
@@ -165,6 +177,14 @@ class RecordingSource(Source):
         f = self.seq.frame(i)
         f.timestamp = timestamp
         return f
+
+    def _read_new(self) -> list:
+        """Realtime (and not looping): every frame whose time has come since the last call, not just the newest."""
+        first = self._next
+        f = self._read_latest()
+        if f is None or not self.realtime or self.loop:
+            return [] if f is None else [f]
+        return [self._make(i, float(self.seq.timestamps[0]) + float(self._rel[i])) for i in range(first, self._next)]
 
     def _read_latest(self) -> Optional[SkeletonFrame]:
         n = len(self.seq)

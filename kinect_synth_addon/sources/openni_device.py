@@ -93,6 +93,8 @@ else:
     SYSTEM_DIRS = ("/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/lib", "/usr/local/lib",
                    "/lib/x86_64-linux-gnu", "/lib", "/lib64")
 
+LIVE_BACKLOG = 96  # live frames kept until read: about 3 s at 30 fps (0.6 MB each at 640x480)
+
 INSTALL_HINT = (
     "Install OpenNI2 (Debian/Ubuntu: `sudo apt-get install libopenni2-0`; Windows/macOS: the OpenNI2 SDK or your "
     "sensor vendor's OpenNI2 redist) and point the add-on preference 'OpenNI2 redist folder' at the folder that "
@@ -233,7 +235,8 @@ class OpenNI2Source(Source):
         self._stderr = None
         self._lock = threading.Lock()
         self._control: queue.Queue = queue.Queue()
-        self._inbox: collections.deque = collections.deque(maxlen=None if self.stepping else 8)
+        # live: the frames not read yet, up to about 3 s (read_new catches up on them; read_latest takes the newest)
+        self._inbox: collections.deque = collections.deque(maxlen=None if self.stepping else LIVE_BACKLOG)
         self._last_msg = 0.0
         self._pipe_closed = False
         self._failed: Optional[OpenNI2Error] = None
@@ -410,6 +413,20 @@ class OpenNI2Source(Source):
             err.frames = list(self.frames)
             self._failed = err
             self._shutdown(graceful=False)
+
+    def _read_new(self) -> list:
+        if self.stepping:
+            f = self._read_latest()
+            return [] if f is None else [f]
+        out = []
+        while self._inbox:
+            f = self._make_frame(self._inbox.popleft())
+            self.frames.append(f)
+            self.delivered += 1
+            out.append(f)
+        if not out:
+            self._check_worker()
+        return out
 
     def _read_latest(self) -> Optional[SkeletonFrame]:
         if self.stepping:
