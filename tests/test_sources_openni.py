@@ -236,6 +236,19 @@ def test_dummy_live_read_new_catches_up_on_a_busy_second(native):
         assert src.read_latest() is not None and src.read_new() == []  # read_latest takes the newest, drops the rest
 
 
+def test_a_recording_played_in_real_time_ends(native, fixtures):
+    """An .oni played at its own pace (live mode, as Live's Real Time plays it) ends after its last frame, as
+    stepping does: the source is finished, so a live take of it ends by itself."""
+    with OpenNI2Source(file=fixtures["16zT"], stepping=False) as src:
+        assert not src.stepping
+        got, t0 = 0, time.monotonic()
+        while not src.finished and time.monotonic() - t0 < 10.0:
+            got += len(src.read_new())
+            time.sleep(0.005)
+        assert src.finished and 0 < got <= 12
+        assert src.read_new() == [] and src.read_latest() is None
+
+
 def test_start_stop_twenty_times_leaks_nothing(native):
     for k in range(20):
         t = time.monotonic()

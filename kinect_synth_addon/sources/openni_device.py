@@ -475,7 +475,8 @@ class OpenNI2Source(Source):
 
     @property
     def finished(self) -> bool:
-        return self.stepping and self._eof and not self._inbox
+        """A recording played to its end (stepping or at its own pace); a device never finishes."""
+        return self._eof and not self._inbox
 
     def restart(self) -> None:
         """Start the recording again (reopens the file: OpenNI2's seek is broken)."""
@@ -741,7 +742,7 @@ class _Worker:  # pragma: no cover - child process
         if is_file and cfg["stepping"]:
             self.loop_stepping(nframes)
         else:
-            self.loop_live()
+            self.loop_live(nframes)
 
     def _hooks(self):
         t = self.test
@@ -776,7 +777,9 @@ class _Worker:  # pragma: no cover - child process
         self.count += 1
         return msg
 
-    def loop_live(self):
+    def loop_live(self, nframes=None):
+        """Frames as they come; a recording (``nframes``) says "eof" after its last one (repeat is off)."""
+        ended = False
         while True:
             try:
                 cmd = self.cmds.get_nowait()
@@ -788,6 +791,9 @@ class _Worker:  # pragma: no cover - child process
             msg = self.grab(0.1)
             if msg is not None:
                 self.send(("frame", msg))
+                if nframes is not None and not ended and max(self.count, msg["frame_id"]) >= nframes:
+                    self.send(("eof",))
+                    ended = True
             else:
                 self.heartbeat()
 
