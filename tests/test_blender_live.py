@@ -473,6 +473,8 @@ def test_start_returns_while_the_worker_loads_the_database(addon, small_db, monk
     assert session.preparing and session.applied == 0 and session.source is None
     assert pipeline.loaded_database(prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context)) is None
     assert not bpy.ops.ksynth.live_start.poll()  # one session at a time, preparing or not
+    with pytest.raises(RuntimeError, match="live capture is already running: stop it first"):  # a script's
+        bpy.ops.ksynth.live_start()
 
     loader.release.set()
     t_end = time.perf_counter() + 60.0

@@ -541,6 +541,7 @@ def push_undo(message: str) -> bool:
 # ---------------------------------------------------------------------- the one session of the UI
 _SESSION: LiveSession | None = None
 _LAST_MESSAGE = [""]
+ALREADY_RUNNING = "live capture is already running: stop it first"
 
 
 def current() -> LiveSession | None:
@@ -554,7 +555,7 @@ def last_message() -> str:
 def begin(session: LiveSession, use_timer: bool = True) -> LiveSession:
     global _SESSION
     if _SESSION is not None and not _SESSION.finished:
-        raise KinectSynthError("live capture is already running: stop it first")
+        raise KinectSynthError(ALREADY_RUNNING)
     session.start()
     _SESSION = session
     _LAST_MESSAGE[0] = ""

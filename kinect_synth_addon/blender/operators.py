@@ -612,7 +612,10 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         s = live.current()
-        return s is None or s.finished
+        if s is None or s.finished:
+            return True
+        cls.poll_message_set(live.ALREADY_RUNNING)  # a script's second Start: the reason, not "context is incorrect"
+        return False
 
     def _session(self, context):
         """The session, everything from bpy read here (main thread); its worker loads the database, builds the
