@@ -929,3 +929,28 @@ def test_frames_that_come_during_the_calibration_are_not_lost(bpy, engine, tmp_p
     kept = load_recording(raw)
     assert len(kept) == n and np.diff(kept.timestamps).max() < 1.5 / 30
     assert session.result.frame_end - session.result.frame_start == n - 1
+
+
+def test_a_rehearsal_leaves_an_euler_rig_as_it_was(bpy, engine):
+    """Live keys quaternions, so Start puts the rig's bones in quaternion mode; a take that writes no Action
+    (Record off: a rehearsal) gives the bones their own rotation modes back, so the rig's Euler Action (a CMU
+    BVH import's) plays again as before."""
+    from kinect_synth_addon.blender import live, pipeline
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    for b in obj.pose.bones:
+        b.rotation_mode = "ZXY"
+    arm = obj.pose.bones["lhumerus"]
+    arm.rotation_euler = (0.4, 0.2, -0.3)
+    arm.keyframe_insert("rotation_euler", frame=1)
+    session = live.begin(live.LiveSession(FakeSensor(seq, fps=30.0), pipeline.make_synthesizer(db, "six", "nn").step,
+                                          obj, record=False), use_timer=False)
+    while session.applied < 3 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    assert arm.rotation_mode == "QUATERNION"  # what the live pose is written in
+    session.stop()
+    assert session.result is None and {b.rotation_mode for b in obj.pose.bones} == {"ZXY"}
+    bpy.context.scene.frame_set(1)
+    np.testing.assert_allclose(tuple(arm.rotation_euler), (0.4, 0.2, -0.3), atol=1e-6)

@@ -96,6 +96,8 @@ class LiveSession:
 
         obj = self._target()
         self.binding = check_target(obj)
+        # the bones' own rotation modes, given back when the take writes no Action (a rehearsal, a cancel)
+        self._modes = {n: obj.pose.bones[n].rotation_mode for n in self.binding.bone_names}
         prepare_pose_bones(obj, self.binding)
         names = list(obj.pose.bones.keys())
         self._order = np.array([names.index(n) for n in self.binding.bone_names])
@@ -446,6 +448,8 @@ class LiveSession:
             parts.append(f"{type(e).__name__}: {e}")
             self.error = self.error or parts[-1]
         finally:
+            if self.result is None:
+                self._restore_modes()
             parts.extend(self._raw_note())
             self.message = "; ".join(parts) or "stopped"
             global _SESSION
@@ -457,6 +461,17 @@ class LiveSession:
             except Exception:  # no window manager (quitting): nothing to redraw
                 pass
         return self.result
+
+    def _restore_modes(self):
+        """No Action written: the bones get their rotation modes back (Start set quaternions), so an Euler rig's
+        own Action (a BVH import's) plays as before."""
+        try:
+            bones = self._target().pose.bones
+            for n, mode in self._modes.items():
+                if n in bones and bones[n].rotation_mode != mode:
+                    bones[n].rotation_mode = mode
+        except (KinectSynthError, ReferenceError):
+            pass  # the rig is gone: nothing to give back
 
     def _raw_note(self):
         if self.raw_path is None or not self.raw_frames:
