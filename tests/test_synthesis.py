@@ -299,6 +299,30 @@ def test_live_puts_a_sensor_take_on_the_floor(db, clip):
     assert fits["levelled"] < 0.5 * fits["raw"]
 
 
+def test_live_calibration_waits_for_the_performer(db, clip):
+    """A live sensor sends frames before it tracks anyone (NiTE finds the performer a few seconds after Start):
+    frames with no joint tracked teach nothing, so the calibration and the floor wait for frames that do; the
+    result is the same as for a take that starts with the performer in view.  (Before, the first 30 frames
+    were the empty ones: no performer calibrated and the floor frozen at 0 for the whole take.)"""
+    from kinect_synth_addon.core.synthesis import CalibratingSynthesizer
+
+    seq = control_signal_from_motion(clip, fps=None)
+    low = seq.__class__(seq.timestamps, seq.positions - np.array([0.0, 0.0, 1.1]), seq.confidence,
+                        seq.joint_names)
+    lead = 60  # two seconds of nobody in view
+    dt = 1.0 / seq.fps
+    empty = seq.__class__(seq.timestamps[0] - dt * np.arange(lead, 0, -1), np.full((lead,) + seq.positions.shape[1:],
+                          np.nan), np.zeros((lead,) + seq.confidence.shape[1:]), seq.joint_names)
+    cals = []
+    for frames in (low.frames(), [*empty.frames(), *low.frames()]):
+        live = CalibratingSynthesizer(Synthesizer(db, graph=None), frames=30, markers=False)
+        poses = [live.step(f) for f in frames]
+        assert live.calibrated and live.performer is not None and all(np.isfinite(p.rotvecs).all() for p in poses)
+        cals.append(live)
+    assert abs(cals[1].floor_offset - 1.1) < 0.06 and cals[1].floor_offset == cals[0].floor_offset
+    assert cals[1].performer.height() == pytest.approx(cals[0].performer.height(), abs=1e-9)
+
+
 def _twist_swings(motion):
     """Mean turn of the forearms' twist (the wrist joints: the sensor sees no roll) per frame, degrees."""
     from kinect_synth_addon.core.naming import JOINT_INDEX

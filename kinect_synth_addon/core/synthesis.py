@@ -1255,7 +1255,8 @@ def _rigid2d(F, target, conf):
 
 
 class CalibratingSynthesizer:
-    """For live use: the first ``frames`` frames are synthesized with the database's
+    """For live use: the first ``frames`` frames (those with a joint tracked: a sensor's
+    frames before it finds the performer do not count) are synthesized with the database's
     reference proportions and kept; then the performer is calibrated from them
     (proportions and, with ``markers``, virtual markers), the synthesizer switches to
     the calibrated skeleton and carries on.  With ``floor``, every frame is raised onto
@@ -1274,7 +1275,9 @@ class CalibratingSynthesizer:
         self.floor_offset = 0.0
 
     def step(self, frame: SkeletonFrame) -> Pose:
-        if not self.calibrated:
+        # a frame with no joint tracked (a sensor that has not found the performer yet) teaches nothing: the
+        # calibration and the floor wait for ``frames`` frames that show them
+        if not self.calibrated and np.any(np.asarray(frame.confidence) > 0):
             self.buffer.append(SkeletonFrame(frame.timestamp, np.array(frame.positions, dtype=np.float64),
                                              np.array(frame.confidence, dtype=np.float64), frame.frame_index,
                                              frame.user_id, tuple(frame.joint_names)))
