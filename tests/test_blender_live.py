@@ -768,6 +768,26 @@ def test_the_status_line_says_when_the_sensor_sends_nothing(bpy, engine):
     res = session.result
     assert res.frame_end - res.frame_start == round((ts[-1] - ts[0]) * 30)  # one key per 1/30 s, gap included
 
+    # the worker busy in one long step (the performer's calibration, a second or so) is not a silent sensor
+    step = pipeline.make_synthesizer(db, "six", "nn").step
+
+    def calibrating(frame, n=[0]):
+        n[0] += 1
+        if n[0] == 10:
+            time.sleep(1.6)
+        return step(frame)
+
+    src = FakeSensor(seq.__class__(seq.timestamps[:60], seq.positions[:60], seq.confidence[:60], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0)
+    session = live.begin(live.LiveSession(src, calibrating, obj, action_name="calibrating"), use_timer=False)
+    t0, seen = time.perf_counter(), []
+    while not session.finished and time.perf_counter() - t0 < 30.0:
+        session.tick()
+        seen.append(session.status())
+        time.sleep(1 / 120)
+    assert any(st.startswith("calibrating the performer (1 s)") for st in seen)
+    assert not any(st.startswith("no frame") for st in seen) and session.error is None
+
 
 def test_live_from_depth_without_nite2_says_so_at_start(addon, tmp_path, monkeypatch):
     """Depth (a sensor, or an .oni played as one) has no skeleton without NiTE2: Start says so and what to

@@ -52,7 +52,7 @@ from .rig import bind_armature, object_at, prepare_pose_bones
 
 TIMER_INTERVAL = 1.0 / 120.0  # how often the consumer looks for a new pose
 RATE_WINDOW = 1.0  # the status line's fps: poses applied in the last second
-STALL_SECONDS = 1.0  # no pose applied for this long: the status line says the source sends nothing
+STALL_SECONDS = 1.0  # the worker read no frame for this long: the status line says the source sends nothing
 
 
 @dataclass
@@ -126,7 +126,8 @@ class LiveSession:
         self.synth_ms: deque = deque(maxlen=2000)
         self._latency: deque = deque(maxlen=60)
         self._applied_times: deque = deque(maxlen=120)
-        self._ready_at: float | None = None  # when the worker began reading frames
+        self._last_active: float | None = None  # when the worker last read a frame or ended a step
+        self._stepping_since: float | None = None  # when the worker's step now running began
         self._last_tracked = 0
         self._thread: threading.Thread | None = None
         self._timer_registered = False
@@ -183,7 +184,7 @@ class LiveSession:
         try:
             if not self._prepare():
                 return  # stopped while preparing: nothing to read (finally closes what was opened)
-            self._ready_at = time.perf_counter()
+            self._last_active = time.perf_counter()
             self.preparing = False
             self.prep_status = ""
             self.ready.set()
@@ -199,14 +200,16 @@ class LiveSession:
                         break
                     time.sleep(0.001)
                     continue
+                self._last_active = time.perf_counter()
                 for frame in frames:  # every sensor frame goes to the take file, even those not synthesized
                     self._write_raw(frame)
                 if len(frames) > 1 and not self._keeps_up(frames):
                     frames = frames[-1:]  # synthesis is slower than the sensor: the newest only, latency stays low
                 for frame in frames:  # several: the ones that came while the worker was busy (the calibration)
-                    received = time.perf_counter()
+                    received = self._stepping_since = time.perf_counter()
                     self._received[float(frame.timestamp)] = received
                     pose = self.step(frame)
+                    self._stepping_since, self._last_active = None, time.perf_counter()
                     self.synth_ms.append((time.perf_counter() - received) * 1000.0)
                     if pose is not None:  # None: a smoothing step holding the frame back
                         self._post(pose, frame, received)
@@ -373,7 +376,10 @@ class LiveSession:
         rec = f", rec {len(self.recorded)}" if self.record else ", not recording"
         now = time.perf_counter()
         applied = list(self._applied_times)
-        quiet = now - (applied[-1] if applied else self._ready_at or now)
+        quiet = now - (self._last_active or now)  # since the worker last read a frame or finished a step
+        busy = self._stepping_since
+        if busy is not None and now - busy >= STALL_SECONDS:  # one step that long: the performer's calibration
+            return f"calibrating the performer ({now - busy:.0f} s){rec}"
         if quiet >= STALL_SECONDS:  # a sensor that lost the performer or its cable: say so, not the old rate
             return f"no frame from the source for {quiet:.0f} s{rec}"
         recent = [t for t in applied if now - t <= RATE_WINDOW]
