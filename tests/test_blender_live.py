@@ -23,9 +23,10 @@ class FakeSensor(Source):
 
     name = "fake sensor"
 
-    def __init__(self, seq, fps=30.0, fail_at=None, speed=1.0):
+    def __init__(self, seq, fps=30.0, fail_at=None, speed=1.0, gap=None):
         super().__init__()
         self.seq, self.fps, self.fail_at, self.speed = seq, fps, fail_at, speed
+        self.gap = gap  # (start, seconds): the sensor sends nothing then, and those frames never come
         self.i = 0
         self.closed = False
 
@@ -37,7 +38,13 @@ class FakeSensor(Source):
         return self.i >= len(self.seq)
 
     def _read_latest(self):
-        due = int((time.perf_counter() - self.t0) * self.fps * self.speed)
+        t = (time.perf_counter() - self.t0) * self.speed
+        due = int(t * self.fps)
+        if self.gap is not None:
+            if self.gap[0] <= t < self.gap[0] + self.gap[1]:
+                return None
+            if t >= self.gap[0] + self.gap[1]:
+                self.i = max(self.i, due)
         if self.i >= len(self.seq) or due < self.i:
             return None
         if self.fail_at is not None and self.i >= self.fail_at:
@@ -466,6 +473,8 @@ def test_start_returns_while_the_worker_loads_the_database(addon, small_db, monk
     assert session.preparing and session.applied == 0 and session.source is None
     assert pipeline.loaded_database(prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context)) is None
     assert not bpy.ops.ksynth.live_start.poll()  # one session at a time, preparing or not
+    with pytest.raises(RuntimeError, match="live capture is already running: stop it first"):  # a script's
+        bpy.ops.ksynth.live_start()
 
     loader.release.set()
     t_end = time.perf_counter() + 60.0
@@ -609,3 +618,359 @@ def test_start_waits_for_a_database_build_in_progress(addon, small_db, monkeypat
     assert session.wait_ready(30.0) and session.error is None
     assert bpy.ops.ksynth.live_stop() == {"FINISHED"} and session.finished
     operators.DB_JOB.result = None
+
+
+def test_the_rig_renamed_mid_take_keeps_the_take_and_no_other_rig_is_posed(bpy, engine):
+    """The session holds its armature by address, not by name: renaming the rig mid-take (the Outliner) goes
+    on posing it and the take is written onto it; a second rig that takes the old name is never touched."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.blender.rig import build_rig
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    src = FakeSensor(seq.__class__(seq.timestamps[:90], seq.positions[:90], seq.confidence[:90], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, speed=4.0)
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj.name,
+                                          action_name="renamed_take"), use_timer=False)
+    while session.applied < 5 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    old = obj.name
+    obj.name = "Puppet"
+    other = build_rig(bpy.context)  # another rig, under the name the first one had
+    assert other.name == old and other != obj
+    rest = [tuple(b.rotation_quaternion) for b in other.pose.bones]
+    _drive(session)
+    assert session.error is None and session.source_done, session.message
+    assert "renamed_take" in session.message and len(session.recorded) == 90
+    assert obj.animation_data.action.name == "renamed_take"
+    assert other.animation_data is None and [tuple(b.rotation_quaternion) for b in other.pose.bones] == rest
+
+    # an armature removed mid-take is still an error that says so, by the name it has now
+    src = FakeSensor(seq, fps=30.0, speed=4.0)
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj,
+                                          action_name="orphan"), use_timer=False)
+    while session.applied < 2 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    bpy.data.objects.remove(obj)
+    _drive(session)
+    assert "target armature 'Puppet' is gone" in session.error and "orphan" not in bpy.data.actions
+    assert other.animation_data is None
+
+
+def test_live_and_nla_tweak_mode(bpy, engine):
+    """A rig whose NLA strip is being edited (tweak mode) cannot take the take's Action: Live refuses to start
+    on it, saying what to do; tweak mode entered mid-take keeps the take, written with its fake user but not
+    assigned (the strip's Action stays the one being edited, untouched), and the message says so."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from test_blender_bake import _tweak_a_strip
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    strip_action = _tweak_a_strip(bpy, obj)
+    step = pipeline.make_synthesizer(db, "six", "nn").step
+    with pytest.raises(KinectSynthError, match=r"'KinectSynthRig' is in NLA tweak mode, editing the strip Action "
+                                               r"'Blocking': exit tweak mode first \(Tab in the NLA Editor\)"):
+        live.LiveSession(FakeSensor(seq), step, obj.name)
+    assert live.current() is None
+
+    ad = obj.animation_data
+    ad.use_tweak_mode = False
+    src = FakeSensor(seq.__class__(seq.timestamps[:60], seq.positions[:60], seq.confidence[:60], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, speed=4.0)
+    session = live.begin(live.LiveSession(src, step, obj, action_name="tweaked_take"), use_timer=False)
+    while session.applied < 3 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    ad.use_tweak_mode = True  # the animator tabs into the strip mid-take
+    n_keys = len(action_fcurves(strip_action)[0].keyframe_points)
+    _drive(session)
+    assert session.error is None and "take 'tweaked_take': 60 frames recorded" in session.message
+    assert "'KinectSynthRig' is in NLA tweak mode, editing the strip Action 'Blocking': the take is not " \
+           "assigned" in session.message
+    take = bpy.data.actions["tweaked_take"]
+    assert take.use_fake_user and len(action_fcurves(take)[0].keyframe_points) == session.result.frame_end
+    assert ad.use_tweak_mode and ad.action == strip_action
+    assert len(action_fcurves(strip_action)[0].keyframe_points) == n_keys
+
+
+def test_take_files_are_never_overwritten(addon, tmp_path, monkeypatch):
+    """Start names a recorded Depth Sensor take's file after the Action and the second it starts in; two
+    takes started in the same second (a false start, then the real one) each keep their own file (_2), each
+    named in its message and on its Action, the first one's frames untouched."""
+    from kinect_synth_addon.blender import live, operators, pipeline
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    bpy = addon
+    from kinect_synth_addon.sources.nite import NITE_LIB
+
+    monkeypatch.setenv("KINECT_SYNTH_CACHE", str(tmp_path / "cache"))  # where a checkout's recordings go
+    (tmp_path / "nite").mkdir()
+    (tmp_path / "nite" / NITE_LIB).touch()  # a NiTE2 folder for Start's check (the test's sensor is a fake)
+    monkeypatch.setenv("NITE2_REDIST64", str(tmp_path / "nite"))
+    s = bpy.context.scene.kinect_synth
+    s.source_kind, s.record, s.action_name = "SENSOR", True, "shot"
+    monkeypatch.setattr(operators.time, "strftime", lambda fmt, *a: "20261218-002400")  # one second
+    seq = load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt"))
+    db = pipeline.load_database([require_data("mocap", "cmu", "asfamc")], tmp_path / "db")
+    sessions = []
+    for n in (40, 25):
+        made = operators.KSYNTH_OT_live_start._session(None, bpy.context)
+        assert made.raw_path == tmp_path / "cache" / "recordings" / "shot_20261218-002400.csv"
+        session = live.LiveSession(FakeSensor(seq.__class__(seq.timestamps[:n], seq.positions[:n],
+                                                            seq.confidence[:n], seq.joint_names, seq.source, seq.fps),
+                                              fps=30.0, speed=4.0),
+                                   pipeline.make_synthesizer(db, "six", "nn").step, made.target_name,
+                                   action_name=made.action_name, raw_path=made.raw_path)
+        live.begin(session, use_timer=True)
+        _drive(session)
+        assert session.error is None
+        sessions.append(session)
+    first, second = sessions
+    assert first.raw_path.name == "shot_20261218-002400.csv" and second.raw_path.name == "shot_20261218-002400_2.csv"
+    assert f"40 sensor frames saved in {first.raw_path}" in first.message
+    assert f"25 sensor frames saved in {second.raw_path}" in second.message
+    assert len(load_recording(first.raw_path)) == 40 and len(load_recording(second.raw_path)) == 25
+    assert bpy.data.actions[second.result.action.name]["kinect_synth_recording"] == str(second.raw_path)
+
+
+def test_the_status_line_says_when_the_sensor_sends_nothing(bpy, engine):
+    """The status line's figures are measured now: a sensor that sends nothing for a while (the performer out
+    of view, a loose cable) shows as such, not as the frame rate of a second ago; frames back, the rate is
+    back.  The take keeps every frame at its own time: the keys span the gap."""
+    from kinect_synth_addon.blender import live, pipeline
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    n = 90
+    src = FakeSensor(seq.__class__(seq.timestamps[:n], seq.positions[:n], seq.confidence[:n], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, gap=(0.8, 1.6))
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj,
+                                          action_name="gappy"), use_timer=False)
+    t0, seen = time.perf_counter(), []
+    while not session.finished and time.perf_counter() - t0 < 30.0:
+        session.tick()
+        seen.append((time.perf_counter() - t0, session.status()))
+        time.sleep(1 / 120)
+    before = [st for t, st in seen if 0.5 < t < 0.75]
+    stalled = [st for t, st in seen if 2.0 < t < 2.3]
+    after = [st for t, st in seen if t > 2.4 + 0.4 and "fps" in st]
+    assert before and all(" fps, latency " in st for st in before), before
+    assert stalled and all(st.startswith("no frame from the source for ") for st in stalled), stalled
+    assert after, seen[-5:]
+    fps = float(after[-1].split(" fps")[0])
+    assert 15 <= fps <= 45, after[-1]  # the sensor's 30 fps (this machine is shared: loosely)
+    assert session.error is None and session.source_done
+    ts = np.array([r.timestamp for r in session.recorded])
+    assert np.diff(ts).max() > 1.0 and len(ts) < n  # the gap's frames never came
+    res = session.result
+    assert res.frame_end - res.frame_start == round((ts[-1] - ts[0]) * 30)  # one key per 1/30 s, gap included
+
+    # the worker busy in one long step (the performer's calibration, a second or so) is not a silent sensor
+    step = pipeline.make_synthesizer(db, "six", "nn").step
+
+    def calibrating(frame, n=[0]):
+        n[0] += 1
+        if n[0] == 10:
+            time.sleep(1.6)
+        return step(frame)
+
+    src = FakeSensor(seq.__class__(seq.timestamps[:60], seq.positions[:60], seq.confidence[:60], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0)
+    session = live.begin(live.LiveSession(src, calibrating, obj, action_name="calibrating"), use_timer=False)
+    t0, seen = time.perf_counter(), []
+    while not session.finished and time.perf_counter() - t0 < 30.0:
+        session.tick()
+        seen.append(session.status())
+        time.sleep(1 / 120)
+    assert any(st.startswith("calibrating the performer (1 s)") for st in seen)
+    assert not any(st.startswith("no frame") for st in seen) and session.error is None
+
+
+def test_live_from_depth_without_nite2_says_so_at_start(addon, tmp_path, monkeypatch):
+    """Depth (a sensor, or an .oni played as one) has no skeleton without NiTE2: Start says so and what to
+    do, before loading anything, instead of running a take whose frames have no joint tracked."""
+    from kinect_synth_addon.blender import live
+    from kinect_synth_addon.sources.oni import write_oni
+
+    bpy = addon
+    monkeypatch.delenv("NITE2_REDIST64", raising=False)
+    monkeypatch.delenv("NITE2_REDIST", raising=False)
+    s = bpy.context.scene.kinect_synth
+    s.db_sources = str(require_data("mocap", "cmu", "asfamc"))
+    s.source_kind = "SENSOR"
+    with pytest.raises(RuntimeError, match="NiTE2 skeleton tracking is not available: no usable libNiTE2"):
+        bpy.ops.ksynth.live_start()
+    assert live.current() is None
+    files = sorted(require_data("depth", "skeltrack").glob("depth-data-*"))[:3]
+    depth = np.stack([np.fromfile(f, dtype="<u2").reshape(480, 640) for f in files])
+    s.source_kind, s.source_path = "FILE", str(write_oni(tmp_path / "take.oni", depth, fov=(1.0145, 0.7898)))
+    with pytest.raises(RuntimeError, match="NiTE2 skeleton tracking is not available"):
+        bpy.ops.ksynth.live_start()
+    assert live.current() is None
+
+
+def test_an_oni_played_live_keeps_only_its_last_frames(addon, tmp_path, monkeypatch):
+    """Live plays an .oni with Real Time off frame by frame (OpenNI2's stepping): the source keeps the last
+    frames only, as a live device does, not every depth image of the take (0.6 MB each at 640x480)."""
+    from kinect_synth_addon.blender import operators
+    from kinect_synth_addon.sources import openni_device as od
+    from kinect_synth_addon.sources.nite import NITE_LIB
+    from kinect_synth_addon.sources.oni import write_oni
+
+    try:
+        od.check_openni_package()
+        od.find_openni2()
+    except od.OpenNI2Error as e:
+        pytest.skip(str(e))
+    bpy = addon
+    (tmp_path / "nite").mkdir()
+    (tmp_path / "nite" / NITE_LIB).touch()  # passes Start's check; not loaded below (no NiTE2 here)
+    monkeypatch.setenv("NITE2_REDIST64", str(tmp_path / "nite"))
+    files = sorted(require_data("depth", "skeltrack").glob("depth-data-*"))
+    depth = np.stack([np.fromfile(f, dtype="<u2").reshape(480, 640) for f in files])
+    n = 100
+    oni = write_oni(tmp_path / "long.oni", depth[np.arange(n) % len(depth)], fov=(1.0145, 0.7898))
+    s = bpy.context.scene.kinect_synth
+    s.source_kind, s.source_path, s.realtime = "FILE", str(oni), False
+    src = operators.make_live_source(bpy.context, s)
+    assert src.stepping
+    src.nite = None  # depth only: the frames are what is kept
+    read = 0
+    with src:
+        t_end = time.perf_counter() + 60.0
+        while not src.finished and time.perf_counter() < t_end:  # as the live worker polls it
+            if src.read_latest() is not None:
+                read += 1
+            else:
+                time.sleep(0.001)
+    assert read == n and len(src.frames) <= 64
+
+
+def test_record_is_set_before_start_and_the_status_line_says_which(addon, engine):
+    """Record is read at Start (a take records all of it or none): while a session runs the panel greys the
+    toggle out, so nobody turns it on mid-take believing the rest is recorded (Stop would write nothing), and
+    the status line says when the session is not recording."""
+    from kinect_synth_addon.blender import live, panels, pipeline
+    from test_blender_panels import draw
+
+    bpy = addon
+    db, seq, _ = engine
+    s = bpy.context.scene.kinect_synth
+    s.record = False
+    assert draw(panels.KSYNTH_PT_live, bpy.context).props_enabled["record"] is True
+    session = live.begin(live.LiveSession(FakeSensor(seq, fps=30.0), pipeline.make_synthesizer(db, "six", "nn").step,
+                                          s.target, record=s.record, action_name="rehearsal"), use_timer=False)
+    while session.applied < 3 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    layout = draw(panels.KSYNTH_PT_live, bpy.context)
+    assert layout.props_enabled["record"] is False and "ksynth.live_stop" in layout.operators()
+    assert session.status().endswith(" joints, not recording"), session.status()
+    session.stop()
+    assert draw(panels.KSYNTH_PT_live, bpy.context).props_enabled["record"] is True
+    assert "rehearsal" not in bpy.data.actions
+
+
+def test_the_scene_renamed_mid_take_still_times_the_take(addon, engine):
+    """Start holds its scene by address as it does the rig: renamed mid-take, its frame rate still times the
+    take's keys (before, the take was not written: the scene was looked up by its old name)."""
+    from kinect_synth_addon.blender import live, pipeline, prefs
+
+    bpy = addon
+    db, _, _ = engine
+    scene = bpy.context.scene
+    scene.render.fps = 60
+    s = _live_settings(bpy, require_data("mocap", "cmu", "asfamc"), require_data("mocap", "cmu", "asfamc", "35_01.amc"),
+                       action="scene_take")
+    pipeline.keep_database(db, prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context))
+    assert bpy.ops.ksynth.live_start() == {"FINISHED"}
+    session = live.current()
+    assert session.wait_ready(30.0) and session.error is None
+    scene.name = "Shot 010"
+    _drive(session)
+    assert session.error is None and "take 'scene_take'" in session.message, session.message
+    ts = np.array([r.timestamp for r in session.recorded])
+    res = session.result
+    assert res.frame_end - res.frame_start == int(np.floor((ts[-1] - ts[0]) * 60 + 1e-6))  # 60 keys a second
+
+
+def test_a_frame_change_does_not_replace_the_live_pose_with_the_rigs_action(addon, engine):
+    """From the second take on the rig has an Action (the last take): a frame change (the timeline playing or
+    scrubbed during the take) evaluates it over the live pose; the session shows its live pose again at once,
+    so the rig does not flicker back to the old take between two sensor frames."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.blender.bake import bake_poses
+
+    bpy = addon
+    db, seq, _ = engine
+    rig = bpy.context.scene.kinect_synth.target
+    bake_poses(rig, np.zeros((20, 3)), np.zeros((20, 29, 3)), "last_take")  # the rest pose, keyed
+    session = live.begin(live.LiveSession(FakeSensor(seq, fps=30.0), pipeline.make_synthesizer(db, "six", "nn").step,
+                                          rig, action_name="second_take"), use_timer=False)
+    while session.applied < 3 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    shown = np.array([b.rotation_quaternion for b in rig.pose.bones])
+    assert np.abs(shown[:, 0]).min() < 0.999  # a live pose, not the rest pose
+    for frame in (5, 6, 7):  # playback, with no new sensor pose in between
+        bpy.context.scene.frame_set(frame)
+        np.testing.assert_allclose(np.array([b.rotation_quaternion for b in rig.pose.bones]), shown, atol=1e-6)
+    session.stop()
+    bpy.context.scene.frame_set(3)  # the take over, the rig plays its (new) Action again
+    assert rig.animation_data.action.name == "second_take"
+
+
+def test_frames_that_come_during_the_calibration_are_not_lost(bpy, engine, tmp_path):
+    """The performer's calibration pauses the live worker (here about half a second, a second or more on the
+    default database) while a real-time source goes on: those frames are caught up on, so the take has no
+    hole (its keys slerped across it) and the take file has every sensor frame."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.sources.base import RecordingSource
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    db, _, _ = engine
+    obj = _new_scene(bpy)
+    sig = pipeline.load_signal(require_data("kinect", "utkinect", "joints_s01_e01.txt"))  # 30 fps, real Kinect
+    n = 150
+    sig = sig.__class__(sig.timestamps[:n], sig.positions[:n], sig.confidence[:n], sig.joint_names, sig.source,
+                        sig.fps)
+    raw = tmp_path / "calibrated.csv"
+    session = live.begin(live.LiveSession(RecordingSource(sig, realtime=True),
+                                          pipeline.make_live_step(db, "auto", "local", calibrate_frames=30, lag=3),
+                                          obj, action_name="calibrated", raw_path=raw), use_timer=True)
+    _drive(session)
+    assert session.error is None and session.source_done
+    assert max(session.synth_ms) > 150  # the calibration held the worker for many frames' time
+    ts = np.array([r.timestamp for r in session.recorded])
+    assert len(ts) == n and np.diff(ts).max() < 1.5 / 30
+    kept = load_recording(raw)
+    assert len(kept) == n and np.diff(kept.timestamps).max() < 1.5 / 30
+    assert session.result.frame_end - session.result.frame_start == n - 1
+
+
+def test_a_rehearsal_leaves_an_euler_rig_as_it_was(bpy, engine):
+    """Live keys quaternions, so Start puts the rig's bones in quaternion mode; a take that writes no Action
+    (Record off: a rehearsal) gives the bones their own rotation modes back, so the rig's Euler Action (a CMU
+    BVH import's) plays again as before."""
+    from kinect_synth_addon.blender import live, pipeline
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    for b in obj.pose.bones:
+        b.rotation_mode = "ZXY"
+    arm = obj.pose.bones["lhumerus"]
+    arm.rotation_euler = (0.4, 0.2, -0.3)
+    arm.keyframe_insert("rotation_euler", frame=1)
+    session = live.begin(live.LiveSession(FakeSensor(seq, fps=30.0), pipeline.make_synthesizer(db, "six", "nn").step,
+                                          obj, record=False), use_timer=False)
+    while session.applied < 3 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    assert arm.rotation_mode == "QUATERNION"  # what the live pose is written in
+    session.stop()
+    assert session.result is None and {b.rotation_mode for b in obj.pose.bones} == {"ZXY"}
+    bpy.context.scene.frame_set(1)
+    np.testing.assert_allclose(tuple(arm.rotation_euler), (0.4, 0.2, -0.3), atol=1e-6)

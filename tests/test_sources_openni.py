@@ -218,6 +218,37 @@ def test_dummy_live_frames_reach_consumer(native):
     assert src.returncode == 0 and src.worker_stats["frames"] >= len(got)
 
 
+def test_dummy_live_read_new_catches_up_on_a_busy_second(native):
+    """A consumer busy for a second (the live worker calibrating the performer): read_new gives every frame
+    the device sent meanwhile, oldest first, where read_latest gives only the newest."""
+    with OpenNI2Source(uri="Dummy") as src:
+        t0 = time.monotonic()
+        while not src.read_new() and time.monotonic() - t0 < 5.0:  # the stream is running
+            time.sleep(0.005)
+        time.sleep(1.0)
+        t = time.monotonic()
+        got = src.read_new()
+        assert time.monotonic() - t < 0.25  # never blocks
+        assert 20 <= len(got) <= 40  # the Dummy's 30 fps, none dropped
+        ts = [f.timestamp for f in got]
+        assert all(0.02 < b - a < 0.05 for a, b in zip(ts, ts[1:]))
+        time.sleep(0.5)
+        assert src.read_latest() is not None and src.read_new() == []  # read_latest takes the newest, drops the rest
+
+
+def test_a_recording_played_in_real_time_ends(native, fixtures):
+    """An .oni played at its own pace (live mode, as Live's Real Time plays it) ends after its last frame, as
+    stepping does: the source is finished, so a live take of it ends by itself."""
+    with OpenNI2Source(file=fixtures["16zT"], stepping=False) as src:
+        assert not src.stepping
+        got, t0 = 0, time.monotonic()
+        while not src.finished and time.monotonic() - t0 < 10.0:
+            got += len(src.read_new())
+            time.sleep(0.005)
+        assert src.finished and 0 < got <= 12
+        assert src.read_new() == [] and src.read_latest() is None
+
+
 def test_start_stop_twenty_times_leaks_nothing(native):
     for k in range(20):
         t = time.monotonic()

@@ -8,7 +8,10 @@
   then it opens the source (a device may take a while to answer); meanwhile
   the session is *preparing* (:attr:`LiveSession.preparing`, its status says
   what it waits for) and Stop or Esc cancels it, leaving nothing behind;
-* then the worker polls ``source.read_latest()``,
+* then the worker polls ``source.read_new()`` (every frame since the last
+  poll: one, or the second's worth that came while the worker calibrated the
+  performer, caught up on when synthesis is fast enough, else only the newest
+  is synthesized), writes them all to the take file when there is one,
   runs the synthesizer's ``step`` on each new frame, puts the result in a
   one-slot mailbox (a newer pose replaces an older one that was never shown:
   stale frames are dropped, the viewport never lags behind) and, when
@@ -25,8 +28,9 @@ before an error are kept.  With ``raw_path`` the worker also writes every
 sensor frame it reads to a Kinect Synth take file (flushed frame by frame), so
 the take survives whatever happens to the Action: a failed bake, a file
 loaded mid-take, a crash; Bake can solve that file again onto any character.
-The session holds bpy objects only by name, and a ``load_pre`` handler stops
-it before another file replaces the scene.
+The session holds its armature by address (a rename mid-take changes nothing)
+and no other bpy object, and a ``load_pre`` handler stops it before another
+file replaces the scene.
 """
 
 from __future__ import annotations
@@ -44,9 +48,11 @@ from bpy.app.handlers import persistent
 
 from ..core.errors import KinectSynthError
 from .convert import pose_channels, resample_timed
-from .rig import bind_armature, prepare_pose_bones
+from .rig import bind_armature, object_at, prepare_pose_bones
 
 TIMER_INTERVAL = 1.0 / 120.0  # how often the consumer looks for a new pose
+RATE_WINDOW = 1.0  # the status line's fps: poses applied in the last second
+STALL_SECONDS = 1.0  # the worker read no frame for this long: the status line says the source sends nothing
 
 
 @dataclass
@@ -61,16 +67,23 @@ class LivePose:
 class LiveSession:
     """One take: source -> worker thread (synthesis) -> main-thread consumer -> armature (+ recorded take)."""
 
-    def __init__(self, source, step, target_name: str, record: bool = True, action_name: str = "KinectSynthLive",
-                 frame_start: int = 1, fps: float | None = None, world_space: bool = False, scene_name: str | None = None,
+    def __init__(self, source, step, target, record: bool = True, action_name: str = "KinectSynthLive",
+                 frame_start: int = 1, fps: float | None = None, world_space: bool = False, scene=None,
                  raw_path=None, prepare=None):
         self.source = source
         self.step = step  # frame -> object with root_pos, rotvecs (core.synthesis.Pose)
         # prepare(progress, cancelled) -> (source, step), run in the worker before the first frame: pure engine
         # work (no bpy); progress(text) says what it does, cancelled() is true once the take is stopped
         self.prepare = prepare
-        self.target_name = target_name
-        self.scene_name = scene_name
+        # the armature (an Object, or its name in bpy.data.objects), held by address: see _target
+        if isinstance(target, str):
+            obj = bpy.data.objects.get(target)
+            if obj is None or obj.type != "ARMATURE":
+                raise KinectSynthError(f"target armature {target!r} is gone")
+            target = obj
+        self.target_name = target.name
+        self.target_pointer = target.as_pointer()
+        self.scene_pointer = scene.as_pointer() if scene is not None else None  # its fps, read at Stop
         self.record = record
         self.action_name = action_name
         self.frame_start = frame_start
@@ -83,6 +96,8 @@ class LiveSession:
 
         obj = self._target()
         self.binding = check_target(obj)
+        # the bones' own rotation modes, given back when the take writes no Action (a rehearsal, a cancel)
+        self._modes = {n: obj.pose.bones[n].rotation_mode for n in self.binding.bone_names}
         prepare_pose_bones(obj, self.binding)
         names = list(obj.pose.bones.keys())
         self._order = np.array([names.index(n) for n in self.binding.bone_names])
@@ -91,6 +106,7 @@ class LiveSession:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._mailbox: LivePose | None = None
+        self._shown: LivePose | None = None  # the pose the rig shows now (main thread)
         self._received: dict = {}  # frame timestamp -> when the worker read it
         self.recorded: list[LivePose] = []
         self.produced = 0
@@ -110,6 +126,8 @@ class LiveSession:
         self.synth_ms: deque = deque(maxlen=2000)
         self._latency: deque = deque(maxlen=60)
         self._applied_times: deque = deque(maxlen=120)
+        self._last_active: float | None = None  # when the worker last read a frame or ended a step
+        self._stepping_since: float | None = None  # when the worker's step now running began
         self._last_tracked = 0
         self._thread: threading.Thread | None = None
         self._timer_registered = False
@@ -119,9 +137,14 @@ class LiveSession:
 
     # ------------------------------------------------------------------ bpy lookups (never cached)
     def _target(self):
+        """The take's armature, found by address: renamed mid-take it is still the one posed and keyed, and an
+        object that takes its old name is never touched."""
         obj = bpy.data.objects.get(self.target_name)
+        if obj is None or obj.as_pointer() != self.target_pointer:
+            obj = object_at(self.target_pointer)
         if obj is None or obj.type != "ARMATURE":
             raise KinectSynthError(f"target armature {self.target_name!r} is gone")
+        self.target_name = obj.name
         return obj
 
     # ------------------------------------------------------------------ worker
@@ -161,24 +184,35 @@ class LiveSession:
         try:
             if not self._prepare():
                 return  # stopped while preparing: nothing to read (finally closes what was opened)
+            self._last_active = time.perf_counter()
             self.preparing = False
             self.prep_status = ""
             self.ready.set()
+            read_new = getattr(self.source, "read_new", None)  # a duck-typed source may have read_latest only
             while not self._stop.is_set():
-                frame = self.source.read_latest()
-                if frame is None:
+                if read_new is not None:
+                    frames = read_new()
+                else:
+                    frames = [f for f in (self.source.read_latest(),) if f is not None]
+                if not frames:
                     if self.source.finished:
                         self.source_done = True
                         break
                     time.sleep(0.001)
                     continue
-                received = time.perf_counter()
-                self._write_raw(frame)
-                self._received[float(frame.timestamp)] = received
-                pose = self.step(frame)
-                self.synth_ms.append((time.perf_counter() - received) * 1000.0)
-                if pose is not None:  # None: a smoothing step holding the frame back
-                    self._post(pose, frame, received)
+                self._last_active = time.perf_counter()
+                for frame in frames:  # every sensor frame goes to the take file, even those not synthesized
+                    self._write_raw(frame)
+                if len(frames) > 1 and not self._keeps_up(frames):
+                    frames = frames[-1:]  # synthesis is slower than the sensor: the newest only, latency stays low
+                for frame in frames:  # several: the ones that came while the worker was busy (the calibration)
+                    received = self._stepping_since = time.perf_counter()
+                    self._received[float(frame.timestamp)] = received
+                    pose = self.step(frame)
+                    self._stepping_since, self._last_active = None, time.perf_counter()
+                    self.synth_ms.append((time.perf_counter() - received) * 1000.0)
+                    if pose is not None:  # None: a smoothing step holding the frame back
+                        self._post(pose, frame, received)
         except Exception as e:  # the worker must never die silently
             if self.preparing and self._stop.is_set():
                 pass  # the preparation's own "cancelled" error: the user stopped it, nothing failed
@@ -199,6 +233,16 @@ class LiveSession:
             self._close_raw()
             self.ready.set()
 
+    def _keeps_up(self, frames) -> bool:
+        """True when synthesis (its usual frame: the median, not a calibration's pause) takes under half the
+        sensor's frame time, so the frames that came meanwhile can be caught up on without falling behind."""
+        if len(self.synth_ms) < 5:
+            return True
+        recent = list(self.synth_ms)[-30:]
+        span = float(frames[-1].timestamp) - float(frames[0].timestamp)
+        period = span / (len(frames) - 1) if span > 0 else 1.0 / (getattr(self.source, "fps", None) or 30.0)
+        return float(np.median(recent)) / 1000.0 < 0.5 * period
+
     def _write_raw(self, frame):
         """The sensor frame into the take file (worker thread); a failing disk ends the file, not the take."""
         if self.raw_path is None or self.raw_error is not None:
@@ -208,9 +252,15 @@ class LiveSession:
                 from ..sources.ksynth_format import SkeletonWriter
 
                 self.raw_path.parent.mkdir(parents=True, exist_ok=True)
-                self._raw = SkeletonWriter(self.raw_path, fps=getattr(self.source, "fps", None) or 30.0,
-                                           joints=frame.joint_names,
-                                           meta={"source": getattr(self.source, "name", "live")})
+                base, n = self.raw_path, 1
+                while self._raw is None:  # never over an earlier take (one started the same second): _2, _3, ...
+                    try:
+                        self._raw = SkeletonWriter(self.raw_path, fps=getattr(self.source, "fps", None) or 30.0,
+                                                   joints=frame.joint_names, exclusive=True,
+                                                   meta={"source": getattr(self.source, "name", "live")})
+                    except FileExistsError:
+                        n += 1
+                        self.raw_path = base.with_name(f"{base.stem}_{n}{base.suffix}")
             if float(frame.timestamp) > self._raw.last_t:  # the format wants increasing times
                 self._raw.write(frame)
                 self.raw_frames += 1
@@ -265,6 +315,7 @@ class LiveSession:
             except KinectSynthError as e:
                 self.error = self.error or str(e)
             else:
+                self._shown = item
                 now = time.perf_counter()
                 self.main_ms.append((now - t0) * 1000.0)
                 self._latency.append((now - item.received) * 1000.0)
@@ -276,6 +327,15 @@ class LiveSession:
             return None
         self._redraw()
         return TIMER_INTERVAL
+
+    def reapply(self):
+        """A frame change (the timeline playing, a scrub) evaluated the rig's Action (the last take) over the
+        live pose: show the live pose again, at once (main thread: the frame_change_post handler)."""
+        if self._shown is not None and not self.finished:
+            try:
+                self._apply(self._shown)
+            except KinectSynthError:
+                pass  # the rig is gone or changed: the next tick ends the take and says so
 
     def _thread_alive(self):
         return self._thread is not None and (self._thread.is_alive() or self._mailbox is not None)
@@ -313,12 +373,18 @@ class LiveSession:
             return self.message
         if self.preparing:
             return f"preparing: {self.prep_status} (Stop or Esc cancels)"
-        fps = 0.0
-        if len(self._applied_times) > 1:
-            span = self._applied_times[-1] - self._applied_times[0]
-            fps = (len(self._applied_times) - 1) / span if span > 0 else 0.0
+        rec = f", rec {len(self.recorded)}" if self.record else ", not recording"
+        now = time.perf_counter()
+        applied = list(self._applied_times)
+        quiet = now - (self._last_active or now)  # since the worker last read a frame or finished a step
+        busy = self._stepping_since
+        if busy is not None and now - busy >= STALL_SECONDS:  # one step that long: the performer's calibration
+            return f"calibrating the performer ({now - busy:.0f} s){rec}"
+        if quiet >= STALL_SECONDS:  # a sensor that lost the performer or its cable: say so, not the old rate
+            return f"no frame from the source for {quiet:.0f} s{rec}"
+        recent = [t for t in applied if now - t <= RATE_WINDOW]
+        fps = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
         lat = float(np.mean(self._latency)) if self._latency else 0.0
-        rec = f", rec {len(self.recorded)}" if self.record else ""
         return f"{fps:.0f} fps, latency {lat:.0f} ms, {self._last_tracked} joints{rec}"
 
     def stats(self) -> dict:
@@ -388,6 +454,8 @@ class LiveSession:
             parts.append(f"{type(e).__name__}: {e}")
             self.error = self.error or parts[-1]
         finally:
+            if self.result is None:
+                self._restore_modes()
             parts.extend(self._raw_note())
             self.message = "; ".join(parts) or "stopped"
             global _SESSION
@@ -399,6 +467,17 @@ class LiveSession:
             except Exception:  # no window manager (quitting): nothing to redraw
                 pass
         return self.result
+
+    def _restore_modes(self):
+        """No Action written: the bones get their rotation modes back (Start set quaternions), so an Euler rig's
+        own Action (a BVH import's) plays as before."""
+        try:
+            bones = self._target().pose.bones
+            for n, mode in self._modes.items():
+                if n in bones and bones[n].rotation_mode != mode:
+                    bones[n].rotation_mode = mode
+        except (KinectSynthError, ReferenceError):
+            pass  # the rig is gone: nothing to give back
 
     def _raw_note(self):
         if self.raw_path is None or not self.raw_frames:
@@ -414,7 +493,8 @@ class LiveSession:
         ts = np.array([r.timestamp for r in rec])
         root = np.stack([r.root_pos for r in rec])
         rv = np.stack([r.rotvecs for r in rec])
-        scene = bpy.data.scenes.get(self.scene_name) if self.scene_name else bpy.context.scene
+        scene = object_at(self.scene_pointer, bpy.data.scenes) if self.scene_pointer is not None else None
+        scene = scene or bpy.context.scene  # renamed, it is found; removed, the take still gets the scene shown
         fps = self.fps or (scene.render.fps / scene.render.fps_base)
         root, rv = resample_timed(ts, root, rv, fps)
         return bake_poses(self._target(), root, rv, self.action_name, self.frame_start, binding=self.binding,
@@ -482,6 +562,7 @@ def push_undo(message: str) -> bool:
 # ---------------------------------------------------------------------- the one session of the UI
 _SESSION: LiveSession | None = None
 _LAST_MESSAGE = [""]
+ALREADY_RUNNING = "live capture is already running: stop it first"
 
 
 def current() -> LiveSession | None:
@@ -495,7 +576,7 @@ def last_message() -> str:
 def begin(session: LiveSession, use_timer: bool = True) -> LiveSession:
     global _SESSION
     if _SESSION is not None and not _SESSION.finished:
-        raise KinectSynthError("live capture is already running: stop it first")
+        raise KinectSynthError(ALREADY_RUNNING)
     session.start()
     _SESSION = session
     _LAST_MESSAGE[0] = ""
@@ -521,12 +602,26 @@ def _on_load_pre(*_args):
     BAKE_JOB.cancel.set()
 
 
+@persistent
+def _on_frame_change(*_args):
+    s = _SESSION
+    if s is not None and not bpy.app.is_job_running("RENDER"):  # a render's frames may change in its own thread
+        s.reapply()
+
+
+_HANDLERS = (("load_pre", _on_load_pre), ("frame_change_post", _on_frame_change))
+
+
 def register():
-    if _on_load_pre not in bpy.app.handlers.load_pre:
-        bpy.app.handlers.load_pre.append(_on_load_pre)
+    for kind, fn in _HANDLERS:
+        handlers = getattr(bpy.app.handlers, kind)
+        if fn not in handlers:
+            handlers.append(fn)
 
 
 def unregister():
     end()  # the add-on is disabled mid-take: the scene is still there, keep the take
-    if _on_load_pre in bpy.app.handlers.load_pre:
-        bpy.app.handlers.load_pre.remove(_on_load_pre)
+    for kind, fn in _HANDLERS:
+        handlers = getattr(bpy.app.handlers, kind)
+        if fn in handlers:
+            handlers.remove(fn)

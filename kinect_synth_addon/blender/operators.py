@@ -471,10 +471,12 @@ def bake_finish_steps(req: dict, motion):
     controls are solved a step at a time: :func:`.retarget_bake.bake_take_steps`); returns the bake results."""
     from .retarget_bake import bake_take_steps
 
-    obj = next((o for o in bpy.data.objects if o.as_pointer() == req["target"]), None)
+    from .rig import object_at
+
+    obj = object_at(req["target"])
     if obj is None:
         raise KinectSynthError(f"the target armature {req['target_name']!r} was removed during the bake")
-    _check_in_scene(obj, next((sc for sc in bpy.data.scenes if sc.as_pointer() == req["scene"]), None))
+    _check_in_scene(obj, object_at(req["scene"], bpy.data.scenes))
     return (yield from bake_take_steps(obj, motion, req["action_name"], req["frame_start"], fps=req["fps"],
                                        world_space=req["world_space"], bone_map=req["bone_map"],
                                        foot_lock=req["foot_lock"], root_motion=req["root_motion"], onto=req["onto"]))
@@ -562,16 +564,21 @@ def live_source_factory(context, settings):
     p = get_prefs(context)
     redist = (p.openni_redist or None) if p else None
     nite = (p.nite_redist or None) if p else None
-    if settings.source_kind == "SENSOR":
-        from ..sources.openni_device import OpenNI2Source
-
-        return lambda: OpenNI2Source(redist=redist, nite=nite)
-    path = _source_file(settings)
+    sensor = settings.source_kind == "SENSOR"
+    path = None if sensor else _source_file(settings)
     realtime = bool(settings.realtime)
-    if path.suffix.lower() == ".oni":
+    if sensor or path.suffix.lower() == ".oni":
+        from ..sources.nite import find_nite2
         from ..sources.openni_device import OpenNI2Source
 
-        return lambda: OpenNI2Source(file=path, redist=redist, nite=nite, stepping=not realtime)
+        # depth has no skeleton without NiTE2: said at Start, not a take of untracked frames (the preference,
+        # else NITE2_REDIST64)
+        nite = find_nite2(nite)
+        if sensor:
+            return lambda: OpenNI2Source(redist=redist, nite=nite)
+        # the last frames only, as a device keeps them: stepping keeps every depth frame by default (for a
+        # bake), 0.6 MB each at 640x480, gigabytes over a long take that Live never looks at again
+        return lambda: OpenNI2Source(file=path, redist=redist, nite=nite, stepping=not realtime, keep_frames=64)
     noise_cm = float(settings.noise_cm)
     return lambda: RecordingSource(pipeline.load_signal(path, noise_cm=noise_cm), realtime=realtime)
 
@@ -614,7 +621,10 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         s = live.current()
-        return s is None or s.finished
+        if s is None or s.finished:
+            return True
+        cls.poll_message_set(live.ALREADY_RUNNING)  # a script's second Start: the reason, not "context is incorrect"
+        return False
 
     def _session(self, context):
         """The session, everything from bpy read here (main thread); its worker loads the database, builds the
@@ -631,8 +641,8 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         raw = None
         if s.record and s.source_kind == "SENSOR":  # a file source is its own recording
             raw = recordings_path(context) / f"{bpy.path.clean_name(name)}_{time.strftime('%Y%m%d-%H%M%S')}.csv"
-        return live.LiveSession(None, None, obj.name, record=s.record, action_name=name,
-                                frame_start=s.frame_start, world_space=s.world_space, scene_name=context.scene.name,
+        return live.LiveSession(None, None, obj, record=s.record, action_name=name,
+                                frame_start=s.frame_start, world_space=s.world_space, scene=context.scene,
                                 raw_path=raw, prepare=prepare)
 
     def execute(self, context):  # no window: drive the consumer from bpy.app.timers
