@@ -867,10 +867,12 @@ def test_record_is_set_before_start_and_the_status_line_says_which(addon, engine
         session.tick()
         time.sleep(0.01)
     layout = draw(panels.KSYNTH_PT_live, bpy.context)
-    assert layout.props_enabled["record"] is False and "ksynth.live_stop" in layout.operators()
+    read_at_start = ("record", "realtime", "live_lag")  # Real Time and Smoothing Lag are read at Start too
+    assert [layout.props_enabled[p] for p in read_at_start] == [False] * 3 and "ksynth.live_stop" in layout.operators()
     assert session.status().endswith(" joints, not recording"), session.status()
     session.stop()
-    assert draw(panels.KSYNTH_PT_live, bpy.context).props_enabled["record"] is True
+    layout = draw(panels.KSYNTH_PT_live, bpy.context)
+    assert [layout.props_enabled[p] for p in read_at_start] == [True] * 3
     assert "rehearsal" not in bpy.data.actions
 
 

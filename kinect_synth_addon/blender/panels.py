@@ -114,8 +114,10 @@ class KSYNTH_PT_live(_Base, bpy.types.Panel):
         sub = row.row(align=True)
         sub.enabled = not running  # read at Start: a take records all of it or none (the status line says which)
         sub.prop(s, "record", toggle=True, icon="REC")
-        layout.prop(s, "realtime")
-        layout.prop(s, "live_lag")
+        col = layout.column()
+        col.enabled = not running  # read at Start too
+        col.prop(s, "realtime")
+        col.prop(s, "live_lag")
         target = s.target
         if target is None and context.active_object is not None and context.active_object.type == "ARMATURE":
             target = context.active_object
