@@ -5,8 +5,8 @@
     python scripts/batch_bake.py --input ... --output OUT.blend      # with the bpy module
 
 Each input is a skeleton recording (any format the sources layer reads) or a
-folder of them; a mocap clip (.bvh/.amc) stands in for a performer (its
-control points by FK, ``--noise-cm`` adds sensor-like jitter) or, with
+folder of them (subfolders too); a mocap clip (.bvh/.amc) stands in for a
+performer (its control points by FK, ``--noise-cm`` adds sensor-like jitter) or, with
 ``--mode clip``, is baked as it is.  Recordings are synthesized over the
 motion database (``--db`` sources, default the data folder's CMU + HDM05
 clips; cached) and each becomes one Action (fake user, 119 F-curves: the 29
@@ -94,7 +94,8 @@ def parse(argv):
     from kinect_synth_addon.core.synthesis import BAKE_QUALITIES
 
     ap = argparse.ArgumentParser(prog="batch_bake.py", description="Bake recordings to Actions in a .blend.")
-    ap.add_argument("--input", "-i", nargs="+", required=True, type=Path, help="recordings or folders of them")
+    ap.add_argument("--input", "-i", nargs="+", required=True, type=Path,
+                    help="recordings or folders of them (searched through their subfolders)")
     ap.add_argument("--output", "-o", required=True, type=Path, help="the .blend to write")
     ap.add_argument("--db", nargs="+", type=Path, default=None,
                     help="motion database sources: .bvh/.amc files or folders (default: the data folder's mocap)")
@@ -153,28 +154,38 @@ def load_target_rig(bpy, args):
 
 
 def collect_inputs(paths, log):
-    """Files to bake: explicit files as given; in folders, the recognised recordings and mocap clips."""
+    """Files to bake, each with the name the log shows it by: explicit files as given (shown by their
+    name); in folders, searched recursively as ``--db`` folders are (hidden files and folders left out),
+    the recognised recordings and mocap clips, shown by their path in the folder (``day2/take.txt``:
+    two takes of one name in different folders are told apart).  A file given twice is baked once."""
     from kinect_synth_addon.blender.pipeline import is_mocap
     from kinect_synth_addon.core.errors import KinectSynthError
     from kinect_synth_addon.sources.recordings import detect_format
 
-    out = []
+    out, seen = [], set()
     for p in paths:
         if p.is_dir():
-            for f in sorted(x for x in p.iterdir() if x.is_file()):
-                if is_mocap(f):
-                    out.append(f)
+            found = []
+            for f in sorted(x for x in p.rglob("*") if x.is_file()):
+                rel = f.relative_to(p)
+                if any(part.startswith(".") for part in rel.parts):
                     continue
-                try:
-                    spec = detect_format(f)
-                except KinectSynthError:
-                    spec = None
-                if spec is not None and spec.load is not None:
-                    out.append(f)
-                else:
-                    log(f"skipped {f}: not a recognised recording")
+                if not is_mocap(f):
+                    try:
+                        spec = detect_format(f)
+                    except KinectSynthError:
+                        spec = None
+                    if spec is None or spec.load is None:
+                        log(f"skipped {f}: not a recognised recording")
+                        continue
+                found.append((f, rel.as_posix()))
         else:
-            out.append(p)
+            found = [(p, p.name)]
+        for f, shown in found:
+            key = f.resolve()
+            if key not in seen:
+                seen.add(key)
+                out.append((f, shown))
     return out
 
 
@@ -254,8 +265,8 @@ def run(argv=None) -> int:
     db = None
     failed, baked, warned = [], [], []
     t_all = time.perf_counter()
-    for i, f in enumerate(files, 1):
-        tag = f"[{i}/{len(files)}] {f.name}"
+    for i, (f, shown) in enumerate(files, 1):
+        tag = f"[{i}/{len(files)}] {shown}"
         t0 = time.perf_counter()
         try:
             pipeline.check_input(f, args.mode)  # before the database: a wrong input is said at once
@@ -285,11 +296,11 @@ def run(argv=None) -> int:
                     results.append(bake.bake_motion(obj, take, take_name, args.frame_start, fps=fps,
                                                     binding=binding))
         except KinectSynthError as e:
-            failed.append((f, str(e)))
+            failed.append((shown, str(e)))
             log(f"{tag}: FAILED: {e}")
             continue
         except Exception as e:  # a bug, not bad input: still go on with the other takes
-            failed.append((f, f"{type(e).__name__}: {e}"))
+            failed.append((shown, f"{type(e).__name__}: {e}"))
             log(f"{tag}: FAILED (internal error): {type(e).__name__}: {e}")
             continue
         dt = time.perf_counter() - t0
@@ -299,9 +310,12 @@ def run(argv=None) -> int:
         names = " and ".join(repr(r.action.name) for r in results)
         log(f"{tag}: Action {names}, frames {res.frame_start}-{res.frame_end}, "
             f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time)")
-        warnings = motion.meta.get("warnings", [])
+        # Blender names a second Action of one name "X.001" (two takes of one name in different folders)
+        warnings = [f"another take is named {take_name!r} already: this one is {r.action.name!r}"
+                    for (take_name, _), r in zip(takes, results) if r.action.name != take_name]
+        warnings += motion.meta.get("warnings", [])
         if warnings:  # e.g. a bad frame: the take holds what came before it
-            warned.append(f)
+            warned.append(shown)
             log_warnings(log, tag, warnings)
 
     if baked:
@@ -313,9 +327,9 @@ def run(argv=None) -> int:
     else:
         log("batch_bake: nothing baked, no file written")
     if warned:
-        log(f"batch_bake: {len(warned)} take(s) baked with warnings (see above): " + ", ".join(f.name for f in warned))
+        log(f"batch_bake: {len(warned)} take(s) baked with warnings (see above): " + ", ".join(warned))
     if failed:
-        log(f"batch_bake: {len(failed)} of {len(files)} input(s) failed: " + ", ".join(f.name for f, _ in failed))
+        log(f"batch_bake: {len(failed)} of {len(files)} input(s) failed: " + ", ".join(n for n, _ in failed))
         return 1
     return 0
 

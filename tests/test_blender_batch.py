@@ -230,3 +230,45 @@ def test_batch_bake_checks_its_arguments_before_any_work(tmp_path):
     rc, log = run("--output", out, "--mode", "clip")
     assert rc == 1 and "mode 'clip' needs a mocap clip" in log and "database" not in log, log
     assert not (tmp_path / "o.blend").exists()
+
+
+def _small_db_args(tmp_path):
+    from engine_data import hdm05_files
+
+    return ["--db", *map(str, hdm05_files(("bd",), per_pattern=1)), "--db-cache", str(tmp_path / "cache")]
+
+
+def test_a_folder_of_takes_is_searched_through_its_subfolders(bpy, tmp_path):
+    """Takes in a shoot's subfolders (one per day) are baked, each shown by its path in the folder, so two
+    takes of one file name are told apart, and the second's Action name (Blender's "X.001") is said; hidden
+    folders are left out, a file given twice is baked once."""
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    name = "a01_s01_e01_skeleton3D.txt"
+    shoot = tmp_path / "shoot"
+    for day, src in (("day1", msr / name), ("day2", msr / "a02_s01_e01_skeleton3D.txt")):
+        (shoot / day).mkdir(parents=True)
+        (shoot / day / name).write_bytes(src.read_bytes())
+    (shoot / "day2" / "sub").mkdir()
+    v2 = require_data("kinect", "kinect-v2-labanotation", "Ges01_wavehand.csv")
+    (shoot / "day2" / "sub" / v2.name).write_bytes(v2.read_bytes())
+    (shoot / ".trash").mkdir()
+    (shoot / ".trash" / name).write_bytes((msr / name).read_bytes())
+    (shoot / "notes.txt").write_text("shot list\n")
+    out = tmp_path / "takes.blend"
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(shoot),
+                        str(shoot / "day1" / name), "--output", str(out), *_small_db_args(tmp_path),
+                        "--quality", "draft"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log
+    assert f"[1/3] day1/{name}: Action 'a01_s01_e01_skeleton3D'," in log
+    assert f"[2/3] day2/{name}: Action 'a01_s01_e01_skeleton3D.001'," in log
+    assert (f"[2/3] day2/{name}: warning: another take is named 'a01_s01_e01_skeleton3D' already: this one is "
+            "'a01_s01_e01_skeleton3D.001'") in log
+    assert "[3/3] day2/sub/Ges01_wavehand.csv: Action 'Ges01_wavehand'," in log
+    assert f"skipped {shoot / 'notes.txt'}: not a recognised recording" in log and ".trash" not in log
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    sources = {a.name: a["kinect_synth_source"] for a in bpy.data.actions}
+    assert sources == {"a01_s01_e01_skeleton3D": str(shoot / "day1" / name),
+                       "a01_s01_e01_skeleton3D.001": str(shoot / "day2" / name),
+                       "Ges01_wavehand": str(shoot / "day2" / "sub" / v2.name)}
