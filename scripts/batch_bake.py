@@ -14,14 +14,17 @@ joints' quaternions and the root location) on the rig: the sample rig unless
 ``--rig`` names a .blend holding an armature with the engine's joint names.
 
 A bad input is reported by name and the others are still processed; the
-.blend is saved with every good take.  Exit code: 0 all good, 1 some input
-failed (or nothing to save), 2 bad arguments.
+.blend is saved with every good take, also when Ctrl-C or SIGTERM stops the
+batch.  Exit code: 0 all good, 1 some input failed (or nothing to save), 2 bad
+arguments, 128 + the signal (130 Ctrl-C, 143 SIGTERM) when one stopped it.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -80,6 +83,29 @@ def load_blend(bpy, path: Path, what: str, link: bool):
             raise
     else:
         lib.__exit__(None, None, None)
+
+
+@contextlib.contextmanager
+def interruptible():
+    """While the takes are baked, Ctrl-C (SIGINT) and SIGTERM raise KeyboardInterrupt (its argument the
+    signal) in this process, so the batch stops and saves the takes baked so far.  In Blender too, whose
+    own handler only flags a break no script sees and kills Blender at the second Ctrl-C, every take lost.
+    A forked child (the engine's second core) ends as it would without this handler."""
+    main = os.getpid()
+
+    def handler(signum, frame):
+        if os.getpid() != main:
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        raise KeyboardInterrupt(signum)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, signal.SIG_DFL if h is None else h)
 
 
 def log_warnings(log, tag, warnings, most: int = 10) -> None:
@@ -216,6 +242,32 @@ def load_rig(bpy, args):
     return arms[0]
 
 
+def bake_input(f, args, db, obj, binding, fps, n_inputs):
+    """One input's take, baked as an Action (and its foot-locked copy with ``--foot-lock``): the take,
+    the (name, take) pairs asked for and their bake results."""
+    from kinect_synth_addon.blender import bake, pipeline
+
+    motion = pipeline.take_from_file(f, mode=args.mode, db=db, joints=args.joints, method=args.method,
+                                     noise_cm=args.noise_cm, smooth=not args.no_smooth,
+                                     smooth_strength=args.smooth_strength, quality=args.quality)
+    name = action_name_for(args.action_name, f, n_inputs)
+    takes = [(name, motion)]
+    if args.foot_lock:  # a cleaned take beside the raw one
+        from kinect_synth_addon.core.footlock import foot_lock
+
+        takes.append((name + "_footlock", foot_lock(motion)[0]))
+    results = []
+    for take_name, take in takes:
+        if binding is None:  # retarget onto the user's character
+            from kinect_synth_addon.blender.retarget_bake import bake_retargeted
+
+            results.append(bake_retargeted(obj, take, take_name, args.bone_map, args.frame_start, fps=fps,
+                                           root_motion=args.root_motion, onto=args.bake_onto))
+        else:
+            results.append(bake.bake_motion(obj, take, take_name, args.frame_start, fps=fps, binding=binding))
+    return motion, takes, results
+
+
 def run(argv=None) -> int:
     def log(msg):
         print(msg, flush=True)
@@ -234,7 +286,7 @@ def run(argv=None) -> int:
 
     import bpy
 
-    from kinect_synth_addon.blender import bake, pipeline
+    from kinect_synth_addon.blender import pipeline
     from kinect_synth_addon.blender.rig import bind_armature
     from kinect_synth_addon.core.errors import KinectSynthError
 
@@ -265,58 +317,50 @@ def run(argv=None) -> int:
     db = None
     failed, baked, warned = [], [], []
     t_all = time.perf_counter()
-    for i, (f, shown) in enumerate(files, 1):
-        tag = f"[{i}/{len(files)}] {shown}"
-        t0 = time.perf_counter()
+    stopped, done = None, 0  # done: the inputs baked or failed
+    with interruptible():
         try:
-            pipeline.check_input(f, args.mode)  # before the database: a wrong input is said at once
-            needs_db = not (args.mode == "clip" and pipeline.is_mocap(f))
-            if needs_db and db is None:
-                log("loading the motion database ...")
-                db = pipeline.load_database(args.db, args.db_cache)
-                log(f"database: {db.summary()}")
-                log_warnings(log, "database", db.meta.get("warnings", []))
-            motion = pipeline.take_from_file(f, mode=args.mode, db=db, joints=args.joints, method=args.method,
-                                             noise_cm=args.noise_cm, smooth=not args.no_smooth,
-                                             smooth_strength=args.smooth_strength, quality=args.quality)
-            name = action_name_for(args.action_name, f, len(files))
-            takes = [(name, motion)]
-            if args.foot_lock:  # a cleaned take beside the raw one
-                from kinect_synth_addon.core.footlock import foot_lock
-
-                takes.append((name + "_footlock", foot_lock(motion)[0]))
-            results = []
-            for take_name, take in takes:
-                if binding is None:  # retarget onto the user's character
-                    from kinect_synth_addon.blender.retarget_bake import bake_retargeted
-
-                    results.append(bake_retargeted(obj, take, take_name, args.bone_map, args.frame_start, fps=fps,
-                                                   root_motion=args.root_motion, onto=args.bake_onto))
-                else:
-                    results.append(bake.bake_motion(obj, take, take_name, args.frame_start, fps=fps,
-                                                    binding=binding))
-        except KinectSynthError as e:
-            failed.append((shown, str(e)))
-            log(f"{tag}: FAILED: {e}")
-            continue
-        except Exception as e:  # a bug, not bad input: still go on with the other takes
-            failed.append((shown, f"{type(e).__name__}: {e}"))
-            log(f"{tag}: FAILED (internal error): {type(e).__name__}: {e}")
-            continue
-        dt = time.perf_counter() - t0
-        dur = motion.duration
-        baked.extend(results)
-        res = results[-1]
-        names = " and ".join(repr(r.action.name) for r in results)
-        log(f"{tag}: Action {names}, frames {res.frame_start}-{res.frame_end}, "
-            f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time)")
-        # Blender names a second Action of one name "X.001" (two takes of one name in different folders)
-        warnings = [f"another take is named {take_name!r} already: this one is {r.action.name!r}"
-                    for (take_name, _), r in zip(takes, results) if r.action.name != take_name]
-        warnings += motion.meta.get("warnings", [])
-        if warnings:  # e.g. a bad frame: the take holds what came before it
-            warned.append(shown)
-            log_warnings(log, tag, warnings)
+            for i, (f, shown) in enumerate(files, 1):
+                tag = f"[{i}/{len(files)}] {shown}"
+                t0 = time.perf_counter()
+                try:
+                    pipeline.check_input(f, args.mode)  # before the database: a wrong input is said at once
+                    if db is None and not (args.mode == "clip" and pipeline.is_mocap(f)):
+                        log("loading the motion database ...")
+                        db = pipeline.load_database(args.db, args.db_cache)
+                        log(f"database: {db.summary()}")
+                        log_warnings(log, "database", db.meta.get("warnings", []))
+                    motion, takes, results = bake_input(f, args, db, obj, binding, fps, len(files))
+                except KinectSynthError as e:
+                    failed.append((shown, str(e)))
+                    done = i
+                    log(f"{tag}: FAILED: {e}")
+                    continue
+                except Exception as e:  # a bug, not bad input: still go on with the other takes
+                    failed.append((shown, f"{type(e).__name__}: {e}"))
+                    done = i
+                    log(f"{tag}: FAILED (internal error): {type(e).__name__}: {e}")
+                    continue
+                dt = time.perf_counter() - t0
+                dur = motion.duration
+                baked.extend(results)
+                done = i
+                res = results[-1]
+                names = " and ".join(repr(r.action.name) for r in results)
+                log(f"{tag}: Action {names}, frames {res.frame_start}-{res.frame_end}, "
+                    f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time)")
+                # Blender names a second Action of one name "X.001" (two takes of one name in different folders)
+                warnings = [f"another take is named {take_name!r} already: this one is {r.action.name!r}"
+                            for (take_name, _), r in zip(takes, results) if r.action.name != take_name]
+                warnings += motion.meta.get("warnings", [])
+                if warnings:  # e.g. a bad frame: the take holds what came before it
+                    warned.append(shown)
+                    log_warnings(log, tag, warnings)
+        except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: what is baked is saved, the rest is said
+            stopped = signal.Signals(e.args[0] if e.args else signal.SIGINT)
+            rest = f", from [{done + 1}/{len(files)}] {files[done][1]} on" if done < len(files) else ""
+            log(f"batch_bake: interrupted ({stopped.name}): {len(files) - done} of {len(files)} input(s) not baked"
+                + rest)
 
     if baked:
         scene.frame_start = min(r.frame_start for r in baked)
@@ -330,8 +374,9 @@ def run(argv=None) -> int:
         log(f"batch_bake: {len(warned)} take(s) baked with warnings (see above): " + ", ".join(warned))
     if failed:
         log(f"batch_bake: {len(failed)} of {len(files)} input(s) failed: " + ", ".join(n for n, _ in failed))
-        return 1
-    return 0
+    if stopped is not None:
+        return 128 + int(stopped)  # as a shell reports a process its signal ended: 130 for Ctrl-C
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """scripts/batch_bake.py as a subprocess (bpy module): a good real recording and a corrupt one."""
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -272,3 +273,37 @@ def test_a_folder_of_takes_is_searched_through_its_subfolders(bpy, tmp_path):
     assert sources == {"a01_s01_e01_skeleton3D": str(shoot / "day1" / name),
                        "a01_s01_e01_skeleton3D.001": str(shoot / "day2" / name),
                        "Ges01_wavehand": str(shoot / "day2" / "sub" / v2.name)}
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_batch_saves_the_takes_baked_before_it(bpy, tmp_path, sig):
+    """Ctrl-C (SIGINT, to the whole process group as a terminal sends it, the engine's forked workers
+    too) or a farm's SIGTERM mid-folder: the takes baked before it are saved, the log says which take was
+    interrupted and how many were not baked, the exit code is the shell's for that signal."""
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    first, long_take = msr / "a01_s01_e01_skeleton3D.txt", require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    out = tmp_path / "takes.blend"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(first),
+                             str(long_take), str(msr / "a02_s01_e01_skeleton3D.txt"), "--output", str(out),
+                             *_small_db_args(tmp_path), "--quality", "draft"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                            env=dict(os.environ, HOME=str(tmp_path)))
+    lines = []
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("[1/3] "):  # the long second take is starting
+                os.killpg(proc.pid, sig)
+                break
+        lines += proc.stdout.readlines()
+        rc = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = "".join(lines)
+    assert rc == 128 + sig, log
+    assert f"[1/3] {first.name}: Action 'a01_s01_e01_skeleton3D'" in log
+    assert f"batch_bake: interrupted ({sig.name}): 2 of 3 input(s) not baked, from [2/3] {long_take.name} on" in log
+    assert f"saved {out} with 1 Action(s)" in log and "Traceback" not in log
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    assert [a.name for a in bpy.data.actions] == ["a01_s01_e01_skeleton3D"]
