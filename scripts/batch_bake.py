@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ (blender -P does not add it)
-from _common import output_problem, script_args  # noqa: E402  (sets the import path)
+from _common import arg_type, output_problem, script_args  # noqa: E402  (sets the import path)
 
 
 def smooth_strength(text):
@@ -53,6 +53,32 @@ def scene_fps(text):
     if not 1.0 <= fps <= 1000.0:  # NaN fails too
         raise argparse.ArgumentTypeError(f"{text}: a frame rate is between 1 and 1000 frames a second")
     return fps
+
+
+def joint_set_arg(text):
+    """argparse type of ``--joints``: auto, or a joint set :func:`core.control.parse_joint_set` reads."""
+    from kinect_synth_addon.core.control import parse_joint_set
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    if text != "auto":
+        try:
+            parse_joint_set(text)
+        except KinectSynthError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
+class DatabaseUnavailable(Exception):
+    """The motion database could not be loaded: no input that needs it can be baked."""
+
+
+def check_db_sources(sources) -> None:
+    """``--db`` names motion files or folders holding some: checked before any work."""
+    from kinect_synth_addon.core.database import collect_motion_files
+    from kinect_synth_addon.core.errors import KinectSynthError
+
+    if sources and not collect_motion_files(sources):  # a missing one: "database source X does not exist"
+        raise KinectSynthError(f"--db {' '.join(map(str, sources))}: no motion files (.bvh, .amc) there")
 
 
 def check_output(path: Path) -> None:
@@ -117,6 +143,7 @@ def log_warnings(log, tag, warnings, most: int = 10) -> None:
 
 def parse(argv):
     from kinect_synth_addon.blender.pipeline import MODES
+    from kinect_synth_addon.core.evaluation import SETTING_RULES
     from kinect_synth_addon.core.synthesis import BAKE_QUALITIES
 
     ap = argparse.ArgumentParser(prog="batch_bake.py", description="Bake recordings to Actions in a .blend.")
@@ -133,11 +160,12 @@ def parse(argv):
     ap.add_argument("--mode", choices=MODES, default="auto",
                     help="mocap inputs: synthesize from their control points (auto/synth) or bake them as is (clip)")
     ap.add_argument("--method", choices=("local", "lwr", "nn"), default="local")
-    ap.add_argument("--joints", default="auto",
+    ap.add_argument("--joints", type=joint_set_arg, default="auto",
                     help="control joints: auto (all 20 for a recording, the paper's six for a mocap clip), "
                          "six, all, or a comma list of Kinect joints")
     ap.add_argument("--fps", type=scene_fps, default=30.0, help="scene frame rate; takes are resampled to it")
-    ap.add_argument("--noise-cm", type=float, default=0.0, help="stand-in performer: sensor noise (cm)")
+    ap.add_argument("--noise-cm", type=arg_type(SETTING_RULES["noise_cm"]), default=0.0,
+                    help="stand-in performer: sensor noise (cm)")
     ap.add_argument("--frame-start", type=int, default=1)
     ap.add_argument("--no-smooth", action="store_true",
                     help="no zero-phase smoothing of the take (exactly the poses the live view would show)")
@@ -297,6 +325,7 @@ def run(argv=None) -> int:
     scene.render.fps_base = scene.render.fps / fps
     try:
         check_output(args.output)
+        check_db_sources(args.db)
         if args.target_rig is not None:
             from kinect_synth_addon.blender.retarget_bake import plan_target
 
@@ -327,10 +356,19 @@ def run(argv=None) -> int:
                     pipeline.check_input(f, args.mode)  # before the database: a wrong input is said at once
                     if db is None and not (args.mode == "clip" and pipeline.is_mocap(f)):
                         log("loading the motion database ...")
-                        db = pipeline.load_database(args.db, args.db_cache)
+                        try:
+                            db = pipeline.load_database(args.db, args.db_cache)
+                        except KinectSynthError as e:
+                            raise DatabaseUnavailable(str(e)) from None
                         log(f"database: {db.summary()}")
                         log_warnings(log, "database", db.meta.get("warnings", []))
                     motion, takes, results = bake_input(f, args, db, obj, binding, fps, len(files))
+                except DatabaseUnavailable as e:  # said once, not again for every take that needs it
+                    failed += [(n, str(e)) for _, n in files[i - 1:]]
+                    done = len(files)
+                    log(f"batch_bake: error: the motion database could not be loaded: {e}; "
+                        f"the {len(files) - i + 1} input(s) from [{i}/{len(files)}] {shown} on are not baked")
+                    break
                 except KinectSynthError as e:
                     failed.append((shown, str(e)))
                     done = i

@@ -230,7 +230,35 @@ def test_batch_bake_checks_its_arguments_before_any_work(tmp_path):
         assert "Traceback" not in log
     rc, log = run("--output", out, "--mode", "clip")
     assert rc == 1 and "mode 'clip' needs a mocap clip" in log and "database" not in log, log
+    db = _small_db_args(tmp_path)
+    for opt, value, said in (("--joints", "Head,Elbow", "unknown control joint(s) Elbow"),
+                             ("--noise-cm", "nan", "'nan' is not a number >= 0")):
+        rc, log = run("--output", out, *db, opt, value)
+        assert rc == 2 and f"argument {opt}: {said}" in log and "database" not in log, log
+    empty = tmp_path / "no_clips"
+    empty.mkdir()
+    for src, said in ((tmp_path / "missing", f"database source {tmp_path / 'missing'} does not exist"),
+                      (empty, f"--db {empty}: no motion files (.bvh, .amc) there")):
+        rc, log = run("--output", out, "--db", str(src))
+        assert rc == 1 and said in log and "loading the motion database" not in log, log
     assert not (tmp_path / "o.blend").exists()
+
+
+def test_a_database_that_cannot_be_loaded_is_said_once(tmp_path):
+    """Without the data folder the default database cannot be loaded: the batch says so once and stops,
+    rather than trying again (and failing the same way) for every take of the folder."""
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    takes = [msr / "a01_s01_e01_skeleton3D.txt", msr / "a02_s01_e01_skeleton3D.txt"]
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", *map(str, takes),
+                        "--output", str(tmp_path / "o.blend")], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, HOME=str(tmp_path), KINECT_SYNTH_DATA=str(tmp_path / "no_data")))
+    log = r.stdout + r.stderr
+    assert r.returncode == 1, log
+    assert log.count("loading the motion database") == 1 and log.count("does not exist") == 1, log
+    assert (f"batch_bake: error: the motion database could not be loaded: data folder {tmp_path / 'no_data'} "
+            "does not exist") in log
+    assert f"the 2 input(s) from [1/2] {takes[0].name} on are not baked" in log
+    assert "2 of 2 input(s) failed" in log and not (tmp_path / "o.blend").exists()
 
 
 def _small_db_args(tmp_path):
