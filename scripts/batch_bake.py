@@ -342,6 +342,12 @@ def run(argv=None) -> int:
     if not files:
         log("batch_bake: error: no recordings to bake in " + ", ".join(map(str, args.input)))
         return 1
+    out = args.output.expanduser().resolve()
+    backup = out.with_name(out.name + "1")  # where Blender keeps the file a save replaces (Save Versions 1)
+    replaces = out.exists()
+    if replaces:
+        log(f"batch_bake: note: {args.output} exists: this batch's takes will replace it (they are not added to "
+            f"it); the file there now will be kept as {backup.name}")
 
     db = None
     failed, baked, warned = [], [], []
@@ -403,9 +409,10 @@ def run(argv=None) -> int:
     if baked:
         scene.frame_start = min(r.frame_start for r in baked)
         scene.frame_end = max(r.frame_end for r in baked)
-        args.output.resolve().parent.mkdir(parents=True, exist_ok=True)
-        bpy.ops.wm.save_as_mainfile(filepath=str(args.output.resolve()), compress=True)
-        log(f"saved {args.output} with {len(baked)} Action(s) in {time.perf_counter() - t_all:.1f} s")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        bpy.ops.wm.save_as_mainfile(filepath=str(out), compress=True)
+        kept = f"; the file it replaced is kept as {backup.name}" if replaces and backup.is_file() else ""
+        log(f"saved {args.output} with {len(baked)} Action(s) in {time.perf_counter() - t_all:.1f} s{kept}")
     else:
         log("batch_bake: nothing baked, no file written")
     if warned:

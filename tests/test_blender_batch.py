@@ -335,3 +335,27 @@ def test_an_interrupted_batch_saves_the_takes_baked_before_it(bpy, tmp_path, sig
     assert f"saved {out} with 1 Action(s)" in log and "Traceback" not in log
     bpy.ops.wm.open_mainfile(filepath=str(out))
     assert [a.name for a in bpy.data.actions] == ["a01_s01_e01_skeleton3D"]
+
+
+def test_an_output_that_exists_is_said_to_be_replaced_and_kept_as_blend1(bpy, tmp_path):
+    """Re-running onto the same .blend replaces it (the takes are not added to it): the log says so before
+    any work and when it saves, and the replaced file is there as Blender's backup, takes.blend1."""
+    clip = require_data("mocap", "cmu", "bvh", "02_01.bvh")
+    out = tmp_path / "takes.blend"
+
+    def run(name):
+        r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(clip),
+                            "--output", str(out), "--mode", "clip", "--action-name", name],
+                           capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=300)
+        assert r.returncode == 0, r.stdout + r.stderr
+        return r.stdout + r.stderr
+
+    log = run("first")
+    assert "note:" not in log and "kept as" not in log, log
+    log = run("second")
+    assert (f"batch_bake: note: {out} exists: this batch's takes will replace it (they are not added to it); "
+            "the file there now will be kept as takes.blend1") in log
+    assert f"saved {out} with 1 Action(s)" in log and "the file it replaced is kept as takes.blend1" in log
+    for path, names in ((out, ["second"]), (tmp_path / "takes.blend1", ["first"])):
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+        assert [a.name for a in bpy.data.actions] == names
