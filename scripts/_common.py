@@ -71,6 +71,13 @@ def output_problem(path, folder: bool = False):
     return None
 
 
+def clock_text(seconds: float) -> str:
+    """A duration as a clock shows it: ``0:42``, ``12:05``, ``1:02:03``."""
+    m, sec = divmod(int(round(max(seconds, 0.0))), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
+
+
 def write_json(path, report) -> None:
     """Write a report as JSON (folders made as needed) and say where."""
     if not path:

@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ (blender -P does not add it)
-from _common import arg_type, output_problem, script_args  # noqa: E402  (sets the import path)
+from _common import arg_type, clock_text, output_problem, script_args  # noqa: E402  (sets the import path)
 
 
 def smooth_strength(text):
@@ -353,6 +353,8 @@ def run(argv=None) -> int:
     failed, baked, warned = [], [], []
     t_all = time.perf_counter()
     stopped, done = None, 0  # done: the inputs baked or failed
+    sizes = [f.stat().st_size if f.is_file() else 0 for f, _ in files]  # what is left to do, in bytes
+    work = [0.0, 0]  # seconds spent baking takes (no database load) and the bytes they held
     with interruptible():
         try:
             for i, (f, shown) in enumerate(files, 1):
@@ -368,6 +370,7 @@ def run(argv=None) -> int:
                             raise DatabaseUnavailable(str(e)) from None
                         log(f"database: {db.summary()}")
                         log_warnings(log, "database", db.meta.get("warnings", []))
+                        t0 = time.perf_counter()  # the take's own time
                     motion, takes, results = bake_input(f, args, db, obj, binding, fps, len(files))
                 except DatabaseUnavailable as e:  # said once, not again for every take that needs it
                     failed += [(n, str(e)) for _, n in files[i - 1:]]
@@ -391,8 +394,13 @@ def run(argv=None) -> int:
                 done = i
                 res = results[-1]
                 names = " and ".join(repr(r.action.name) for r in results)
+                work[0] += dt
+                work[1] += sizes[i - 1]
+                left = sum(sizes[i:]) * work[0] / max(work[1], 1)  # takes cost about their recording's size
                 log(f"{tag}: Action {names}, frames {res.frame_start}-{res.frame_end}, "
-                    f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time)")
+                    f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time); "
+                    f"elapsed {clock_text(time.perf_counter() - t_all)}"
+                    + (f", about {clock_text(left)} left" if i < len(files) else ""))
                 # Blender names a second Action of one name "X.001" (two takes of one name in different folders)
                 warnings = [f"another take is named {take_name!r} already: this one is {r.action.name!r}"
                             for (take_name, _), r in zip(takes, results) if r.action.name != take_name]

@@ -359,3 +359,22 @@ def test_an_output_that_exists_is_said_to_be_replaced_and_kept_as_blend1(bpy, tm
     for path, names in ((out, ["second"]), (tmp_path / "takes.blend1", ["first"])):
         bpy.ops.wm.open_mainfile(filepath=str(path))
         assert [a.name for a in bpy.data.actions] == names
+
+
+def test_progress_lines_say_the_time_elapsed_and_about_how_long_is_left(tmp_path):
+    """Each take's line gives the batch's elapsed time and, but for the last, an estimate of the time left
+    (by the size of the recordings left: a long take costs more than a short one)."""
+    import re
+
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    takes = [msr / f"a0{a}_s01_e01_skeleton3D.txt" for a in (1, 2, 3)]
+    missing = tmp_path / "gone.txt"  # a take deleted since the list was made: failed, not a crash
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", *map(str, takes),
+                        str(missing),
+                        "--output", str(tmp_path / "o.blend"), *_small_db_args(tmp_path), "--quality", "draft"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 1 and f"[4/4] gone.txt: FAILED: {missing}: no such file" in log, log
+    for i, take in enumerate(takes, 1):
+        left = r", about \d+:\d\d left" if i < 4 else ""
+        assert re.search(rf"^\[{i}/4\] {take.name}: Action .*x real time\); elapsed \d+:\d\d{left}$", log, re.M), log

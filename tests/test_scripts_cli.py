@@ -64,3 +64,12 @@ def test_a_call_from_python_passes_its_arguments_as_they_are():
         sys.path.remove(str(ROOT / "scripts"))
     assert script_args(["--methods", "nn"]) == ["--methods", "nn"]  # none dropped as a program name
     assert script_args(["-x", "--", "--y"]) == ["-x", "--", "--y"]
+
+
+def test_durations_read_as_a_clock():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        from _common import clock_text
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    assert [clock_text(s) for s in (0.4, 42, 725, 3723)] == ["0:00", "0:42", "12:05", "1:02:03"]
