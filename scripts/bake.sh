@@ -4,10 +4,14 @@
 #   bash scripts/bake.sh [RECORDING ...] [-- extra batch_bake.py options]
 # Default recording: a real Kinect v1 take from the data folder (UTKinect s01 e01), or
 # where only the fetched CMU set is there, the CMU walk 35_01 as a stand-in performer.
+# Recordings, OUT and the options' paths are taken from where it is run; the defaults
+# (out/take.blend, ../shared/data) from the repository root.
 set -euo pipefail
+HERE=$(pwd)
 cd "$(dirname "$0")/.."
+ROOT=$(pwd)
 PY=$(bash scripts/setup.sh | tail -n 1)
-DATA=${KINECT_SYNTH_DATA:-../shared/data}
+DATA=${KINECT_SYNTH_DATA:-$ROOT/../shared/data}
 inputs=()
 extra=()
 while [ $# -gt 0 ]; do
@@ -19,5 +23,6 @@ if [ ${#inputs[@]} -eq 0 ]; then
   inputs=("$DATA/kinect/utkinect/joints_s01_e01.txt")
   [ -f "${inputs[0]}" ] || inputs=("$DATA/mocap/cmu/asfamc/35_01.amc")
 fi
-OUT=${OUT:-out/take.blend}
-exec "$PY" scripts/batch_bake.py --input "${inputs[@]}" --output "$OUT" "${extra[@]}"
+OUT=${OUT:-$ROOT/out/take.blend}
+cd "$HERE"
+exec "$PY" "$ROOT/scripts/batch_bake.py" --input "${inputs[@]}" --output "$OUT" "${extra[@]}"

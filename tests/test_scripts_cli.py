@@ -73,3 +73,29 @@ def test_durations_read_as_a_clock():
     finally:
         sys.path.remove(str(ROOT / "scripts"))
     assert [clock_text(s) for s in (0.4, 42, 725, 3723)] == ["0:00", "0:42", "12:05", "1:02:03"]
+
+
+def test_bake_sh_takes_the_recordings_and_out_from_where_it_is_run(tmp_path):
+    """``cd shoot && bash ~/kinect-synth/scripts/bake.sh take.bvh`` bakes shoot/take.bvh, and OUT=shot.blend
+    lands in shoot/; with no OUT the take goes to the repository's out/take.blend as the README says.
+    (The repository here links the real scripts and add-on; its setup step only names this Python.)"""
+    import os
+
+    from conftest import require_data
+
+    repo = tmp_path / "repo"
+    (repo / "scripts").mkdir(parents=True)
+    for name in ("bake.sh", "batch_bake.py", "_common.py"):
+        (repo / "scripts" / name).symlink_to(ROOT / "scripts" / name)
+    (repo / "kinect_synth_addon").symlink_to(ROOT / "kinect_synth_addon")
+    (repo / "scripts" / "setup.sh").write_text(f"echo {sys.executable}\n")
+    shoot = tmp_path / "shoot"
+    shoot.mkdir()
+    (shoot / "take.bvh").write_bytes(require_data("mocap", "cmu", "bvh", "02_01.bvh").read_bytes())
+    env = dict(os.environ, HOME=str(tmp_path))
+    for out, where in (("shot.blend", shoot / "shot.blend"), (None, repo / "out" / "take.blend")):
+        run_env = dict(env, OUT=out) if out else {k: v for k, v in env.items() if k != "OUT"}
+        r = subprocess.run(["bash", str(repo / "scripts" / "bake.sh"), "take.bvh", "--", "--mode", "clip"],
+                           capture_output=True, text=True, cwd=shoot, env=run_env, timeout=300)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "[1/1] take.bvh: Action 'take'" in r.stdout and where.is_file(), r.stdout
