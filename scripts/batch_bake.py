@@ -151,12 +151,14 @@ def parse(argv):
                     help="recordings or folders of them (searched through their subfolders)")
     ap.add_argument("--output", "-o", required=True, type=Path, help="the .blend to write")
     ap.add_argument("--db", nargs="+", type=Path, default=None,
-                    help="motion database sources: .bvh/.amc files or folders (default: the data folder's mocap)")
+                    help="motion database sources: .bvh/.amc files or folders (default: the data folder's CMU + HDM05 "
+                         "clips, mocap/cmu/asfamc and mocap/hdm05)")
     ap.add_argument("--db-cache", type=Path, default=None, help="database cache file or folder (default: user cache)")
     ap.add_argument("--rig", type=Path, default=None, help="a .blend holding the target armature (default: sample rig)")
     ap.add_argument("--rig-object", default=None, help="armature object name in --rig (default: the first armature)")
     ap.add_argument("--action-name", default=None,
-                    help="Action name; '{name}' is replaced by the input's name (default: the input's name)")
+                    help="Action name; '{name}' is replaced by the input's name (default: the input's name); a "
+                         "name without it is used as it is for one input, as NAME_<input's name> for several")
     ap.add_argument("--mode", choices=MODES, default="auto",
                     help="mocap inputs: synthesize from their control points (auto/synth) or bake them as is (clip)")
     ap.add_argument("--method", choices=("local", "lwr", "nn"), default="local")
@@ -166,7 +168,7 @@ def parse(argv):
     ap.add_argument("--fps", type=scene_fps, default=30.0, help="scene frame rate; takes are resampled to it")
     ap.add_argument("--noise-cm", type=arg_type(SETTING_RULES["noise_cm"]), default=0.0,
                     help="stand-in performer: sensor noise (cm)")
-    ap.add_argument("--frame-start", type=int, default=1)
+    ap.add_argument("--frame-start", type=int, default=1, help="the first frame of every Action (default 1)")
     ap.add_argument("--no-smooth", action="store_true",
                     help="no zero-phase smoothing of the take (exactly the poses the live view would show)")
     ap.add_argument("--quality", choices=tuple(BAKE_QUALITIES), default="final",

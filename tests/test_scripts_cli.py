@@ -37,6 +37,14 @@ def test_blender_run_scripts_read_the_arguments_after_the_double_dash(tmp_path, 
     assert f"usage: {script}" in r.stdout and option in r.stdout
 
 
+def test_batch_bake_help_says_what_the_defaults_are(tmp_path):
+    r = as_blender("batch_bake.py", "--help", cwd=tmp_path)
+    text = " ".join(r.stdout.split())
+    assert "default: the data folder's CMU + HDM05 clips, mocap/cmu/asfamc and mocap/hdm05" in text  # not Bandai
+    assert "as NAME_<input's name> for several" in text and "the first frame of every Action" in text
+    assert "searched through their subfolders" in text
+
+
 def test_batch_bake_ignores_blenders_own_arguments(tmp_path):
     # Blender's "--background --python FILE" must not reach argparse; what follows "--" must
     r = as_blender("batch_bake.py", "--input", str(tmp_path / "take.txt"), cwd=tmp_path)
