@@ -2,6 +2,7 @@
 """Describe a recording: format, frames, duration, rate, joints and tracking (or an .oni's streams).
 
     python scripts/inspect_recording.py PATH [--json] [--format NAME]
+    blender --background --factory-startup --python scripts/inspect_recording.py -- PATH [...]
 
 Works on every format ``kinect_synth_addon.sources.recordings`` knows
 (Kinect Synth takes, Kinect v2 CSV, UTKinect, MSR Action3D, .oni).  Formats
@@ -18,6 +19,7 @@ import json
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ (blender -P does not add it)
 from _common import script_args  # noqa: E402  (sets the import path)
 
 import numpy as np  # noqa: E402
@@ -29,7 +31,7 @@ BASE_OPTIONS = ("path", "json", "format")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="inspect_recording.py", description=__doc__.split("\n\n")[0])
     p.add_argument("path", help="recording file")
     p.add_argument("--json", action="store_true", help="print the facts as JSON")
     p.add_argument("--format", help="skip detection; one of: " + ", ".join(s.name for s in recordings.formats()))

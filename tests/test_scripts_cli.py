@@ -30,7 +30,8 @@ def as_blender(script, *args, cwd, without=()):
 
 
 @pytest.mark.parametrize("script, option", [("batch_bake.py", "--target-rig"), ("make_sample_rig.py", "--no-body"),
-                                            ("bench_bake.py", "--sections")])
+                                            ("bench_bake.py", "--sections"),
+                                            ("inspect_recording.py", "--checksums")])
 def test_blender_run_scripts_read_the_arguments_after_the_double_dash(tmp_path, script, option):
     r = as_blender(script, "--help", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
@@ -43,6 +44,18 @@ def test_batch_bake_help_says_what_the_defaults_are(tmp_path):
     assert "default: the data folder's CMU + HDM05 clips, mocap/cmu/asfamc and mocap/hdm05" in text  # not Bandai
     assert "as NAME_<input's name> for several" in text and "the first frame of every Action" in text
     assert "searched through their subfolders" in text
+
+
+def test_inspect_recording_in_blender_describes_a_real_take(tmp_path):
+    from conftest import require_data
+
+    rec = require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    r = as_blender("inspect_recording.py", str(rec), "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    info = json.loads(r.stdout)
+    assert info["format"] == "utkinect" and info["frames"] == 545 and len(info["joint_names"]) == 20
 
 
 def test_batch_bake_ignores_blenders_own_arguments(tmp_path):
