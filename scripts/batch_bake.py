@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+from collections import Counter
 import os
 import signal
 import sys
@@ -213,7 +214,8 @@ def collect_inputs(paths, log):
     """Files to bake, each with the name the log shows it by: explicit files as given (shown by their
     name); in folders, searched recursively as ``--db`` folders are (hidden files and folders left out),
     the recognised recordings and mocap clips, shown by their path in the folder (``day2/take.txt``:
-    two takes of one name in different folders are told apart).  A file given twice is baked once."""
+    two takes of one name in different folders are told apart); where two would still be shown alike,
+    by their whole paths.  A file given twice is baked once."""
     from kinect_synth_addon.blender.pipeline import is_mocap
     from kinect_synth_addon.core.errors import KinectSynthError
     from kinect_synth_addon.sources.recordings import detect_format
@@ -242,7 +244,8 @@ def collect_inputs(paths, log):
             if key not in seen:
                 seen.add(key)
                 out.append((f, shown))
-    return out
+    counts = Counter(shown for _, shown in out)  # two inputs of one shown name: shown by their paths
+    return [(f, str(f) if counts[shown] > 1 else shown) for f, shown in out]
 
 
 def action_name_for(template, path: Path, n_inputs: int) -> str:

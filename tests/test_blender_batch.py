@@ -378,3 +378,23 @@ def test_progress_lines_say_the_time_elapsed_and_about_how_long_is_left(tmp_path
     for i, take in enumerate(takes, 1):
         left = r", about \d+:\d\d left" if i < 4 else ""
         assert re.search(rf"^\[{i}/4\] {take.name}: Action .*x real time\); elapsed \d+:\d\d{left}$", log, re.M), log
+
+
+def test_two_takes_of_one_file_name_given_by_path_are_told_apart(tmp_path):
+    """``--input day1/take.txt day2/take.txt``: each is shown by its path (its name alone would be the
+    same), in its lines and in the summary of the failed."""
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    name = "a01_s01_e01_skeleton3D.txt"
+    takes = []
+    for day in ("day1", "day2"):
+        (tmp_path / day).mkdir()
+        takes.append(tmp_path / day / name)
+    takes[0].write_bytes((msr / name).read_bytes())
+    takes[1].write_bytes(b"\x00junk" * 100)
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", *map(str, takes),
+                        "--output", str(tmp_path / "o.blend"), *_small_db_args(tmp_path), "--quality", "draft"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 1, log
+    assert f"[1/2] {takes[0]}: Action 'a01_s01_e01_skeleton3D'," in log and f"[2/2] {takes[1]}: FAILED" in log
+    assert f"1 of 2 input(s) failed: {takes[1]}" in log
