@@ -193,7 +193,19 @@ def parse(argv):
     ap.add_argument("--bake-onto", choices=("auto", "bones", "controls"), default="auto",
                     help="with --target-rig: 'controls' keys a generated Rigify rig's FK controls (IK/FK switches "
                          "keyed to FK), 'bones' the mapped bones; auto: controls on a generated Rigify rig")
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    # options of one rig that mean nothing without it: said, not ignored (the take would go on the sample rig)
+    for opt, value, default, needs in (("--rig-object", args.rig_object, None, "rig"),
+                                       ("--target-object", args.target_object, None, "target_rig"),
+                                       ("--bone-map", args.bone_map, "auto", "target_rig"),
+                                       ("--root-motion", args.root_motion, "auto", "target_rig"),
+                                       ("--bake-onto", args.bake_onto, "auto", "target_rig")):
+        if value != default and getattr(args, needs) is None:
+            ap.error(f"{opt} needs --{needs.replace('_', '-')}")
+    if args.rig is not None and args.target_rig is not None:
+        ap.error("--rig and --target-rig: give one (--rig: an armature with the engine's joint names; "
+                 "--target-rig: your character, keyed through a bone map)")
+    return args
 
 
 def load_target_rig(bpy, args):

@@ -105,6 +105,25 @@ def test_batch_bake_usage_error(tmp_path):
     assert r.returncode == 2 and "--quality" in r.stderr and "'best'" in r.stderr and "draft" in r.stderr
 
 
+def test_rig_options_without_their_rig_are_refused(tmp_path):
+    """--bone-map, --root-motion, --bake-onto or --target-object without --target-rig (and --rig-object
+    without --rig) would bake onto the sample rig with the option ignored: a usage error instead, as is
+    giving both --rig and --target-rig (one of them would be ignored)."""
+    rec = require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    base = [sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(rec), "--output",
+            str(tmp_path / "o.blend")]
+    for args, said in ((["--bone-map", "mixamo"], "--bone-map needs --target-rig"),
+                       (["--root-motion", "ground"], "--root-motion needs --target-rig"),
+                       (["--bake-onto", "controls"], "--bake-onto needs --target-rig"),
+                       (["--target-object", "Hero"], "--target-object needs --target-rig"),
+                       (["--rig-object", "Armature"], "--rig-object needs --rig"),
+                       (["--rig", "a.blend", "--target-rig", "b.blend"], "--rig and --target-rig: give one")):
+        r = subprocess.run(base + args, capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)),
+                           timeout=120)
+        assert r.returncode == 2 and said in r.stderr, r.stdout + r.stderr
+    assert not (tmp_path / "o.blend").exists()
+
+
 def test_a_draft_bake_solves_the_take_once(tmp_path):
     """Quality "draft" bakes in one forward pass: no posture pass (its progress never measures the
     posture) and no backward pass (the final bake solves the take three times), keys that differ
