@@ -135,6 +135,23 @@ def interruptible():
             signal.signal(s, signal.SIG_DFL if h is None else h)
 
 
+PROGRESS_EVERY_S = 10.0  # a long take or database build says how far it is at most this often
+
+
+def progress_lines(log, tag):
+    """A ``progress(fraction, message)`` callback that logs ``tag: 40% message`` every
+    :data:`PROGRESS_EVERY_S` seconds at most (a long take is not silent for minutes)."""
+    last = [time.perf_counter()]
+
+    def progress(frac, msg=""):
+        now = time.perf_counter()
+        if now - last[0] >= PROGRESS_EVERY_S:
+            last[0] = now
+            log(f"{tag}: {frac:.0%} {msg}".rstrip())
+
+    return progress
+
+
 def log_warnings(log, tag, warnings, most: int = 10) -> None:
     for w in warnings[:most]:
         log(f"{tag}: warning: {w}")
@@ -287,14 +304,15 @@ def load_rig(bpy, args):
     return arms[0]
 
 
-def bake_input(f, args, db, obj, binding, fps, n_inputs):
+def bake_input(f, args, db, obj, binding, fps, n_inputs, progress=None):
     """One input's take, baked as an Action (and its foot-locked copy with ``--foot-lock``): the take,
     the (name, take) pairs asked for and their bake results."""
     from kinect_synth_addon.blender import bake, pipeline
 
     motion = pipeline.take_from_file(f, mode=args.mode, db=db, joints=args.joints, method=args.method,
                                      noise_cm=args.noise_cm, smooth=not args.no_smooth,
-                                     smooth_strength=args.smooth_strength, quality=args.quality)
+                                     smooth_strength=args.smooth_strength, quality=args.quality,
+                                     progress=progress)
     name = action_name_for(args.action_name, f, n_inputs)
     takes = [(name, motion)]
     if args.foot_lock:  # a cleaned take beside the raw one
@@ -382,13 +400,15 @@ def run(argv=None) -> int:
                     if db is None and not (args.mode == "clip" and pipeline.is_mocap(f)):
                         log("loading the motion database ...")
                         try:
-                            db = pipeline.load_database(args.db, args.db_cache)
+                            db = pipeline.load_database(args.db, args.db_cache,
+                                                        progress=progress_lines(log, "loading the motion database"))
                         except KinectSynthError as e:
                             raise DatabaseUnavailable(str(e)) from None
                         log(f"database: {db.summary()}")
                         log_warnings(log, "database", db.meta.get("warnings", []))
                         t0 = time.perf_counter()  # the take's own time
-                    motion, takes, results = bake_input(f, args, db, obj, binding, fps, len(files))
+                    motion, takes, results = bake_input(f, args, db, obj, binding, fps, len(files),
+                                                        progress_lines(log, tag))
                 except DatabaseUnavailable as e:  # said once, not again for every take that needs it
                     failed += [(n, str(e)) for _, n in files[i - 1:]]
                     done = len(files)

@@ -417,3 +417,23 @@ def test_two_takes_of_one_file_name_given_by_path_are_told_apart(tmp_path):
     assert r.returncode == 1, log
     assert f"[1/2] {takes[0]}: Action 'a01_s01_e01_skeleton3D'," in log and f"[2/2] {takes[1]}: FAILED" in log
     assert f"1 of 2 input(s) failed: {takes[1]}" in log
+
+
+def test_a_long_take_and_database_build_say_how_far_they_are(bpy, tmp_path, monkeypatch, capsys):
+    """Between a take's start and its line, progress lines (at most every PROGRESS_EVERY_S seconds: here
+    every report) say how far the database build and the take's solve are."""
+    import re
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import batch_bake
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    monkeypatch.setattr(batch_bake, "PROGRESS_EVERY_S", 0.0)
+    take = require_data("kinect", "msr-action3d", "real_world_coordinates", "a01_s01_e01_skeleton3D.txt")
+    rc = batch_bake.run(["--input", str(take), "--output", str(tmp_path / "o.blend"), *_small_db_args(tmp_path)])
+    log = capsys.readouterr().out
+    assert rc == 0, log
+    assert re.search(r"^loading the motion database: \d+% loaded 1/6: HDM_bd_", log, re.M), log
+    assert re.search(rf"^\[1/1\] {take.name}: \d+% measuring the posture \d+/107$", log, re.M), log
+    assert re.search(rf"^\[1/1\] {take.name}: 100% synthesized 107/107, solved backwards 107/107$", log, re.M), log
