@@ -82,13 +82,18 @@ def check_db_sources(sources) -> None:
         raise KinectSynthError(f"--db {' '.join(map(str, sources))}: no motion files (.bvh, .amc) there")
 
 
-def check_output(path: Path) -> None:
-    """The .blend can be written where asked: checked before any work, so no bake is lost at the end."""
+def check_output(path: Path, target_rig: Path | None = None) -> None:
+    """The .blend can be written where asked: checked before any work, so no bake is lost at the end.
+    Not over the ``--target-rig`` file: the output links the character from it, and Blender cannot save
+    over a library the file uses."""
     from kinect_synth_addon.core.errors import KinectSynthError
 
     problem = output_problem(path)
     if problem:
         raise KinectSynthError(f"--output {path}: {problem}")
+    if target_rig is not None and target_rig.expanduser().resolve() == path.expanduser().resolve():
+        raise KinectSynthError(f"--output {path} is the --target-rig file: the takes link the character from it "
+                               "and cannot be saved over it; write them to another .blend")
 
 
 @contextlib.contextmanager
@@ -359,7 +364,7 @@ def run(argv=None) -> int:
     scene.render.fps = max(1, int(round(fps)))
     scene.render.fps_base = scene.render.fps / fps
     try:
-        check_output(args.output)
+        check_output(args.output, args.target_rig)
         check_db_sources(args.db)
         if args.target_rig is not None:
             from kinect_synth_addon.blender.retarget_bake import plan_target

@@ -202,6 +202,13 @@ def test_batch_bake_onto_a_linked_rigify_character(scene, bpy, tmp_path):
     assert r2.returncode == 1, r2.stdout + r2.stderr
     assert "batch_bake: error: bone map 'mixamo' finds no bone for the engine root on 'Hero'" in r2.stdout
     assert "database" not in r2.stdout and not bad.exists()
+    # nor over the character's own file, which the output links it from (Blender would refuse the save
+    # at the end, every take solved for nothing)
+    r3 = subprocess.run([sys.executable, str(root / "scripts" / "batch_bake.py"), "--input", str(clip), "--output",
+                         str(lib), "--mode", "clip", "--target-rig", str(lib), "--bone-map", "rigify"],
+                        capture_output=True, text=True, timeout=300, env=env, cwd=root)
+    assert r3.returncode == 1, r3.stdout + r3.stderr
+    assert f"batch_bake: error: --output {lib} is the --target-rig file" in r3.stdout and "[1/1]" not in r3.stdout
     bpy.ops.wm.open_mainfile(filepath=str(out))
     o = bpy.data.objects["Hero"]
     assert o.override_library is not None
