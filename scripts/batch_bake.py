@@ -73,13 +73,19 @@ class DatabaseUnavailable(Exception):
     """The motion database could not be loaded: no input that needs it can be baked."""
 
 
-def check_db_sources(sources) -> None:
-    """``--db`` names motion files or folders holding some: checked before any work."""
+def check_database_args(sources, cache) -> None:
+    """``--db`` names motion files or folders holding some, and ``--db-cache`` can be written (a folder,
+    or a file where it has a suffix, as ``MotionDatabase.load_or_build`` reads it): checked before any work,
+    not after the database is built."""
     from kinect_synth_addon.core.database import collect_motion_files
     from kinect_synth_addon.core.errors import KinectSynthError
 
     if sources and not collect_motion_files(sources):  # a missing one: "database source X does not exist"
         raise KinectSynthError(f"--db {' '.join(map(str, sources))}: no motion files (.bvh, .amc) there")
+    if cache is not None:
+        problem = output_problem(cache, folder=cache.is_dir() or cache.suffix == "")
+        if problem:
+            raise KinectSynthError(f"--db-cache {cache}: {problem}")
 
 
 def check_output(path: Path, target_rig: Path | None = None) -> None:
@@ -365,7 +371,7 @@ def run(argv=None) -> int:
     scene.render.fps_base = scene.render.fps / fps
     try:
         check_output(args.output, args.target_rig)
-        check_db_sources(args.db)
+        check_database_args(args.db, args.db_cache)
         if args.target_rig is not None:
             from kinect_synth_addon.blender.retarget_bake import plan_target
 
@@ -409,6 +415,8 @@ def run(argv=None) -> int:
                                                         progress=progress_lines(log, "loading the motion database"))
                         except KinectSynthError as e:
                             raise DatabaseUnavailable(str(e)) from None
+                        except Exception as e:  # e.g. a cache that cannot be written: the same for every take
+                            raise DatabaseUnavailable(f"{type(e).__name__}: {e}") from None
                         log(f"database: {db.summary()}")
                         log_warnings(log, "database", db.meta.get("warnings", []))
                         t0 = time.perf_counter()  # the take's own time

@@ -260,6 +260,9 @@ def test_batch_bake_checks_its_arguments_before_any_work(tmp_path):
                       (empty, f"--db {empty}: no motion files (.bvh, .amc) there")):
         rc, log = run("--output", out, "--db", str(src))
         assert rc == 1 and said in log and "loading the motion database" not in log, log
+    rc, log = run("--output", out, *db[:-1], str(tmp_path / "file" / "cache"))  # a cache under a file
+    assert rc == 1 and f"--db-cache {tmp_path / 'file' / 'cache'}: cannot be made: {tmp_path / 'file'} is a file" \
+        in log and "loading the motion database" not in log, log
     assert not (tmp_path / "o.blend").exists()
 
 
@@ -278,6 +281,33 @@ def test_a_database_that_cannot_be_loaded_is_said_once(tmp_path):
             "does not exist") in log
     assert f"the 2 input(s) from [1/2] {takes[0].name} on are not baked" in log
     assert "2 of 2 input(s) failed" in log and not (tmp_path / "o.blend").exists()
+
+
+
+def test_a_database_cache_that_cannot_be_written_is_said_once(bpy, tmp_path, monkeypatch, capsys):
+    """Any error loading the database (here the cache cannot be written after the build) is the same for
+    every take: said once, not the database rebuilt and the error repeated as each take's "internal error"."""
+    from kinect_synth_addon.blender import pipeline
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import batch_bake
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    calls = []
+
+    def unwritable(*args, **kw):
+        calls.append(args)
+        raise PermissionError(13, "Permission denied", str(tmp_path / "cache" / "motiondb.npz"))
+
+    monkeypatch.setattr(pipeline, "load_database", unwritable)
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    takes = [msr / "a01_s01_e01_skeleton3D.txt", msr / "a02_s01_e01_skeleton3D.txt"]
+    rc = batch_bake.run(["--input", *map(str, takes), "--output", str(tmp_path / "o.blend")])
+    log = capsys.readouterr().out
+    assert rc == 1 and len(calls) == 1, log
+    assert ("batch_bake: error: the motion database could not be loaded: PermissionError: [Errno 13] Permission "
+            "denied") in log and "internal error" not in log
 
 
 def _small_db_args(tmp_path):
