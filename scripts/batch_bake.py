@@ -315,6 +315,15 @@ def load_rig(bpy, args):
     return arms[0]
 
 
+def renamed(asked: str, got: str) -> str:
+    """Why Blender named an Action ``got``, not ``asked``: a second Action of one name is "X.001" (two takes
+    of one name in different folders); a name longer than Blender keeps (63 bytes before 5.0, 255 since) is
+    cut short."""
+    if got.startswith(asked):
+        return f"another take is named {asked!r} already: this one is {got!r}"
+    return f"the name {asked!r} is longer than Blender keeps: the Action is {got!r}"
+
+
 def bake_input(f, args, db, obj, binding, fps, n_inputs, progress=None):
     """One input's take, baked as an Action (and its foot-locked copy with ``--foot-lock``): the take,
     the (name, take) pairs asked for and their bake results."""
@@ -451,9 +460,8 @@ def run(argv=None) -> int:
                     f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time); "
                     f"elapsed {clock_text(time.perf_counter() - t_all)}"
                     + (f", about {clock_text(left)} left" if i < len(files) else ""))
-                # Blender names a second Action of one name "X.001" (two takes of one name in different folders)
-                warnings = [f"another take is named {take_name!r} already: this one is {r.action.name!r}"
-                            for (take_name, _), r in zip(takes, results) if r.action.name != take_name]
+                warnings = [renamed(take_name, r.action.name) for (take_name, _), r in zip(takes, results)
+                            if r.action.name != take_name]
                 warnings += motion.meta.get("warnings", [])
                 if warnings:  # e.g. a bad frame: the take holds what came before it
                     warned.append(shown)

@@ -467,3 +467,17 @@ def test_a_long_take_and_database_build_say_how_far_they_are(bpy, tmp_path, monk
     assert re.search(r"^loading the motion database: \d+% loaded 1/6: HDM_bd_", log, re.M), log
     assert re.search(rf"^\[1/1\] {take.name}: \d+% measuring the posture \d+/107$", log, re.M), log
     assert re.search(rf"^\[1/1\] {take.name}: 100% synthesized 107/107, solved backwards 107/107$", log, re.M), log
+
+
+def test_an_action_name_too_long_for_blender_is_said(bpy, tmp_path):
+    """Blender cuts a name longer than it keeps (63 bytes before 5.0, 255 since): the log says the Action's
+    name and why it is not the one asked for (not that another take had the name)."""
+    clip = require_data("mocap", "cmu", "bvh", "02_01.bvh")
+    name = "take_" + "x" * (63 if bpy.app.version < (5, 0, 0) else 255)
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(clip), "--output",
+                        str(tmp_path / "o.blend"), "--mode", "clip", "--action-name", name],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=300)
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log
+    assert f"[1/1] 02_01.bvh: warning: the name {name!r} is longer than Blender keeps: the Action is " in log, log
+    assert "another take" not in log
