@@ -27,6 +27,7 @@ from collections import Counter
 import os
 import signal
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -472,13 +473,23 @@ def run(argv=None) -> int:
             log(f"batch_bake: interrupted ({stopped.name}): {len(files) - done} of {len(files)} input(s) not baked"
                 + rest)
 
+    unsaved = False
     if baked:
         scene.frame_start = min(r.frame_start for r in baked)
         scene.frame_end = max(r.frame_end for r in baked)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        bpy.ops.wm.save_as_mainfile(filepath=str(out), compress=True)
-        kept = f"; the file it replaced is kept as {backup.name}" if replaces and backup.is_file() else ""
-        log(f"saved {args.output} with {len(baked)} Action(s) in {time.perf_counter() - t_all:.1f} s{kept}")
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            bpy.ops.wm.save_as_mainfile(filepath=str(out), compress=True)
+        except (OSError, RuntimeError) as e:  # e.g. the disk filled up during the batch: keep the takes elsewhere
+            why = str(e).removeprefix("Error: ").strip()
+            spare = Path(tempfile.gettempdir()) / f"{out.stem}-unsaved-{os.getpid()}.blend"
+            bpy.ops.wm.save_as_mainfile(filepath=str(spare), compress=True)
+            log(f"batch_bake: error: {args.output} could not be saved ({why}); the {len(baked)} Action(s) are "
+                f"saved in {spare} instead")
+            unsaved = True
+        else:
+            kept = f"; the file it replaced is kept as {backup.name}" if replaces and backup.is_file() else ""
+            log(f"saved {args.output} with {len(baked)} Action(s) in {time.perf_counter() - t_all:.1f} s{kept}")
     else:
         log("batch_bake: nothing baked, no file written")
     if warned:
@@ -487,7 +498,7 @@ def run(argv=None) -> int:
         log(f"batch_bake: {len(failed)} of {len(files)} input(s) failed: " + ", ".join(n for n, _ in failed))
     if stopped is not None:
         return 128 + int(stopped)  # as a shell reports a process its signal ended: 130 for Ctrl-C
-    return 1 if failed else 0
+    return 1 if failed or unsaved else 0
 
 
 if __name__ == "__main__":

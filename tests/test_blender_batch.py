@@ -481,3 +481,37 @@ def test_an_action_name_too_long_for_blender_is_said(bpy, tmp_path):
     assert r.returncode == 0, log
     assert f"[1/1] 02_01.bvh: warning: the name {name!r} is longer than Blender keeps: the Action is " in log, log
     assert "another take" not in log
+
+
+def test_an_output_that_cannot_be_saved_at_the_end_keeps_the_takes_elsewhere(bpy, tmp_path, monkeypatch, capsys):
+    """The output could be written when the batch began, not when it ends (here a folder took its place; on
+    a farm, a full disk): the takes are saved in the temporary folder instead, the log says where and why,
+    and the exit code is 1."""
+    import tempfile
+
+    from kinect_synth_addon.blender import pipeline
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import batch_bake
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    out = tmp_path / "takes.blend"
+    real = pipeline.take_from_file
+
+    def then_a_folder_takes_its_place(*args, **kw):
+        out.mkdir(exist_ok=True)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(pipeline, "take_from_file", then_a_folder_takes_its_place)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    clip = require_data("mocap", "cmu", "bvh", "02_01.bvh")
+    rc = batch_bake.run(["--input", str(clip), "--output", str(out), "--mode", "clip"])
+    log = capsys.readouterr().out
+    spare = tmp_path / "tmp" / f"takes-unsaved-{os.getpid()}.blend"
+    assert rc == 1, log
+    assert f"batch_bake: error: {out} could not be saved (Cannot save blend file, path \"{out}\" is a directory); " \
+        f"the 1 Action(s) are saved in {spare} instead" in log, log
+    bpy.ops.wm.open_mainfile(filepath=str(spare))
+    assert [a.name for a in bpy.data.actions] == ["02_01"]
