@@ -1,6 +1,7 @@
 """scripts/batch_bake.py as a subprocess (bpy module): a good real recording and a corrupt one."""
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -102,6 +103,25 @@ def test_batch_bake_usage_error(tmp_path):
                         "--output", str(tmp_path / "x.blend"), "--quality", "best"],
                        capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=120)
     assert r.returncode == 2 and "--quality" in r.stderr and "'best'" in r.stderr and "draft" in r.stderr
+
+
+def test_rig_options_without_their_rig_are_refused(tmp_path):
+    """--bone-map, --root-motion, --bake-onto or --target-object without --target-rig (and --rig-object
+    without --rig) would bake onto the sample rig with the option ignored: a usage error instead, as is
+    giving both --rig and --target-rig (one of them would be ignored)."""
+    rec = require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    base = [sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(rec), "--output",
+            str(tmp_path / "o.blend")]
+    for args, said in ((["--bone-map", "mixamo"], "--bone-map needs --target-rig"),
+                       (["--root-motion", "ground"], "--root-motion needs --target-rig"),
+                       (["--bake-onto", "controls"], "--bake-onto needs --target-rig"),
+                       (["--target-object", "Hero"], "--target-object needs --target-rig"),
+                       (["--rig-object", "Armature"], "--rig-object needs --rig"),
+                       (["--rig", "a.blend", "--target-rig", "b.blend"], "--rig and --target-rig: give one")):
+        r = subprocess.run(base + args, capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)),
+                           timeout=120)
+        assert r.returncode == 2 and said in r.stderr, r.stdout + r.stderr
+    assert not (tmp_path / "o.blend").exists()
 
 
 def test_a_draft_bake_solves_the_take_once(tmp_path):
@@ -229,4 +249,269 @@ def test_batch_bake_checks_its_arguments_before_any_work(tmp_path):
         assert "Traceback" not in log
     rc, log = run("--output", out, "--mode", "clip")
     assert rc == 1 and "mode 'clip' needs a mocap clip" in log and "database" not in log, log
+    db = _small_db_args(tmp_path)
+    for opt, value, said in (("--joints", "Head,Elbow", "unknown control joint(s) Elbow"),
+                             ("--noise-cm", "nan", "'nan' is not a number >= 0")):
+        rc, log = run("--output", out, *db, opt, value)
+        assert rc == 2 and f"argument {opt}: {said}" in log and "database" not in log, log
+    empty = tmp_path / "no_clips"
+    empty.mkdir()
+    for src, said in ((tmp_path / "missing", f"database source {tmp_path / 'missing'} does not exist"),
+                      (empty, f"--db {empty}: no motion files (.bvh, .amc) there")):
+        rc, log = run("--output", out, "--db", str(src))
+        assert rc == 1 and said in log and "loading the motion database" not in log, log
+    rc, log = run("--output", out, *db[:-1], str(tmp_path / "file" / "cache"))  # a cache under a file
+    assert rc == 1 and f"--db-cache {tmp_path / 'file' / 'cache'}: cannot be made: {tmp_path / 'file'} is a file" \
+        in log and "loading the motion database" not in log, log
     assert not (tmp_path / "o.blend").exists()
+
+
+def test_a_database_that_cannot_be_loaded_is_said_once(tmp_path):
+    """Without the data folder the default database cannot be loaded: the batch says so once and stops,
+    rather than trying again (and failing the same way) for every take of the folder."""
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    takes = [msr / "a01_s01_e01_skeleton3D.txt", msr / "a02_s01_e01_skeleton3D.txt"]
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", *map(str, takes),
+                        "--output", str(tmp_path / "o.blend")], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, HOME=str(tmp_path), KINECT_SYNTH_DATA=str(tmp_path / "no_data")))
+    log = r.stdout + r.stderr
+    assert r.returncode == 1, log
+    assert log.count("loading the motion database") == 1 and log.count("does not exist") == 1, log
+    assert (f"batch_bake: error: the motion database could not be loaded: data folder {tmp_path / 'no_data'} "
+            "does not exist") in log
+    assert f"the 2 input(s) from [1/2] {takes[0].name} on are not baked" in log
+    assert "2 of 2 input(s) failed" in log and not (tmp_path / "o.blend").exists()
+
+
+
+def test_a_database_cache_that_cannot_be_written_is_said_once(bpy, tmp_path, monkeypatch, capsys):
+    """Any error loading the database (here the cache cannot be written after the build) is the same for
+    every take: said once, not the database rebuilt and the error repeated as each take's "internal error"."""
+    from kinect_synth_addon.blender import pipeline
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import batch_bake
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    calls = []
+
+    def unwritable(*args, **kw):
+        calls.append(args)
+        raise PermissionError(13, "Permission denied", str(tmp_path / "cache" / "motiondb.npz"))
+
+    monkeypatch.setattr(pipeline, "load_database", unwritable)
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    takes = [msr / "a01_s01_e01_skeleton3D.txt", msr / "a02_s01_e01_skeleton3D.txt"]
+    rc = batch_bake.run(["--input", *map(str, takes), "--output", str(tmp_path / "o.blend")])
+    log = capsys.readouterr().out
+    assert rc == 1 and len(calls) == 1, log
+    assert ("batch_bake: error: the motion database could not be loaded: PermissionError: [Errno 13] Permission "
+            "denied") in log and "internal error" not in log
+
+
+def _small_db_args(tmp_path):
+    from engine_data import hdm05_files
+
+    return ["--db", *map(str, hdm05_files(("bd",), per_pattern=1)), "--db-cache", str(tmp_path / "cache")]
+
+
+def test_a_folder_of_takes_is_searched_through_its_subfolders(bpy, tmp_path):
+    """Takes in a shoot's subfolders (one per day) are baked, each shown by its path in the folder, so two
+    takes of one file name are told apart, and the second's Action name (Blender's "X.001") is said; hidden
+    folders are left out, a file given twice is baked once."""
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    name = "a01_s01_e01_skeleton3D.txt"
+    shoot = tmp_path / "shoot"
+    for day, src in (("day1", msr / name), ("day2", msr / "a02_s01_e01_skeleton3D.txt")):
+        (shoot / day).mkdir(parents=True)
+        (shoot / day / name).write_bytes(src.read_bytes())
+    (shoot / "day2" / "sub").mkdir()
+    v2 = require_data("kinect", "kinect-v2-labanotation", "Ges01_wavehand.csv")
+    (shoot / "day2" / "sub" / v2.name).write_bytes(v2.read_bytes())
+    (shoot / ".trash").mkdir()
+    (shoot / ".trash" / name).write_bytes((msr / name).read_bytes())
+    (shoot / "notes.txt").write_text("shot list\n")
+    out = tmp_path / "takes.blend"
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(shoot),
+                        str(shoot / "day1" / name), "--output", str(out), *_small_db_args(tmp_path),
+                        "--quality", "draft"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log
+    assert f"[1/3] day1/{name}: Action 'a01_s01_e01_skeleton3D'," in log
+    assert f"[2/3] day2/{name}: Action 'a01_s01_e01_skeleton3D.001'," in log
+    assert (f"[2/3] day2/{name}: warning: another take is named 'a01_s01_e01_skeleton3D' already: this one is "
+            "'a01_s01_e01_skeleton3D.001'") in log
+    assert "[3/3] day2/sub/Ges01_wavehand.csv: Action 'Ges01_wavehand'," in log
+    assert f"skipped {shoot / 'notes.txt'}: not a recognised recording" in log and ".trash" not in log
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    sources = {a.name: a["kinect_synth_source"] for a in bpy.data.actions}
+    assert sources == {"a01_s01_e01_skeleton3D": str(shoot / "day1" / name),
+                       "a01_s01_e01_skeleton3D.001": str(shoot / "day2" / name),
+                       "Ges01_wavehand": str(shoot / "day2" / "sub" / v2.name)}
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_batch_saves_the_takes_baked_before_it(bpy, tmp_path, sig):
+    """Ctrl-C (SIGINT, to the whole process group as a terminal sends it, the engine's forked workers
+    too) or a farm's SIGTERM mid-folder: the takes baked before it are saved, the log says which take was
+    interrupted and how many were not baked, the exit code is the shell's for that signal."""
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    first, long_take = msr / "a01_s01_e01_skeleton3D.txt", require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    out = tmp_path / "takes.blend"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(first),
+                             str(long_take), str(msr / "a02_s01_e01_skeleton3D.txt"), "--output", str(out),
+                             *_small_db_args(tmp_path), "--quality", "draft"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+                            env=dict(os.environ, HOME=str(tmp_path)))
+    lines = []
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("[1/3] "):  # the long second take is starting
+                os.killpg(proc.pid, sig)
+                break
+        lines += proc.stdout.readlines()
+        rc = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = "".join(lines)
+    assert rc == 128 + sig, log
+    assert f"[1/3] {first.name}: Action 'a01_s01_e01_skeleton3D'" in log
+    assert f"batch_bake: interrupted ({sig.name}): 2 of 3 input(s) not baked, from [2/3] {long_take.name} on" in log
+    assert f"saved {out} with 1 Action(s)" in log and "Traceback" not in log
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    assert [a.name for a in bpy.data.actions] == ["a01_s01_e01_skeleton3D"]
+
+
+def test_an_output_that_exists_is_said_to_be_replaced_and_kept_as_blend1(bpy, tmp_path):
+    """Re-running onto the same .blend replaces it (the takes are not added to it): the log says so before
+    any work and when it saves, and the replaced file is there as Blender's backup, takes.blend1."""
+    clip = require_data("mocap", "cmu", "bvh", "02_01.bvh")
+    out = tmp_path / "takes.blend"
+
+    def run(name):
+        r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(clip),
+                            "--output", str(out), "--mode", "clip", "--action-name", name],
+                           capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=300)
+        assert r.returncode == 0, r.stdout + r.stderr
+        return r.stdout + r.stderr
+
+    log = run("first")
+    assert "note:" not in log and "kept as" not in log, log
+    log = run("second")
+    assert (f"batch_bake: note: {out} exists: this batch's takes will replace it (they are not added to it); "
+            "the file there now will be kept as takes.blend1") in log
+    assert f"saved {out} with 1 Action(s)" in log and "the file it replaced is kept as takes.blend1" in log
+    for path, names in ((out, ["second"]), (tmp_path / "takes.blend1", ["first"])):
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+        assert [a.name for a in bpy.data.actions] == names
+
+
+def test_progress_lines_say_the_time_elapsed_and_about_how_long_is_left(tmp_path):
+    """Each take's line gives the batch's elapsed time and, but for the last, an estimate of the time left
+    (by the size of the recordings left: a long take costs more than a short one)."""
+    import re
+
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    takes = [msr / f"a0{a}_s01_e01_skeleton3D.txt" for a in (1, 2, 3)]
+    missing = tmp_path / "gone.txt"  # a take deleted since the list was made: failed, not a crash
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", *map(str, takes),
+                        str(missing),
+                        "--output", str(tmp_path / "o.blend"), *_small_db_args(tmp_path), "--quality", "draft"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 1 and f"[4/4] gone.txt: FAILED: {missing}: no such file" in log, log
+    for i, take in enumerate(takes, 1):
+        left = r", about \d+:\d\d left" if i < 4 else ""
+        assert re.search(rf"^\[{i}/4\] {take.name}: Action .*x real time\); elapsed \d+:\d\d{left}$", log, re.M), log
+
+
+def test_two_takes_of_one_file_name_given_by_path_are_told_apart(tmp_path):
+    """``--input day1/take.txt day2/take.txt``: each is shown by its path (its name alone would be the
+    same), in its lines and in the summary of the failed."""
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    name = "a01_s01_e01_skeleton3D.txt"
+    takes = []
+    for day in ("day1", "day2"):
+        (tmp_path / day).mkdir()
+        takes.append(tmp_path / day / name)
+    takes[0].write_bytes((msr / name).read_bytes())
+    takes[1].write_bytes(b"\x00junk" * 100)
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", *map(str, takes),
+                        "--output", str(tmp_path / "o.blend"), *_small_db_args(tmp_path), "--quality", "draft"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 1, log
+    assert f"[1/2] {takes[0]}: Action 'a01_s01_e01_skeleton3D'," in log and f"[2/2] {takes[1]}: FAILED" in log
+    assert f"1 of 2 input(s) failed: {takes[1]}" in log
+
+
+def test_a_long_take_and_database_build_say_how_far_they_are(bpy, tmp_path, monkeypatch, capsys):
+    """Between a take's start and its line, progress lines (at most every PROGRESS_EVERY_S seconds: here
+    every report) say how far the database build and the take's solve are."""
+    import re
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import batch_bake
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    monkeypatch.setattr(batch_bake, "PROGRESS_EVERY_S", 0.0)
+    take = require_data("kinect", "msr-action3d", "real_world_coordinates", "a01_s01_e01_skeleton3D.txt")
+    rc = batch_bake.run(["--input", str(take), "--output", str(tmp_path / "o.blend"), *_small_db_args(tmp_path)])
+    log = capsys.readouterr().out
+    assert rc == 0, log
+    assert re.search(r"^loading the motion database: \d+% loaded 1/6: HDM_bd_", log, re.M), log
+    assert re.search(rf"^\[1/1\] {take.name}: \d+% measuring the posture \d+/107$", log, re.M), log
+    assert re.search(rf"^\[1/1\] {take.name}: 100% synthesized 107/107, solved backwards 107/107$", log, re.M), log
+
+
+def test_an_action_name_too_long_for_blender_is_said(bpy, tmp_path):
+    """Blender cuts a name longer than it keeps (63 bytes before 5.0, 255 since): the log says the Action's
+    name and why it is not the one asked for (not that another take had the name)."""
+    clip = require_data("mocap", "cmu", "bvh", "02_01.bvh")
+    name = "take_" + "x" * (63 if bpy.app.version < (5, 0, 0) else 255)
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(clip), "--output",
+                        str(tmp_path / "o.blend"), "--mode", "clip", "--action-name", name],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=300)
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log
+    assert f"[1/1] 02_01.bvh: warning: the name {name!r} is longer than Blender keeps: the Action is " in log, log
+    assert "another take" not in log
+
+
+def test_an_output_that_cannot_be_saved_at_the_end_keeps_the_takes_elsewhere(bpy, tmp_path, monkeypatch, capsys):
+    """The output could be written when the batch began, not when it ends (here a folder took its place; on
+    a farm, a full disk): the takes are saved in the temporary folder instead, the log says where and why,
+    and the exit code is 1."""
+    import tempfile
+
+    from kinect_synth_addon.blender import pipeline
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import batch_bake
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    out = tmp_path / "takes.blend"
+    real = pipeline.take_from_file
+
+    def then_a_folder_takes_its_place(*args, **kw):
+        out.mkdir(exist_ok=True)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(pipeline, "take_from_file", then_a_folder_takes_its_place)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    clip = require_data("mocap", "cmu", "bvh", "02_01.bvh")
+    rc = batch_bake.run(["--input", str(clip), "--output", str(out), "--mode", "clip"])
+    log = capsys.readouterr().out
+    spare = tmp_path / "tmp" / f"takes-unsaved-{os.getpid()}.blend"
+    assert rc == 1, log
+    assert f"batch_bake: error: {out} could not be saved (Cannot save blend file, path \"{out}\" is a directory); " \
+        f"the 1 Action(s) are saved in {spare} instead" in log, log
+    bpy.ops.wm.open_mainfile(filepath=str(spare))
+    assert [a.name for a in bpy.data.actions] == ["02_01"]

@@ -30,11 +30,32 @@ def as_blender(script, *args, cwd, without=()):
 
 
 @pytest.mark.parametrize("script, option", [("batch_bake.py", "--target-rig"), ("make_sample_rig.py", "--no-body"),
-                                            ("bench_bake.py", "--sections")])
+                                            ("bench_bake.py", "--sections"),
+                                            ("inspect_recording.py", "--checksums")])
 def test_blender_run_scripts_read_the_arguments_after_the_double_dash(tmp_path, script, option):
     r = as_blender(script, "--help", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert f"usage: {script}" in r.stdout and option in r.stdout
+
+
+def test_batch_bake_help_says_what_the_defaults_are(tmp_path):
+    r = as_blender("batch_bake.py", "--help", cwd=tmp_path)
+    text = " ".join(r.stdout.split())
+    assert "default: the data folder's CMU + HDM05 clips, mocap/cmu/asfamc and mocap/hdm05" in text  # not Bandai
+    assert "as NAME_<input's name> for several" in text and "the first frame of every Action" in text
+    assert "searched through their subfolders" in text
+
+
+def test_inspect_recording_in_blender_describes_a_real_take(tmp_path):
+    from conftest import require_data
+
+    rec = require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    r = as_blender("inspect_recording.py", str(rec), "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    info = json.loads(r.stdout)
+    assert info["format"] == "utkinect" and info["frames"] == 545 and len(info["joint_names"]) == 20
 
 
 def test_batch_bake_ignores_blenders_own_arguments(tmp_path):
@@ -64,3 +85,38 @@ def test_a_call_from_python_passes_its_arguments_as_they_are():
         sys.path.remove(str(ROOT / "scripts"))
     assert script_args(["--methods", "nn"]) == ["--methods", "nn"]  # none dropped as a program name
     assert script_args(["-x", "--", "--y"]) == ["-x", "--", "--y"]
+
+
+def test_durations_read_as_a_clock():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        from _common import clock_text
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    assert [clock_text(s) for s in (0.4, 42, 725, 3723)] == ["0:00", "0:42", "12:05", "1:02:03"]
+
+
+def test_bake_sh_takes_the_recordings_and_out_from_where_it_is_run(tmp_path):
+    """``cd shoot && bash ~/kinect-synth/scripts/bake.sh take.bvh`` bakes shoot/take.bvh, and OUT=shot.blend
+    lands in shoot/; with no OUT the take goes to the repository's out/take.blend as the README says.
+    (The repository here links the real scripts and add-on; its setup step only names this Python.)"""
+    import os
+
+    from conftest import require_data
+
+    repo = tmp_path / "repo"
+    (repo / "scripts").mkdir(parents=True)
+    for name in ("bake.sh", "batch_bake.py", "_common.py"):
+        (repo / "scripts" / name).symlink_to(ROOT / "scripts" / name)
+    (repo / "kinect_synth_addon").symlink_to(ROOT / "kinect_synth_addon")
+    (repo / "scripts" / "setup.sh").write_text(f"echo {sys.executable}\n")
+    shoot = tmp_path / "shoot"
+    shoot.mkdir()
+    (shoot / "take.bvh").write_bytes(require_data("mocap", "cmu", "bvh", "02_01.bvh").read_bytes())
+    env = dict(os.environ, HOME=str(tmp_path))
+    for out, where in (("shot.blend", shoot / "shot.blend"), (None, repo / "out" / "take.blend")):
+        run_env = dict(env, OUT=out) if out else {k: v for k, v in env.items() if k != "OUT"}
+        r = subprocess.run(["bash", str(repo / "scripts" / "bake.sh"), "take.bvh", "--", "--mode", "clip"],
+                           capture_output=True, text=True, cwd=shoot, env=run_env, timeout=300)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "[1/1] take.bvh: Action 'take'" in r.stdout and where.is_file(), r.stdout
