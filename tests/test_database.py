@@ -168,6 +168,9 @@ def test_missing_sources_are_clear(tmp_path):
         MotionDatabase.build([tmp_path / "nope"])
     with pytest.raises(KinectSynthError, match="no motion files"):
         MotionDatabase.build([tmp_path])
+    for build in (MotionDatabase.build, lambda s: MotionDatabase.load_or_build(s, cache=tmp_path)):
+        with pytest.raises(KinectSynthError, match=r"^no database sources: give folders or files of motion clips"):
+            build([])  # it said "no motion files ... in the database sources: " and an empty list
 
 
 def test_default_database_loads(default_db):

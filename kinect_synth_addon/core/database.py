@@ -295,6 +295,9 @@ class MotionDatabase:
         ``exclude``: files never to include (held-out test clips); a file
         that fails to load is skipped with a warning (or raises when ``strict``).
         """
+        sources = list(sources)
+        if not sources:
+            raise KinectSynthError("no database sources: give folders or files of motion clips (.bvh, .amc)")
         files = collect_motion_files(sources)
         excl = {Path(e).resolve() for e in exclude}
         skipped = [p for p in files if p.resolve() in excl]
