@@ -1,6 +1,6 @@
 """Bake recordings to Actions in a .blend, without the UI.
 
-    blender --background --factory-startup --python scripts/batch_bake.py -- \\
+    blender --background --factory-startup --python-exit-code 1 --python scripts/batch_bake.py -- \\
         --input REC [REC ...] --output OUT.blend [--db SRC ...] [--rig RIG.blend] [--action-name NAME]
     python scripts/batch_bake.py --input ... --output OUT.blend      # with the bpy module
 
