@@ -170,7 +170,10 @@ def test_missing_sources_are_clear(tmp_path):
         MotionDatabase.build([tmp_path])
     for build in (MotionDatabase.build, lambda s: MotionDatabase.load_or_build(s, cache=tmp_path)):
         with pytest.raises(KinectSynthError, match=r"^no database sources: give folders or files of motion clips"):
-            build([])  # it said "no motion files ... in the database sources: " and an empty list
+            build([])
+        # the sources named (load_or_build named the files found in them: none, an empty list)
+        with pytest.raises(KinectSynthError, match=f"^no motion files \\(.bvh, .amc\\) in the database sources: {tmp_path}$"):
+            build([tmp_path])
 
 
 def test_default_database_loads(default_db):

@@ -85,6 +85,15 @@ def collect_motion_files(sources, what: str = "database source") -> list[Path]:
     return uniq
 
 
+def _check_sources(sources, files) -> None:
+    """A database needs sources, and a motion file in them (``files``: theirs)."""
+    if not sources:
+        raise KinectSynthError("no database sources: give folders or files of motion clips (.bvh, .amc)")
+    if not files:
+        raise KinectSynthError("no motion files (.bvh, .amc) in the database sources: "
+                               + ", ".join(str(s) for s in sources))
+
+
 def file_dependencies(path, folders: dict | None = None) -> list[Path]:
     """The files a motion file is read with: an AMC's skeleton (.asf), a BVH's library joint map
     (``folders``: as :func:`.jointmap.find_library_map` takes it)."""
@@ -296,15 +305,11 @@ class MotionDatabase:
         that fails to load is skipped with a warning (or raises when ``strict``).
         """
         sources = list(sources)
-        if not sources:
-            raise KinectSynthError("no database sources: give folders or files of motion clips (.bvh, .amc)")
         files = collect_motion_files(sources)
         excl = {Path(e).resolve() for e in exclude}
         skipped = [p for p in files if p.resolve() in excl]
         files = [p for p in files if p.resolve() not in excl]
-        if not files:
-            raise KinectSynthError("no motion files (.bvh, .amc) in the database sources: "
-                                   + ", ".join(str(s) for s in sources))
+        _check_sources(sources, files)
         motions, warnings = [], []
         t0 = time.perf_counter()
         for i, p in enumerate(files):
@@ -386,7 +391,9 @@ class MotionDatabase:
         """
         from .paths import cache_dir
 
+        sources = list(sources)
         files = collect_motion_files(sources)
+        _check_sources(sources, files)
         excl = sorted(str(Path(e).resolve()) for e in exclude)
         key = sources_key(files, {"fps": fps, "exclude": excl})
         if cache is None:
