@@ -82,6 +82,22 @@ def test_broken_manifest_is_refused(tmp_path):
     assert r.returncode != 0
 
 
+def _run_in_profile(script_text, tmp_path, *args):
+    """Run a script in a fresh Blender user profile (a temporary HOME); returns its RESULT dict."""
+    home = tmp_path / "home"
+    home.mkdir(exist_ok=True)
+    script = tmp_path / "script.py"
+    script.write_text(script_text)
+    env = dict(os.environ, HOME=str(home))
+    env.pop("BLENDER_USER_RESOURCES", None)
+    env.pop("KINECT_SYNTH_CACHE", None)
+    r = subprocess.run([sys.executable, str(script), *map(str, args)], capture_output=True, text=True, env=env,
+                       cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    return home, json.loads(line[len("RESULT "):])
+
+
 INSTALL = r"""
 import json, sys, os
 import bpy
@@ -116,17 +132,7 @@ print("RESULT " + json.dumps(out))
 
 
 def test_install_enable_unregister(built_zip, tmp_path):
-    home = tmp_path / "home"
-    home.mkdir()
-    script = tmp_path / "install.py"
-    script.write_text(INSTALL)
-    env = dict(os.environ, HOME=str(home))
-    env.pop("BLENDER_USER_RESOURCES", None)
-    r = subprocess.run([sys.executable, str(script), str(built_zip)], capture_output=True, text=True, env=env,
-                       cwd=tmp_path, timeout=300)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")][-1]
-    out = json.loads(line[len("RESULT "):])
+    home, out = _run_in_profile(INSTALL, tmp_path, built_zip)
     assert out["install"] == ["FINISHED"]
     assert out["enabled"]
     assert len(out["panels"]) == 6
@@ -175,3 +181,35 @@ def test_unregister_stops_the_workers_and_frees_the_database(bpy, tmp_path):
     finally:
         if registered:
             kinect_synth_addon.unregister()
+
+
+UNINSTALL = r"""
+import json, sys
+import bpy
+zip_path = sys.argv[-1]
+out = {}
+bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+mod = "bl_ext.user_default.kinect_synth"
+from bl_ext.user_default.kinect_synth.blender.prefs import cache_path, recordings_path
+out["user_folder"] = bpy.utils.extension_path_user(mod)
+rec = recordings_path(bpy.context)
+rec.mkdir(parents=True, exist_ok=True)  # what Live's take writer does with its first sensor frame
+take = rec / "KinectSynthLive_20250101-120000.csv"
+take.write_text("time,HipCenter_x,HipCenter_y,HipCenter_z,HipCenter_c\n0.0,0,2,1,1\n")
+out["take"] = str(take)
+out["cache"] = str(cache_path(bpy.context))
+repo = [i for i, r in enumerate(bpy.context.preferences.extensions.repos) if r.module == "user_default"][0]
+out["uninstall"] = sorted(bpy.ops.extensions.package_uninstall(repo_index=repo, pkg_id="kinect_synth"))
+out["take_kept"] = take.is_file()
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_uninstall_keeps_the_live_recordings(built_zip, tmp_path):
+    """Blender deletes an extension's user folder when it is uninstalled: the sensor takes Live records by default
+    are the user's own and must not be in it (the database cache, which can be rebuilt, is)."""
+    home, out = _run_in_profile(UNINSTALL, tmp_path, built_zip)
+    assert out["uninstall"] == ["FINISHED"]
+    assert out["cache"].startswith(out["user_folder"])
+    assert out["take"].startswith(str(home)) and not out["take"].startswith(out["user_folder"])
+    assert out["take_kept"]

@@ -23,7 +23,8 @@ class KSYNTH_AP_preferences(bpy.types.AddonPreferences):
     )
     recordings_dir: StringProperty(name="Recordings Folder", subtype="DIR_PATH",
                                    description="Where Live saves the sensor frames of every recorded take "
-                                               "(empty: the extension's user folder)")
+                                               "(empty: ~/.cache/kinect_synth/recordings, kept when the "
+                                               "extension is uninstalled)")
     cache_dir: StringProperty(name="Cache Folder", subtype="DIR_PATH",
                               description="Database cache (empty: the extension's user folder)")
     openni_redist: StringProperty(name="OpenNI2 Redist", subtype="DIR_PATH",
@@ -96,13 +97,12 @@ def cache_path(context=None, create: bool = True) -> Path:
 
 
 def recordings_path(context=None) -> Path:
-    """Where Live saves a recorded take's sensor frames: the preference, else the extension's user folder,
-    else the core's cache folder (a checkout).  Made by the take's writer when it has a frame."""
+    """Where Live saves a recorded take's sensor frames: the preference, else ``recordings`` in the core's cache
+    folder, never the extension's user folder (Blender deletes that when the extension is uninstalled, and
+    these takes are the user's own).  Made by the take's writer when it has a frame."""
     p = get_prefs(context)
     if p is not None and p.recordings_dir.strip():
         return Path(bpy.path.abspath(p.recordings_dir.strip()))
-    if ADDON_ID.startswith("bl_ext."):
-        return Path(bpy.utils.extension_path_user(ADDON_ID, path="recordings", create=False))
     from ..core.paths import cache_dir
 
-    return cache_dir() / "recordings"
+    return cache_dir(create=False) / "recordings"
