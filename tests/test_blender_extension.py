@@ -90,7 +90,8 @@ def _run_in_profile(script_text, tmp_path, *args):
     script.write_text(script_text)
     env = dict(os.environ, HOME=str(home))
     env.pop("BLENDER_USER_RESOURCES", None)
-    env.pop("KINECT_SYNTH_CACHE", None)
+    for var in ("KINECT_SYNTH_CACHE", "KINECT_SYNTH_DATA"):  # an installed-only user has neither
+        env.pop(var, None)
     r = subprocess.run([sys.executable, str(script), *map(str, args)], capture_output=True, text=True, env=env,
                        cwd=tmp_path, timeout=300)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -119,6 +120,11 @@ m = importlib.import_module(mod)
 out["module_file"] = m.__file__
 from bl_ext.user_default.kinect_synth.blender.prefs import cache_path
 out["cache"] = str(cache_path(bpy.context))
+try:  # no Mocap Folder yet, no data folder: the error says what to set in Blender
+    bpy.ops.ksynth.build_database()
+    out["no_sources"] = None
+except RuntimeError as e:
+    out["no_sources"] = str(e)
 r = bpy.ops.ksynth.add_rig()
 out["add_rig"] = sorted(r)
 arm = bpy.context.scene.kinect_synth.target
@@ -140,6 +146,9 @@ def test_install_enable_unregister(built_zip, tmp_path):
     assert out["wheels_installed"] == ["openni", "scipy"]
     assert out["module_file"].startswith(str(home))  # installed into the temporary profile only
     assert out["cache"].startswith(str(home)) and "kinect_synth" in out["cache"]
+    msg = out["no_sources"]  # what an installed-only user can act on, nothing from the repository
+    assert msg and "set Mocap Folder in the add-on's Preferences" in msg, msg
+    assert "scripts/" not in msg and "KINECT_SYNTH_DATA" not in msg and "extensions" not in msg, msg
     assert out["add_rig"] == ["FINISHED"] and out["bones"] == 29
     assert out["disabled"] and out["panels_after"] == [] and not out["scene_prop_after"]
 

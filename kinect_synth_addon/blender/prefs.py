@@ -64,8 +64,9 @@ DATA_HINT = ("in Blender: set Mocap Folder in the add-on's Preferences (Edit > P
 
 def db_sources(context, settings):
     """Database sources: the scene's setting, else the preference, else the core's default (the data folder's
-    clips).  An installed extension has no data folder: its error then says where to set one in Blender
-    (the core's own message speaks to scripts)."""
+    clips).  An installed extension has no data folder: its error then says only where to set one in Blender
+    (the core's own message, a data folder inside Blender's extensions and a script the zip lacks, speaks to
+    a checkout, where it is kept before the hint)."""
     srcs = _split(settings.db_sources)
     if not srcs:
         p = get_prefs(context)
@@ -77,6 +78,8 @@ def db_sources(context, settings):
     try:
         return default_sources()
     except KinectSynthError as e:
+        if ADDON_ID.startswith("bl_ext."):  # the core's folder and script are a checkout's: not there
+            raise type(e)(f"no motion database sources: {DATA_HINT}") from None
         raise type(e)(f"{e}; {DATA_HINT}") from None
 
 
