@@ -222,3 +222,50 @@ def test_uninstall_keeps_the_live_recordings(built_zip, tmp_path):
     assert out["cache"].startswith(out["user_folder"])
     assert out["take"].startswith(str(home)) and not out["take"].startswith(out["user_folder"])
     assert out["take_kept"]
+
+
+BLAS = r"""
+import ctypes, glob, json, os, sys
+import bpy
+mocap, cache = sys.argv[-2], sys.argv[-1]
+bpy.ops.preferences.addon_enable(module="bl_ext.user_default.kinect_synth")  # installed by an earlier session
+from bl_ext.user_default.kinect_synth.core.database import MotionDatabase
+from bl_ext.user_default.kinect_synth.core.synthesis import Synthesizer
+import scipy
+import scipy.linalg.lapack  # the solve's dposv: scipy's own OpenBLAS
+
+def threads():
+    base = os.path.dirname(os.path.dirname(scipy.__file__))
+    out = {}
+    for path in glob.glob(os.path.join(base, "scipy.libs", "*openblas*")) + glob.glob(
+            os.path.join(base, "scipy", ".dylibs", "*openblas*")):
+        lib = ctypes.CDLL(path)  # the library scipy loaded (same file)
+        for sym in ("openblas_get_num_threads", "scipy_openblas_get_num_threads64_"):
+            if hasattr(lib, sym):
+                out[os.path.basename(path)] = getattr(lib, sym)()
+    return out
+
+out = {"scipy": scipy.__file__, "before": threads()}
+Synthesizer(MotionDatabase.load_or_build([mocap], cache=cache))  # what a bake or a live take makes first
+out["after"] = threads()
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_the_extensions_scipy_blas_gets_one_thread(built_zip, tmp_path):
+    """In Blender numpy is Blender's and scipy the extension's wheel, in another folder: the solve's LAPACK
+    (scipy's OpenBLAS) must be limited to one thread too (a bake took 2-4x longer on two cores without)."""
+    from conftest import require_data
+
+    mocap = require_data("mocap", "cmu", "asfamc")
+    env_threads = {v: os.environ.pop(v, None) for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    os.environ["OPENBLAS_NUM_THREADS"] = "2"  # as on any multi-core machine, where Blender sets nothing
+    try:
+        _run_in_profile(INSTALL, tmp_path, built_zip)
+        home, out = _run_in_profile(BLAS, tmp_path, mocap, tmp_path / "cache")  # Blender started again
+    finally:
+        os.environ.pop("OPENBLAS_NUM_THREADS")
+        os.environ.update({k: v for k, v in env_threads.items() if v is not None})
+    assert out["scipy"].startswith(str(home))  # the bundled wheel, first on the path as in Blender
+    assert out["before"] and set(out["before"].values()) == {2}, out
+    assert set(out["after"].values()) == {1}, out

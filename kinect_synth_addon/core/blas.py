@@ -18,13 +18,15 @@ _SYMBOLS = ("openblas_set_num_threads", "scipy_openblas_set_num_threads64_", "op
 
 
 def _candidate_libs():
+    """The OpenBLAS files beside numpy and beside scipy: in Blender they are in different site-packages
+    (Blender's numpy, the extension's scipy wheel), and scipy's LAPACK (the solve's ``dposv``) is scipy's own."""
     import numpy
+    import scipy
 
     out = []
-    for mod in (numpy,):
-        base = os.path.dirname(os.path.dirname(mod.__file__))
+    for base in dict.fromkeys(os.path.dirname(os.path.dirname(mod.__file__)) for mod in (numpy, scipy)):
         for pat in ("numpy.libs/*openblas*", "scipy.libs/*openblas*", "numpy/.dylibs/*openblas*",
-                    "numpy.libs/*.dll", "scipy.libs/*.dll"):
+                    "scipy/.dylibs/*openblas*", "numpy.libs/*.dll", "scipy.libs/*.dll"):
             out += glob.glob(os.path.join(base, pat))
     return out
 
