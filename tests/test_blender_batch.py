@@ -459,7 +459,9 @@ def test_a_long_take_and_database_build_say_how_far_they_are(bpy, tmp_path, monk
         import batch_bake
     finally:
         sys.path.remove(str(ROOT / "scripts"))
-    monkeypatch.setattr(batch_bake, "PROGRESS_EVERY_S", 0.0)
+    from kinect_synth_addon.blender import batch
+
+    monkeypatch.setattr(batch, "PROGRESS_EVERY_S", 0.0)  # the batch itself, which the script runs
     take = require_data("kinect", "msr-action3d", "real_world_coordinates", "a01_s01_e01_skeleton3D.txt")
     rc = batch_bake.run(["--input", str(take), "--output", str(tmp_path / "o.blend"), *_small_db_args(tmp_path)])
     log = capsys.readouterr().out

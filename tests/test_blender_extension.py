@@ -224,6 +224,54 @@ def test_uninstall_keeps_the_live_recordings(built_zip, tmp_path):
     assert out["take_kept"]
 
 
+# README, "Batch": the batch of an installed extension, without the repository's scripts/
+BATCH_EXPR = "import sys; from bl_ext.user_default.kinect_synth.blender import batch; sys.exit(batch.run())"
+AS_BLENDER_EXPR = r"""
+import sys
+import bpy
+expr = sys.argv[1]
+sys.argv = ["blender", "--background", "--factory-startup", "--python-expr", expr, "--"] + sys.argv[2:]
+sys.path = [p for p in sys.path if p not in ("", ".")]
+import bl_ext.user_default.kinect_synth as ext
+print("MODULE " + ext.__file__, flush=True)
+exec(compile(expr, "<string>", "exec"), {"__name__": "__main__"})
+"""
+
+
+def test_batch_from_the_installed_extension(built_zip, tmp_path):
+    """An installed-only user has no scripts/batch_bake.py: the README's batch command runs the extension's own
+    batch (its scipy from the extension's wheels, its cache in the extension's user folder)."""
+    from conftest import require_data
+
+    assert BATCH_EXPR in (ROOT / "README.md").read_text()
+    take = require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    mocap = require_data("mocap", "cmu", "asfamc")
+    home, _ = _run_in_profile(INSTALL, tmp_path, built_zip)
+    script = tmp_path / "as_blender.py"
+    script.write_text(AS_BLENDER_EXPR)
+    out = tmp_path / "out" / "takes.blend"
+    env = dict(os.environ, HOME=str(home))
+    for var in ("BLENDER_USER_RESOURCES", "KINECT_SYNTH_CACHE", "KINECT_SYNTH_DATA"):
+        env.pop(var, None)
+
+    def batch(*args):
+        r = subprocess.run([sys.executable, str(script), BATCH_EXPR, "--input", str(take), "--output", str(out),
+                            *args], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
+        return r.returncode, r.stdout + r.stderr
+
+    code, log = batch()  # no --db, and no data folder: what to give, nothing from the repository
+    assert code == 1 and ("the motion database could not be loaded: no motion database sources: give the "
+                          "database's sources with --db") in log, log
+    assert "scripts/" not in log and "KINECT_SYNTH_DATA" not in log and not out.exists(), log
+    code, log = batch("--db", str(mocap), "--quality", "draft", "--action-name", "take_{name}")
+    assert code == 0, log
+    assert f"MODULE {home}" in log  # the installed copy, not the checkout
+    assert "[1/1] joints_s01_e01.txt: Action 'take_joints_s01_e01', frames 1-2101, 119 curves" in log, log
+    assert out.is_file()
+    caches = [p for p in home.rglob("motiondb-*.npz")]
+    assert len(caches) == 1 and ".user" in caches[0].parts, caches
+
+
 BLAS = r"""
 import ctypes, glob, json, os, sys
 import bpy

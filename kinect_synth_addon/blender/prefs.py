@@ -64,23 +64,27 @@ DATA_HINT = ("in Blender: set Mocap Folder in the add-on's Preferences (Edit > P
 
 def db_sources(context, settings):
     """Database sources: the scene's setting, else the preference, else the core's default (the data folder's
-    clips).  An installed extension has no data folder: its error then says only where to set one in Blender
-    (the core's own message, a data folder inside Blender's extensions and a script the zip lacks, speaks to
-    a checkout, where it is kept before the hint)."""
+    clips, :func:`default_db_sources`)."""
     srcs = _split(settings.db_sources)
     if not srcs:
         p = get_prefs(context)
         srcs = _split(p.mocap_dir) if p is not None else []
-    if srcs:
-        return srcs
+    return srcs or default_db_sources()
+
+
+def default_db_sources(hint: str = DATA_HINT):
+    """The core's default database sources, the data folder's clips; its error ends with ``hint`` (what to set
+    instead).  An installed extension has no data folder: its error is then only the hint (the core's own
+    message, a data folder inside Blender's extensions and a script the zip lacks, speaks to a checkout, where
+    it is kept before the hint)."""
     from ..core.database import default_sources
 
     try:
         return default_sources()
     except KinectSynthError as e:
         if ADDON_ID.startswith("bl_ext."):  # the core's folder and script are a checkout's: not there
-            raise type(e)(f"no motion database sources: {DATA_HINT}") from None
-        raise type(e)(f"{e}; {DATA_HINT}") from None
+            raise type(e)(f"no motion database sources: {hint}") from None
+        raise type(e)(f"{e}; {hint}") from None
 
 
 def cache_path(context=None, create: bool = True) -> Path:
