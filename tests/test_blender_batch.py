@@ -12,6 +12,7 @@ import pytest
 from conftest import require_data
 from kinect_synth_addon.core.naming import JOINTS
 from kinect_synth_addon.core.rotations import quat_to_matrix, rotvec_to_matrix
+from kinect_synth_addon.sources.oni import write_oni
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -332,6 +333,10 @@ def test_a_folder_of_takes_is_searched_through_its_subfolders(bpy, tmp_path):
     (shoot / ".trash").mkdir()
     (shoot / ".trash" / name).write_bytes((msr / name).read_bytes())
     (shoot / "notes.txt").write_text("shot list\n")
+    (shoot / "day1" / "take_07.txt").write_bytes(b"")  # a take the sensor never wrote
+    depth = require_data("depth", "skeltrack")  # real depth frames, as an .oni of the shoot
+    frames = np.stack([np.fromfile(f, dtype="<u2").reshape(480, 640) for f in sorted(depth.glob("depth-data-*"))[:3]])
+    write_oni(shoot / "day1" / "depth.oni", frames, np.arange(3) * 33333)
     out = tmp_path / "takes.blend"
     r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(shoot),
                         str(shoot / "day1" / name), "--output", str(out), *_small_db_args(tmp_path),
@@ -345,6 +350,9 @@ def test_a_folder_of_takes_is_searched_through_its_subfolders(bpy, tmp_path):
             "'a01_s01_e01_skeleton3D.001'") in log
     assert "[3/3] day2/sub/Ges01_wavehand.csv: Action 'Ges01_wavehand'," in log
     assert f"skipped {shoot / 'notes.txt'}: not a recognised recording" in log and ".trash" not in log
+    assert f"skipped {shoot / 'day1' / 'take_07.txt'}: an empty file" in log  # each for what it is
+    assert (f"skipped {shoot / 'day1' / 'depth.oni'}: OpenNI .oni recording (depth/colour streams; skeletons need "
+            "the OpenNI2 source") in log and "no skeleton frames to bake" in log
     bpy.ops.wm.open_mainfile(filepath=str(out))
     sources = {a.name: a["kinect_synth_source"] for a in bpy.data.actions}
     assert sources == {"a01_s01_e01_skeleton3D": str(shoot / "day1" / name),

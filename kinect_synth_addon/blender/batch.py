@@ -248,6 +248,21 @@ def load_target_rig(bpy, args):
     return arms[0].override_create(remap_local_usages=True)
 
 
+def _not_a_take(path: Path) -> str | None:
+    """Why a file found in an input folder is no recording to bake, or None."""
+    if path.stat().st_size == 0:
+        return "an empty file"
+    try:
+        spec = detect_format(path)
+    except KinectSynthError:
+        spec = None
+    if spec is None:
+        return "not a recognised recording"
+    if spec.load is None:  # an .oni: depth, no skeleton to bake
+        return f"{spec.description}: no skeleton frames to bake"
+    return None
+
+
 def collect_inputs(paths, log):
     """Files to bake, each with the name the log shows it by: explicit files as given (shown by their
     name); in folders, searched recursively as ``--db`` folders are (hidden files and folders left out),
@@ -263,12 +278,9 @@ def collect_inputs(paths, log):
                 if any(part.startswith(".") for part in rel.parts):
                     continue
                 if not is_mocap(f):
-                    try:
-                        spec = detect_format(f)
-                    except KinectSynthError:
-                        spec = None
-                    if spec is None or spec.load is None:
-                        log(f"skipped {f}: not a recognised recording")
+                    why = _not_a_take(f)
+                    if why:
+                        log(f"skipped {f}: {why}")
                         continue
                 found.append((f, rel.as_posix()))
         else:
