@@ -488,3 +488,36 @@ def test_a_panel_bake_shows_its_progress_in_the_status_bar(addon, default_db):
     shown = [t for t in ctx.status if t]
     assert shown and all(t.startswith("Kinect Synth bake: ") and t.endswith("(Esc cancels)") for t in shown)
     assert ctx.status[-1] is None  # cleared
+
+
+def test_bake_onto_a_rig_in_edit_mode_keys_its_edited_bones(addon):
+    """An armature in Edit Mode holds its edits in edit bones its bones do not have yet: Bake keys the rest pose as
+    edited (a bone rolled in Edit Mode, unsaved), not the one Edit Mode was entered with, and the rig is still in
+    Edit Mode after, its edits kept; a bone renamed in Edit Mode is a clear error, not a KeyError."""
+    bpy = addon
+    from kinect_synth_addon.core.skeleton import default_skeleton
+
+    path = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    motion = load_motion(path).resampled(30.0).slice(0, 30)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    bpy.ops.ksynth.add_rig()
+    s = scene.kinect_synth
+    rig = s.target
+    s.source_path, s.clip_mode, s.frame_end = str(path), "clip", 30
+    bpy.ops.object.mode_set(mode="EDIT")
+    rig.data.edit_bones["lfemur"].roll = 1.2  # the thigh's rest rotation changes, its joints stay
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    assert rig.mode == "EDIT" and rig.data.edit_bones["lfemur"].roll == pytest.approx(1.2)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    P = default_skeleton().fk(motion.root_pos, motion.rotvecs)
+    for t in (0, 15, 29):
+        scene.frame_set(t + 1)
+        got = np.array([rig.pose.bones[j].head for j in JOINTS])
+        np.testing.assert_allclose(got, P[t], atol=1e-5)
+
+    bpy.ops.object.mode_set(mode="EDIT")
+    rig.data.edit_bones["lhumerus"].name = "upper_arm"
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.ksynth.bake()
+    assert "KeyError" not in str(err.value) and "lhumerus" in str(err.value), err.value

@@ -716,3 +716,18 @@ def test_the_panels_bake_solves_a_rigify_rig_a_slice_per_tick(bpy, rig):
     finally:
         operators.shutdown()
         kinect_synth_addon.unregister()
+
+
+def test_a_rigify_rig_in_edit_mode_is_baked_as_in_object_mode(bpy, rig):
+    """In Edit Mode an armature's pose is not evaluated: the controls' solve must not run on it so (its body
+    landed metres off); the bake leaves Edit Mode for the solve and goes back into it, with the same keys as
+    in Object Mode."""
+    from kinect_synth_addon.blender.retarget_bake import bake_take
+
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 12)
+    want = bake_take(rig, m, "object_mode")[0]
+    bpy.context.view_layer.objects.active = rig
+    bpy.ops.object.mode_set(mode="EDIT")
+    got = bake_take(rig, m, "edit_mode")[0]
+    assert rig.mode == "EDIT"
+    _assert_same_keys(_keys(got.action, rig), _keys(want.action, rig))

@@ -26,6 +26,9 @@ def _target(context, settings):
     if obj is None:
         raise KinectSynthError("no target armature: pick one in the Target panel or add the sample rig")
     _check_in_scene(obj, context.scene)
+    from .rig import save_edit_bones
+
+    save_edit_bones(obj)  # in Edit Mode: its checks read the bones as edited, not as they were
     return obj
 
 

@@ -267,27 +267,29 @@ def bake_take_steps(obj, motion, action_name: str, frame_start: int = 1, fps: fl
     are written in bulk and take no steps.  Every take is solved before any Action is made, so closing the
     generator early (or an error) leaves no Action and the armature as it was.  Returns the BakeResults."""
     from .bake import bake_motion
+    from .rig import out_of_edit_mode
 
-    plan = take_target(obj, bone_map, root_motion, onto)
-    takes = [(action_name, motion)]
-    if foot_lock:
-        takes.append((action_name + "_footlock", foot_locked(obj, motion, plan)))
-    writes = []
-    for k, (name, m) in enumerate(takes):
-        if plan is None:
-            writes.append(lambda name=name, m=m: bake_motion(obj, m, name, frame_start, fps=fps,
-                                                             world_space=world_space))
-        elif plan.onto == "controls":
-            label = "the foot-locked take: " if k else ""
-            write = yield from _relay(
-                _rigify_solve_steps(obj, m, name, frame_start, fps, None, True, plan.root_motion, True),
-                lambda p, k=k, label=label: ((k + p[0]) / len(takes), label + p[1]))
-            writes.append(write)
-        else:
-            writes.append(lambda name=name, m=m: bake_retargeted(
-                obj, m, name, bone_map=None if bone_map == "AUTO" else bone_map, frame_start=frame_start, fps=fps,
-                root_motion=root_motion, onto=onto))
-    return [write() for write in writes]
+    with out_of_edit_mode(obj):  # an armature in Edit Mode: its edits in its bones, its pose evaluated
+        plan = take_target(obj, bone_map, root_motion, onto)
+        takes = [(action_name, motion)]
+        if foot_lock:
+            takes.append((action_name + "_footlock", foot_locked(obj, motion, plan)))
+        writes = []
+        for k, (name, m) in enumerate(takes):
+            if plan is None:
+                writes.append(lambda name=name, m=m: bake_motion(obj, m, name, frame_start, fps=fps,
+                                                                 world_space=world_space))
+            elif plan.onto == "controls":
+                label = "the foot-locked take: " if k else ""
+                write = yield from _relay(
+                    _rigify_solve_steps(obj, m, name, frame_start, fps, None, True, plan.root_motion, True),
+                    lambda p, k=k, label=label: ((k + p[0]) / len(takes), label + p[1]))
+                writes.append(write)
+            else:
+                writes.append(lambda name=name, m=m: bake_retargeted(
+                    obj, m, name, bone_map=None if bone_map == "AUTO" else bone_map, frame_start=frame_start,
+                    fps=fps, root_motion=root_motion, onto=onto))
+        return [write() for write in writes]
 
 
 # --- generated Rigify rigs: bake onto the FK controls ---------------------------------------------------------------

@@ -13,6 +13,8 @@ glance without any weight painting.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 
 import bpy
@@ -164,6 +166,48 @@ def _build_body(arm_obj, heads, tails, collection):
     mod.object = arm_obj
     body.hide_select = True  # select the armature, not its skin
     return body
+
+
+def save_edit_bones(obj) -> bool:
+    """An armature in Edit Mode: its edit bones saved into its bones, as saving the file does (it stays in Edit
+    Mode).  Until then its bones are as they were when Edit Mode was entered: a renamed bone has no pose bone of its
+    old name, and a rest pose read from them is the old one.  True if it is in Edit Mode."""
+    return obj is not None and obj.mode == "EDIT" and obj.update_from_editmode()
+
+
+def _mode_set(obj, mode):
+    """``obj`` into ``mode`` (mode_set works on the view layer's active object, which is ``obj`` meanwhile)."""
+    view_layer = bpy.context.view_layer
+    active = view_layer.objects.active
+    view_layer.objects.active = obj
+    try:
+        with bpy.context.temp_override(active_object=obj, object=obj):
+            bpy.ops.object.mode_set(mode=mode)
+    finally:
+        view_layer.objects.active = active
+
+
+@contextmanager
+def out_of_edit_mode(obj):
+    """``obj`` out of Edit Mode while a bake reads its bones and evaluates its pose, back in it after: in Edit Mode
+    the bones lag the edit bones (:func:`save_edit_bones`) and the pose is not evaluated at all (a Rigify solve
+    would read bones that never move).  The edits are kept, as leaving Edit Mode keeps them."""
+    if obj is None or obj.mode != "EDIT":
+        yield
+        return
+    try:
+        _mode_set(obj, "OBJECT")
+    except RuntimeError as e:  # mode_set cannot run on it (say, hidden): say what to do
+        raise KinectSynthError(f"{obj.name!r} is in Edit Mode and cannot leave it for the bake ({e}): leave Edit "
+                               f"Mode first") from None
+    try:
+        yield
+    finally:
+        try:
+            if obj.mode == "OBJECT":
+                _mode_set(obj, "EDIT")
+        except (ReferenceError, RuntimeError):  # another file was loaded under a cancelled panel bake
+            pass
 
 
 def bind_armature(obj) -> RigBinding:
