@@ -391,13 +391,50 @@ def test_bake_onto_a_cmu_bvh_import_keys_its_bones_directly(scene, bpy):
     for bone_map in ("AUTO", "ENGINE"):
         assert take_target(obj, bone_map) is None  # keyed directly, no retarget
         res = bake_take(obj, m, "walk_" + bone_map, bone_map=bone_map, fps=m.fps)[0]
-        # the 29 joints' quaternions and the root's location; the hip joints (LHipJoint, RHipJoint: bones the
-        # engine folds) keyed at rest in their own rotation mode
-        assert obj.animation_data.action == res.action and res.n_curves == 119 + 2 * 6
+        # the 29 joints' rotations (in the importer's Euler modes) and the root's location; the hip joints
+        # (LHipJoint, RHipJoint: bones the engine folds) keyed at rest in their own rotation mode
+        assert obj.animation_data.action == res.action and res.n_curves == 29 * 3 + 3 + 2 * 6
         paths = {fc.data_path for fc in action_fcurves(res.action, obj)}
         assert {'pose.bones["LHipJoint"].rotation_euler', 'pose.bones["RHipJoint"].location'} <= paths
         got = world_heads(bpy, obj, names, frames)
         assert np.linalg.norm(got - imported, axis=-1).max() < 0.025
+
+
+def test_a_bake_keys_each_bone_in_its_own_rotation_mode(scene, bpy):
+    """Blender's BVH importer gives each bone an Euler mode (ZYX for CMU): the bake keys the channel the bone uses
+    and leaves its mode as it was, so the importer's own Action still plays when put back (the bake set the modes
+    to quaternions: the importer's Euler keys were ignored, its pose 62 cm off). Euler, axis-angle and quaternion
+    bones give the same pose."""
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.blender.retarget_bake import bake_take
+    from kinect_synth_addon.core.bvh import UNIT_SCALES
+
+    obj = import_cmu_bvh(bpy, UNIT_SCALES["cmu"])
+    names = ["Hips", "Head", "LeftHand", "RightHand", "LeftFoot", "RightToeBase"]
+    frames = [1, 100, 300]
+    imported_action, imported = obj.animation_data.action, world_heads(bpy, obj, names, frames)
+    modes = {pb.name: pb.rotation_mode for pb in obj.pose.bones}
+    assert modes["LeftArm"] == "ZYX"
+    m = load_motion(require_data(*CMU_BVH_WALK)).slice(0, 301)
+    res = bake_take(obj, m, "walk", fps=m.fps)[0]
+    assert {pb.name: pb.rotation_mode for pb in obj.pose.bones} == modes
+    paths = {fc.data_path for fc in action_fcurves(res.action, obj)}
+    assert 'pose.bones["LeftArm"].rotation_euler' in paths and not any("quaternion" in p for p in paths)
+    euler = world_heads(bpy, obj, names, frames)
+
+    other = obj.copy()  # the same armature with quaternion bones, one of them axis-angle
+    other.animation_data_clear()
+    scene.collection.objects.link(other)
+    for pb in other.pose.bones:
+        pb.rotation_mode = "AXIS_ANGLE" if pb.name == "LeftForeArm" else "QUATERNION"
+    bake_take(other, m, "walk_q", fps=m.fps)
+    assert other.pose.bones["LeftForeArm"].rotation_mode == "AXIS_ANGLE"
+    np.testing.assert_allclose(world_heads(bpy, other, names, frames), euler, atol=1e-4)
+
+    obj.animation_data.action = imported_action  # the importer's Action plays as it did before the bake
+    if bpy.app.version >= (4, 4, 0):
+        obj.animation_data.action_slot = imported_action.slots[0]
+    np.testing.assert_allclose(world_heads(bpy, obj, names, frames), imported, atol=1e-5)
 
 
 def test_bake_onto_a_cmu_bvh_imported_in_its_own_units(scene, bpy):

@@ -731,3 +731,25 @@ def test_a_rigify_rig_in_edit_mode_is_baked_as_in_object_mode(bpy, rig):
     got = bake_take(rig, m, "edit_mode")[0]
     assert rig.mode == "EDIT"
     _assert_same_keys(_keys(got.action, rig), _keys(want.action, rig))
+
+
+def test_rigify_controls_are_keyed_in_their_own_rotation_mode(bpy, rig):
+    """Rigify's shoulder controls are Euler (YXZ): their keys go on rotation_euler and their mode stays, so the
+    rig's other Actions still play on them (the bake left them in quaternions); the deforming bones land where
+    they do when the shoulders are quaternion controls."""
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.blender.retarget_bake import bake_rigify_controls
+
+    pb = rig.pose.bones
+    assert pb["shoulder.L"].rotation_mode == "YXZ"
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 12)
+    res = bake_rigify_controls(rig, m, "euler")
+    assert pb["shoulder.L"].rotation_mode == pb["shoulder.R"].rotation_mode == "YXZ"
+    paths = {fc.data_path for fc in action_fcurves(res.action, rig)}
+    assert 'pose.bones["shoulder.L"].rotation_euler' in paths
+    assert 'pose.bones["shoulder.L"].rotation_quaternion' not in paths
+    names, heads, _ = bone_ends(bpy, rig, [1, 6, 12])
+    for side in "LR":
+        pb[f"shoulder.{side}"].rotation_mode = "QUATERNION"
+    bake_rigify_controls(rig, m, "quaternion")
+    np.testing.assert_allclose(bone_ends(bpy, rig, [1, 6, 12])[1], heads, atol=1e-5)

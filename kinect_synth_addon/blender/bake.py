@@ -1,7 +1,7 @@
 """Keyframe baking: engine poses -> a new Action, written in bulk.
 
-Every DOF gets a key on every frame: 29 quaternion rotations (4 curves each)
-plus the root location, 119 F-curves.  Keys go in through
+Every DOF gets a key on every frame: 29 rotations (on the sample rig quaternions, 4 curves each; a bone is keyed
+in its own rotation mode, :func:`rotation_curves`) plus the root location, 119 F-curves.  Keys go in through
 ``keyframe_points.add`` + ``foreach_set`` (one call per curve), which is tens
 of times faster than ``keyframe_insert`` per frame.
 
@@ -24,7 +24,7 @@ import bpy
 
 from ..core.errors import KinectSynthError
 from .convert import RigBinding, _escape, channel_array, pose_channels
-from .rig import bind_armature, prepare_pose_bones
+from .rig import bind_armature
 
 LAYERED = bpy.app.version >= (4, 4, 0)
 GROUP_NAME_ARG = bpy.app.version >= (5, 0, 0)  # channelbag.fcurves.new(..., group_name=)
@@ -153,19 +153,38 @@ class BakeResult:
     kept: str | None = None  # what became of the Action this one replaced (see keep_action)
 
 
+def rotation_curves(pb, quats) -> list:
+    """Curves (data_path, index, group, values) keying pose bone ``pb`` with the rotations ``quats`` (T, 4) in the
+    channel its rotation mode uses (Blender ignores the others): quaternions, axis-angle, or Euler angles in its
+    order, continuous from frame to frame (as Blender's own bake keys them).  The bone's rotation mode is left as
+    it is: its other Actions (a BVH import's Euler keys, a stashed Action) still play on it."""
+    q = np.asarray(quats, dtype=np.float64).reshape(-1, 4)
+    mode = pb.rotation_mode
+    if mode == "QUATERNION":
+        what, values = "rotation_quaternion", q
+    elif mode == "AXIS_ANGLE":
+        s = np.linalg.norm(q[:, 1:], axis=1)
+        axis = np.where(s[:, None] > 1e-12, q[:, 1:] / np.maximum(s, 1e-12)[:, None], (0.0, 1.0, 0.0))
+        what, values = "rotation_axis_angle", np.column_stack([2.0 * np.arctan2(s, q[:, 0]), axis])
+    else:
+        from mathutils import Quaternion
+
+        values, e = np.empty((len(q), 3)), None
+        for t, qt in enumerate(q):
+            e = Quaternion(qt).to_euler(mode) if e is None else Quaternion(qt).to_euler(mode, e)
+            values[t] = e
+        what = "rotation_euler"
+    path = f'pose.bones["{_escape(pb.name)}"].{what}'
+    return [(path, i, pb.name, values[:, i]) for i in range(values.shape[1])]
+
+
 def rest_curves(pb, names, T):
     """Curves keying bones at rest (rotation in each bone's own rotation mode, location; scale too for the
     finger masters, whose Y scale curls the finger)."""
     curves = []
     for n in names:
-        mode = pb[n].rotation_mode
-        if mode == "QUATERNION":
-            rot = ("rotation_quaternion", (1.0, 0.0, 0.0, 0.0))
-        elif mode == "AXIS_ANGLE":
-            rot = ("rotation_axis_angle", (0.0, 0.0, 1.0, 0.0))
-        else:
-            rot = ("rotation_euler", (0.0, 0.0, 0.0))
-        channels = [rot, ("location", (0.0, 0.0, 0.0))]
+        curves += rotation_curves(pb[n], np.tile((1.0, 0.0, 0.0, 0.0), (T, 1)))
+        channels = [("location", (0.0, 0.0, 0.0))]
         if n.endswith(("_master.L", "_master.R")):
             channels.append(("scale", (1.0, 1.0, 1.0)))
         for what, values in channels:
@@ -203,7 +222,6 @@ def bake_poses(obj, root_pos, rotvecs, action_name: str, frame_start: int = 1, *
         bad = int(np.flatnonzero(~(np.isfinite(rotvecs).all(axis=(1, 2)) & np.isfinite(root_pos).all(axis=1)))[0])
         raise KinectSynthError(f"pose {bad} of the take is not finite (NaN/inf): nothing baked")
     binding = binding or bind_armature(obj)
-    prepare_pose_bones(obj, binding)
     world = np.array(obj.matrix_world) if world_space else None
     quats, loc = pose_channels(binding, root_pos, rotvecs, world_matrix=world)
     frames = frame_start + np.arange(len(rotvecs), dtype=np.float64)
@@ -211,7 +229,7 @@ def bake_poses(obj, root_pos, rotvecs, action_name: str, frame_start: int = 1, *
     action = bpy.data.actions.new(action_name)
     try:
         channels = ActionChannels(action, obj)
-        curves = channel_array(binding, quats, loc)
+        curves = channel_array(binding, quats, loc, rotation=lambda bone, q: rotation_curves(obj.pose.bones[bone], q))
         curves += rest_curves(obj.pose.bones, unkeyed_ancestors(obj, binding.bone_names), len(rotvecs))
         write_keys(channels, curves, frames)
     except BaseException:  # no half-written Action left behind

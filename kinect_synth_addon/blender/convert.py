@@ -121,10 +121,14 @@ def pose_channels(binding: RigBinding, root_pos: np.ndarray, rotvecs: np.ndarray
     return q_local, loc
 
 
-def channel_array(binding: RigBinding, quats: np.ndarray, loc: np.ndarray):
-    """The 119 curves as (data_path, index, group, values (T,)) in a fixed order."""
+def channel_array(binding: RigBinding, quats: np.ndarray, loc: np.ndarray, rotation=None):
+    """The 119 curves as (data_path, index, group, values (T,)) in a fixed order.  ``rotation(bone, quats (T, 4))``,
+    if given, makes a bone's rotation curves instead (in the channel its rotation mode uses: ``bake.rotation_curves``)."""
     out = []
     for j, bone in enumerate(binding.bone_names):
+        if rotation is not None:
+            out += rotation(bone, quats[:, j])
+            continue
         path = f'pose.bones["{_escape(bone)}"].rotation_quaternion'
         for i in range(4):
             out.append((path, i, bone, quats[:, j, i]))

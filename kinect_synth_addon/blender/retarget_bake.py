@@ -3,8 +3,8 @@
 Reads the armature's rest pose (``bone.matrix_local``, ``head_local``,
 ``tail_local``), lets :mod:`core.retarget` do the maths, and writes every
 key in bulk through :mod:`.bake` (``ActionChannels`` + ``write_keys``): one
-quaternion per mapped bone per frame plus the root bone's location, as plain
-keyframes (no constraints are added).
+rotation per mapped bone per frame (in the bone's own rotation mode) plus the
+root bone's location, as plain keyframes (no constraints are added).
 
 On a generated Rigify rig (DEF-/ORG- bones driven by constraints) the keys go on the FK controls instead
 (:func:`bake_rigify_controls`), solved on a stripped copy of the rig that evaluates in a fraction of the
@@ -30,7 +30,7 @@ import numpy as np
 from ..core.errors import KinectSynthError
 from ..core.retarget import (CORE_JOINTS, ROOT_MOTION_MODES, TargetSkeleton, detect_bone_map, load_bone_map,
                              retarget)
-from .bake import ActionChannels, BakeResult, rest_curves, unkeyed_ancestors, write_keys
+from .bake import ActionChannels, BakeResult, rest_curves, rotation_curves, unkeyed_ancestors, write_keys
 from .convert import _escape
 
 
@@ -179,27 +179,19 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
     bm, mapping, target, mode, root_bone = plan.bone_map, plan.mapping, plan.target, plan.root_motion, plan.root_bone
     res = retarget(motion, target, mapping, root_motion=mode, root_bone=root_bone,
                    copies=bm.resolve_copies(target.names))
-    for name in res.bone_names:
-        obj.pose.bones[name].rotation_mode = "QUATERNION"
+    pb = obj.pose.bones
     curves = []
-    for k, name in enumerate(res.bone_names):
-        path = f'pose.bones["{_escape(name)}"].rotation_quaternion'
-        for i in range(4):
-            curves.append((path, i, name, res.quats[:, k, i]))
+    for k, name in enumerate(res.bone_names):  # in each bone's own rotation mode
+        curves += rotation_curves(pb[name], res.quats[:, k])
     for bone, loc in res.locations.items():
         path = f'pose.bones["{_escape(bone)}"].location'
         for i in range(3):
             curves.append((path, i, bone, loc[:, i]))
     if res.motion_bone is None and root_bone is not None and root_bone not in res.bone_names:
         # no root motion: key the ground-level root at rest, so it stays put whatever was on it before
-        obj.pose.bones[root_bone].rotation_mode = "QUATERNION"
-        rest = np.zeros(len(motion))
-        for what, values in (("rotation_quaternion", (1.0, 0.0, 0.0, 0.0)), ("location", (0.0, 0.0, 0.0))):
-            path = f'pose.bones["{_escape(root_bone)}"].{what}'
-            for i, v in enumerate(values):
-                curves.append((path, i, root_bone, rest + v))
+        curves += rest_curves(pb, [root_bone], len(motion))
     keyed = set(res.bone_names) | set(res.locations) | ({root_bone} if root_bone else set())
-    curves += rest_curves(obj.pose.bones, unkeyed_ancestors(obj, keyed), len(motion))
+    curves += rest_curves(pb, unkeyed_ancestors(obj, keyed), len(motion))
     frames = frame_start + np.arange(len(motion), dtype=np.float64)
     import bpy
 
@@ -930,14 +922,12 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
     saved_action = obj.animation_data.action if obj.animation_data else None
     if obj.animation_data:
         obj.animation_data.action = None
-    saved = {n: pb[n].matrix_basis.copy() for n in reset}
     saved_switch = {n: pb[n]["IK_FK"] for n in RIGIFY_SWITCHES}
-    saved_channels = {n: _pose_channels(pb[n]) for n in reset}  # exactly, for a solve that does not finish
+    saved_channels = {n: _pose_channels(pb[n]) for n in reset}  # restored exactly, rotation modes included
     saved_slot = getattr(obj.animation_data, "action_slot", None) if saved_action is not None else None
     vl = bpy.context.view_layer
     rig_proxy = None
     solved_on, mismatch, proxy_error, proxy_bones = "rig", None, None, None
-    done = False
     try:
         for n in controls + finger_controls + list(fixed) + list(RIGIFY_AT_REST):
             pb[n].rotation_mode = "QUATERNION"
@@ -1006,17 +996,12 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
                         e = (float(np.linalg.norm(D[:3, 3] - M[:3, 3])), float(ang), float(aim))
                         finger_err[o] = tuple(max(a, b) for a, b in zip(finger_err.get(o, (0, 0, 0)), e))
                 yield 0.95 + 0.05 * (k + 1) / len(check), "checking the fingers on the rig"
-        done = True
     finally:
         try:
             if rig_proxy is not None:
                 rig_proxy.remove()
-            if done:  # the controls keep the quaternion rotation mode their keys are in
-                for n, m in saved.items():
-                    pb[n].matrix_basis = m
-            else:  # cancelled or failed: every channel as it was, rotation modes included
-                for n, channels in saved_channels.items():
-                    _set_pose_channels(pb[n], channels)
+            for n, channels in saved_channels.items():  # the keys go in each control's own rotation mode
+                _set_pose_channels(pb[n], channels)
             for n, v in saved_switch.items():
                 pb[n]["IK_FK"] = v
             if saved_action is not None:
@@ -1042,10 +1027,7 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
         curves = []
         all_quats = {**quats, **finger_q}
         for c in controls + finger_controls + list(fixed):
-            q = continuous_quats(all_quats[c])
-            path = f'pose.bones["{_escape(c)}"].rotation_quaternion'
-            for i in range(4):
-                curves.append((path, i, c, q[:, i]))
+            curves += rotation_curves(pb[c], continuous_quats(all_quats[c]))
         for c, v in locs.items():
             path = f'pose.bones["{_escape(c)}"].location'
             for i in range(3):
