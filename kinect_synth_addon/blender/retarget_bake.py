@@ -760,6 +760,25 @@ def _pose_controls(obj, quats, locs, t):
 _CHANNELS = ("rotation_quaternion", "rotation_euler", "rotation_axis_angle", "location", "scale")
 
 
+def _show_for_solve(obj, scene, view_layer):
+    """The rig evaluated in ``view_layer`` while its controls are solved: disabled in viewports, or only in
+    collections disabled or excluded there, it is not (the solve read a pose that did not follow it: toes turned
+    about, solved on the real rig at three times the cost).  It is enabled and, where its collections keep it out,
+    linked into the scene's own collection meanwhile; returns the function that puts it back as it was."""
+    hidden = obj.hide_viewport
+    obj.hide_viewport = False
+    linked = not obj.visible_get(view_layer=view_layer) and not obj.hide_get(view_layer=view_layer)
+    if linked:
+        scene.collection.objects.link(obj)
+
+    def unshow():
+        if linked:
+            scene.collection.objects.unlink(obj)
+        obj.hide_viewport = hidden
+
+    return unshow
+
+
 def _pose_channels(b):
     """A pose bone's rotation mode and raw channel values (restored exactly by :func:`_set_pose_channels`)."""
     return b.rotation_mode, [tuple(getattr(b, c)) for c in _CHANNELS]
@@ -928,6 +947,7 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
     vl = bpy.context.view_layer
     rig_proxy = None
     solved_on, mismatch, proxy_error, proxy_bones = "rig", None, None, None
+    unshow = _show_for_solve(obj, bpy.context.scene, vl)
     try:
         for n in controls + finger_controls + list(fixed) + list(RIGIFY_AT_REST):
             pb[n].rotation_mode = "QUATERNION"
@@ -1009,6 +1029,7 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
                 ad.action = saved_action
                 if saved_slot is not None and ad.action_slot != saved_slot:
                     ad.action_slot = saved_slot
+            unshow()
             obj.update_tag()
         except ReferenceError:  # another file was loaded under a cancelled panel bake: nothing left to restore
             pass
