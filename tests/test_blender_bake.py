@@ -521,3 +521,41 @@ def test_bake_onto_a_rig_in_edit_mode_keys_its_edited_bones(addon):
     with pytest.raises(RuntimeError) as err:
         bpy.ops.ksynth.bake()
     assert "KeyError" not in str(err.value) and "lhumerus" in str(err.value), err.value
+
+
+def test_bake_says_which_constraints_and_drivers_override_its_keys(addon, capfd):
+    """Blender applies a bone's constraints (an IK) and drivers after the Action: the baked bones do not follow
+    the take (here the left arm 1 m off) and nothing said so. The report names them; muted ones are not named."""
+    bpy = addon
+    from kinect_synth_addon.core.skeleton import default_skeleton
+
+    path = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    bpy.ops.ksynth.add_rig()
+    s = scene.kinect_synth
+    rig = s.target
+    s.source_path, s.clip_mode, s.frame_end = str(path), "clip", 20
+    goal = bpy.data.objects.new("hand_goal", None)
+    scene.collection.objects.link(goal)
+    goal.location = (0.5, -0.5, 1.0)
+    ik = rig.pose.bones["lradius"].constraints.new("IK")
+    ik.target, ik.chain_count = goal, 2
+    rig.pose.bones["rhumerus"].driver_add("rotation_quaternion", 1).driver.expression = "0.3"
+    capfd.readouterr()
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    out = capfd.readouterr()
+    text = out.out + out.err
+    assert "2 constraint(s) or driver(s) override the keys" in text, text
+    assert "lradius (IK)" in text and "rhumerus (a driver on rotation_quaternion)" in text, text
+    motion = load_motion(path).resampled(30.0)
+    scene.frame_set(10)
+    P = default_skeleton().fk(motion.root_pos[9:10], motion.rotvecs[9:10])[0]
+    assert np.linalg.norm(np.array(rig.pose.bones["lwrist"].head) - P[JOINTS.index("lwrist")]) > 0.1  # the IK's
+
+    ik.mute = True
+    rig.animation_data.drivers[0].mute = True
+    capfd.readouterr()
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    out = capfd.readouterr()
+    assert "override the keys" not in out.out + out.err

@@ -193,6 +193,23 @@ def rest_curves(pb, names, T):
     return curves
 
 
+def overriding(obj, bones) -> str | None:
+    """What on ``obj`` overrides the keys a bake puts on ``bones``, for the report: their constraints (an IK, a Copy
+    Rotation: Blender applies them after the Action, so the bone does not follow its keys) and drivers on their
+    rotation or location (a driver replaces the key).  None when nothing does."""
+    pb = obj.pose.bones
+    found = [f"{n} ({c.name})" for n in bones for c in pb[n].constraints if not c.mute and c.influence > 0.0]
+    ad = obj.animation_data
+    paths = {f'pose.bones["{_escape(n)}"].{what}': n for n in bones
+             for what in ("rotation_quaternion", "rotation_euler", "rotation_axis_angle", "location")}
+    found += [f"{paths[d.data_path]} (a driver on {d.data_path.rsplit('.', 1)[1]})"
+              for d in (ad.drivers if ad is not None else ()) if not d.mute and d.data_path in paths]
+    if not found:
+        return None
+    return (f"{len(found)} constraint(s) or driver(s) override the keys on the bones they are on: "
+            f"{', '.join(found[:4])}{', ...' if len(found) > 4 else ''}; mute them to see the take as baked")
+
+
 def unkeyed_ancestors(obj, keyed) -> list:
     """The bones above the ``keyed`` ones that a bake does not key (the CMU BVH's hip joints, a bone above the
     pelvis), in the armature's order: they are keyed at rest, so the take does not depend on the pose they

@@ -429,6 +429,16 @@ def bake_request(context) -> dict:
         bone_map = bpy.path.abspath(s.bone_map_file)
     plan = take_target(obj, bone_map, s.root_motion, s.bake_onto)  # a map that does not fit stops it here
     notes = []
+    if plan is None or plan.onto == "bones":  # (a Rigify rig's controls are solved with its constraints)
+        from .bake import overriding
+        from .rig import bind_armature
+
+        bones = list(bind_armature(obj).bone_names if plan is None else plan.mapping)
+        if plan is not None and plan.root_bone:
+            bones.append(plan.root_bone)
+        note = overriding(obj, bones)
+        if note:
+            notes.append(note)
     if s.world_space and plan is not None:  # a character's path is its Root Motion's
         notes.append(f"World Space is for the Kinect Synth rig: on {obj.name!r} the take follows the armature "
                      f"object (Root Motion sets its path)")
