@@ -609,3 +609,47 @@ def test_start_waits_for_a_database_build_in_progress(addon, small_db, monkeypat
     assert session.wait_ready(30.0) and session.error is None
     assert bpy.ops.ksynth.live_stop() == {"FINISHED"} and session.finished
     operators.DB_JOB.result = None
+
+
+def test_a_live_take_gives_the_bones_their_rotation_modes_back(bpy, engine):
+    """Live poses quaternions, so it sets the bones to them for the take; a CMU BVH import's bones are Euler (ZYX),
+    and its own Action no longer played on them after a take (0.6 m off). When the take ends the bones have their
+    own modes back, the take keyed in them, and the importer's Action plays as it did."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.core.bvh import UNIT_SCALES
+
+    db, seq, _ = engine
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    bpy.ops.import_anim.bvh(filepath=str(require_data("mocap", "cmu", "bvh", "02_01.bvh")),
+                            global_scale=UNIT_SCALES["cmu"])
+    obj = next(o for o in scene.objects if o.type == "ARMATURE")
+    imported = obj.animation_data.action
+    modes = {pb.name: pb.rotation_mode for pb in obj.pose.bones}
+    assert modes["LeftArm"] == "ZYX"
+
+    def heads(frames=(1, 100, 300)):
+        out = []
+        for f in frames:
+            scene.frame_set(f)
+            out.append([tuple(obj.matrix_world @ pb.head) for pb in obj.pose.bones])
+        return np.array(out)
+
+    before = heads()
+    n = 40
+    src = FakeSensor(seq.__class__(seq.timestamps[:n], seq.positions[:n], seq.confidence[:n], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0, speed=4.0)
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj.name,
+                                          record=True, action_name="euler_take"), use_timer=True)
+    assert obj.pose.bones["LeftArm"].rotation_mode == "QUATERNION"  # during the take
+    _drive(session)
+    assert session.error is None and session.result is not None, session.message
+    assert {pb.name: pb.rotation_mode for pb in obj.pose.bones} == modes
+    paths = {fc.data_path for fc in action_fcurves(session.result.action, obj)}
+    assert 'pose.bones["LeftArm"].rotation_euler' in paths and not any("quaternion" in p for p in paths)
+    obj.animation_data.action = imported
+    if bpy.app.version >= (4, 4, 0):
+        obj.animation_data.action_slot = imported.slots[0]
+    np.testing.assert_allclose(heads(), before, atol=1e-5)

@@ -83,6 +83,8 @@ class LiveSession:
 
         obj = self._target()
         self.binding = check_target(obj)
+        # the take poses quaternions; the bones get their own rotation modes back when it ends (stop)
+        self._modes = {n: obj.pose.bones[n].rotation_mode for n in self.binding.bone_names}
         prepare_pose_bones(obj, self.binding)
         names = list(obj.pose.bones.keys())
         self._order = np.array([names.index(n) for n in self.binding.bone_names])
@@ -361,6 +363,7 @@ class LiveSession:
             if self._timer_registered and bpy.app.timers.is_registered(self.timer_function):
                 bpy.app.timers.unregister(self.timer_function)
             self._timer_registered = False
+            self._restore_rotation_modes()  # before the bake: its keys go in each bone's own rotation mode
             if self.error and self.prep_failed:
                 parts.append(f"live capture did not start: {self.error}")
             elif self.error:
@@ -399,6 +402,17 @@ class LiveSession:
             except Exception:  # no window manager (quitting): nothing to redraw
                 pass
         return self.result
+
+    def _restore_rotation_modes(self):
+        """The bones' rotation modes as they were before the take (a BVH import's Euler bones: its own Action
+        plays on them again), the pose kept."""
+        obj = bpy.data.objects.get(self.target_name)
+        if obj is None or obj.type != "ARMATURE":
+            return
+        for n, mode in self._modes.items():
+            pb = obj.pose.bones.get(n)
+            if pb is not None and pb.rotation_mode != mode:
+                pb.rotation_mode = mode  # (Blender converts the rotation: the pose stays)
 
     def _raw_note(self):
         if self.raw_path is None or not self.raw_frames:
