@@ -559,3 +559,30 @@ def test_bake_says_which_constraints_and_drivers_override_its_keys(addon, capfd)
     assert bpy.ops.ksynth.bake() == {"FINISHED"}
     out = capfd.readouterr()
     assert "override the keys" not in out.out + out.err
+
+
+def test_a_target_in_nla_tweak_mode_is_refused_before_anything_is_made(addon):
+    """In NLA tweak mode an armature's Action is the tweaked strip's and cannot be replaced: Bake failed with
+    "AttributeError: ... is read-only" after making its Action (left behind with a fake user). Bake and Live now
+    say what to do, and nothing is made."""
+    from kinect_synth_addon.blender import live
+
+    bpy = addon
+    bpy.ops.ksynth.add_rig()
+    s = bpy.context.scene.kinect_synth
+    rig = s.target
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
+    s.clip_mode, s.frame_end = "clip", 10
+    rig.pose.bones["lhumerus"].keyframe_insert("rotation_quaternion", frame=1)
+    ad = rig.animation_data
+    ad.nla_tracks.new().strips.new("blocking", 1, ad.action)
+    ad.action = None
+    ad.use_tweak_mode = True
+    actions = set(bpy.data.actions)
+    for op in (bpy.ops.ksynth.bake, bpy.ops.ksynth.live_start):
+        with pytest.raises(RuntimeError) as err:
+            op()
+        assert "is in NLA tweak mode" in str(err.value) and "AttributeError" not in str(err.value), err.value
+    assert set(bpy.data.actions) == actions and ad.use_tweak_mode and live.current() is None
+    ad.use_tweak_mode = False
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}

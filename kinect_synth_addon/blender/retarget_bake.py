@@ -71,11 +71,15 @@ def read_target(obj) -> TargetSkeleton:
 
 
 def check_animatable(obj):
-    """A plain linked object cannot hold keys of this file (they would be lost on save): refuse it."""
+    """A plain linked object cannot hold keys of this file (they would be lost on save): refuse it.  Nor can an
+    object in NLA tweak mode take a new Action (its Action is the strip's being tweaked)."""
     if obj.library is not None and obj.override_library is None:
         raise KinectSynthError(
             f"{obj.name!r} is linked from {obj.library.filepath!r} and cannot be keyed: make a library override "
             f"first (Object > Library Override > Make)")
+    if obj.animation_data is not None and obj.animation_data.use_tweak_mode:
+        raise KinectSynthError(f"{obj.name!r} is in NLA tweak mode, its Action a strip's: leave tweak mode first "
+                               f"(Tab in the NLA editor), so the take can be its Action")
 
 
 def resolve_map(obj, bone_map=None):
