@@ -780,3 +780,21 @@ def test_a_hidden_rigify_rig_is_solved_as_a_visible_one(bpy, rig, how):
     assert report["solved_on"] == "proxy" and report["proxy_mismatch"] < 1e-5, report
     _assert_same_keys(_keys(got.action, rig), _keys(want.action, rig))
     assert list(rig.users_collection) == [col] and rig.hide_viewport == (how == "disabled")
+
+
+def test_a_take_pushed_down_to_the_nla_does_not_change_the_next_rigify_bake(bpy, rig):
+    """A take pushed down into an NLA track (unmuted, as to sequence takes) animates the controls while the next
+    take is solved: the fingers' closed form read the strip's pose as the rig's rest (the fingers 6 cm off). The
+    solve turns the NLA off meanwhile: the keys are those of a bake on a rig without it, and the NLA is on after."""
+    from kinect_synth_addon.blender.retarget_bake import bake_rigify_controls
+
+    walk = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 12)
+    other = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(40, 52)
+    want = _keys(bake_rigify_controls(rig, walk, "alone").action, rig)
+    first = bake_rigify_controls(rig, other, "first")
+    ad = rig.animation_data
+    ad.nla_tracks.new().strips.new("first", 1, first.action)  # pushed down
+    ad.action = None
+    got = bake_rigify_controls(rig, walk, "second")
+    _assert_same_keys(_keys(got.action, rig), want)
+    assert ad.use_nla and ad.action == got.action

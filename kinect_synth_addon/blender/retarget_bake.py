@@ -943,8 +943,10 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
         at_rest.append(RIGIFY_ROOT)
     reset = controls + finger_controls + list(fixed) + at_rest
     saved_action = obj.animation_data.action if obj.animation_data else None
-    if obj.animation_data:
+    saved_nla = obj.animation_data.use_nla if obj.animation_data else None
+    if obj.animation_data:  # the solve poses the rig itself: no Action, and no NLA strip (a take pushed down)
         obj.animation_data.action = None
+        obj.animation_data.use_nla = False
     saved_switch = {n: pb[n]["IK_FK"] for n in RIGIFY_SWITCHES}
     saved_channels = {n: _pose_channels(pb[n]) for n in reset}  # restored exactly, rotation modes included
     saved_slot = getattr(obj.animation_data, "action_slot", None) if saved_action is not None else None
@@ -1028,6 +1030,8 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
                 _set_pose_channels(pb[n], channels)
             for n, v in saved_switch.items():
                 pb[n]["IK_FK"] = v
+            if saved_nla is not None:
+                obj.animation_data.use_nla = saved_nla
             if saved_action is not None:
                 ad = obj.animation_data
                 ad.action = saved_action
