@@ -755,11 +755,12 @@ def test_rigify_controls_are_keyed_in_their_own_rotation_mode(bpy, rig):
     np.testing.assert_allclose(bone_ends(bpy, rig, [1, 6, 12])[1], heads, atol=1e-5)
 
 
-@pytest.mark.parametrize("how", ["disabled", "collection_disabled", "collection_excluded"])
+@pytest.mark.parametrize("how", ["disabled", "collection_disabled", "collection_excluded", "rest_position"])
 def test_a_hidden_rigify_rig_is_solved_as_a_visible_one(bpy, rig, how):
     """A rig disabled in viewports, or in a collection disabled or excluded in the view layer, is not evaluated:
     its solve read a pose that did not follow the controls (the toes turned about, solved on the real rig at three
-    times the cost). It is shown for the solve: the same keys as on the visible rig, and hidden again after."""
+    times the cost); in Rest Position its pose is not evaluated (the keys metres off). It is shown, in its pose, for
+    the solve: the same keys as on the visible rig, and hidden (in Rest Position) again after."""
     from kinect_synth_addon.blender.retarget_bake import bake_rigify_controls
 
     m = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 12)
@@ -773,13 +774,16 @@ def test_a_hidden_rigify_rig_is_solved_as_a_visible_one(bpy, rig, how):
         rig.hide_viewport = True
     elif how == "collection_disabled":
         col.hide_viewport = True
-    else:
+    elif how == "collection_excluded":
         bpy.context.view_layer.layer_collection.children[col.name].exclude = True
+    else:
+        rig.data.pose_position = "REST"
     report = {}
     got = bake_rigify_controls(rig, m, "hidden", report=report)
     assert report["solved_on"] == "proxy" and report["proxy_mismatch"] < 1e-5, report
     _assert_same_keys(_keys(got.action, rig), _keys(want.action, rig))
     assert list(rig.users_collection) == [col] and rig.hide_viewport == (how == "disabled")
+    assert rig.data.pose_position == ("REST" if how == "rest_position" else "POSE")
 
 
 def test_a_take_pushed_down_to_the_nla_does_not_change_the_next_rigify_bake(bpy, rig):

@@ -765,11 +765,18 @@ _CHANNELS = ("rotation_quaternion", "rotation_euler", "rotation_axis_angle", "lo
 
 
 def _show_for_solve(obj, scene, view_layer):
-    """The rig evaluated in ``view_layer`` while its controls are solved: disabled in viewports, or only in
-    collections disabled or excluded there, it is not (the solve read a pose that did not follow it: toes turned
-    about, solved on the real rig at three times the cost).  It is enabled and, where its collections keep it out,
-    linked into the scene's own collection meanwhile; returns the function that puts it back as it was."""
-    hidden = obj.hide_viewport
+    """The rig evaluated in ``view_layer``, in its pose, while its controls are solved: disabled in viewports, or
+    only in collections disabled or excluded there, it is not (the solve read a pose that did not follow it: toes
+    turned about, solved on the real rig at three times the cost), and in Rest Position its pose is not (the keys
+    metres off).  It is enabled, in Pose Position and, where its collections keep it out, linked into the scene's
+    own collection meanwhile; returns the function that puts it back as it was."""
+    hidden, position = obj.hide_viewport, obj.data.pose_position
+    if position != "POSE":
+        try:
+            obj.data.pose_position = "POSE"
+        except (AttributeError, RuntimeError, TypeError):  # linked armature data
+            raise KinectSynthError(f"{obj.name!r} is in Rest Position: set its armature to Pose Position for the "
+                                   f"bake") from None
     obj.hide_viewport = False
     linked = not obj.visible_get(view_layer=view_layer) and not obj.hide_get(view_layer=view_layer)
     if linked:
@@ -779,6 +786,8 @@ def _show_for_solve(obj, scene, view_layer):
         if linked:
             scene.collection.objects.unlink(obj)
         obj.hide_viewport = hidden
+        if position != "POSE":
+            obj.data.pose_position = position
 
     return unshow
 
@@ -953,8 +962,9 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
     vl = bpy.context.view_layer
     rig_proxy = None
     solved_on, mismatch, proxy_error, proxy_bones = "rig", None, None, None
-    unshow = _show_for_solve(obj, bpy.context.scene, vl)
+    unshow = None
     try:
+        unshow = _show_for_solve(obj, bpy.context.scene, vl)
         for n in controls + finger_controls + list(fixed) + list(RIGIFY_AT_REST):
             pb[n].rotation_mode = "QUATERNION"
         for n in reset:
@@ -1037,7 +1047,8 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
                 ad.action = saved_action
                 if saved_slot is not None and ad.action_slot != saved_slot:
                     ad.action_slot = saved_slot
-            unshow()
+            if unshow is not None:
+                unshow()
             obj.update_tag()
         except ReferenceError:  # another file was loaded under a cancelled panel bake: nothing left to restore
             pass
