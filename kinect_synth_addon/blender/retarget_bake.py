@@ -777,7 +777,8 @@ def _show_for_solve(obj, scene, view_layer):
         except (AttributeError, RuntimeError, TypeError):  # linked armature data
             raise KinectSynthError(f"{obj.name!r} is in Rest Position: set its armature to Pose Position for the "
                                    f"bake") from None
-    obj.hide_viewport = False
+    if hidden:
+        obj.hide_viewport = False
     linked = not obj.visible_get(view_layer=view_layer) and not obj.hide_get(view_layer=view_layer)
     if linked:
         scene.collection.objects.link(obj)
@@ -785,7 +786,8 @@ def _show_for_solve(obj, scene, view_layer):
     def unshow():
         if linked:
             scene.collection.objects.unlink(obj)
-        obj.hide_viewport = hidden
+        if hidden:
+            obj.hide_viewport = True
         if position != "POSE":
             obj.data.pose_position = position
 
