@@ -586,3 +586,32 @@ def test_a_target_in_nla_tweak_mode_is_refused_before_anything_is_made(addon):
     assert set(bpy.data.actions) == actions and ad.use_tweak_mode and live.current() is None
     ad.use_tweak_mode = False
     assert bpy.ops.ksynth.bake() == {"FINISHED"}
+
+
+def test_a_bone_moved_or_scaled_before_the_bake_is_keyed_at_rest(addon):
+    """The take keys the bones' rotations (and the root's location): a bone's location or scale left off rest, by
+    hand or by the Action the take replaces (here hand-keyed), stayed on every frame of the take (the left arm
+    0.3 m off). Those channels are keyed at rest, so the take is the engine's."""
+    bpy = addon
+    from kinect_synth_addon.core.skeleton import default_skeleton
+
+    path = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    bpy.ops.ksynth.add_rig()
+    s = scene.kinect_synth
+    rig = s.target
+    s.source_path, s.clip_mode, s.frame_end = str(path), "clip", 20
+    pb = rig.pose.bones
+    pb["lclavicle"].location = (0.1, 0.0, 0.0)
+    pb["lclavicle"].keyframe_insert("location", frame=1)
+    pb["lhumerus"].scale = (1.5, 1.5, 1.5)
+    pb["lhumerus"].keyframe_insert("scale", frame=1)
+    scene.frame_set(1)
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    assert len(_curves(bpy, rig)) == 119 + 6  # the two bones' location and scale, at rest
+    motion = load_motion(path).resampled(30.0).slice(0, 20)
+    P = default_skeleton().fk(motion.root_pos, motion.rotvecs)
+    for f in (5, 20):
+        scene.frame_set(f)
+        np.testing.assert_allclose(np.array([pb[j].head for j in JOINTS]), P[f - 1], atol=1e-5)

@@ -802,3 +802,18 @@ def test_a_take_pushed_down_to_the_nla_does_not_change_the_next_rigify_bake(bpy,
     got = bake_rigify_controls(rig, walk, "second")
     _assert_same_keys(_keys(got.action, rig), want)
     assert ad.use_nla and ad.action == got.action
+
+
+def test_a_control_scaled_or_moved_by_hand_is_keyed_at_rest(bpy, rig):
+    """The solve takes each control at unit scale and its own location: an FK control scaled (or moved) by hand
+    kept that on the take (the arm 16 cm off). It is keyed at rest: the deforming bones are where they are on a
+    rig nobody touched."""
+    from kinect_synth_addon.blender.retarget_bake import bake_rigify_controls
+
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 12)
+    bake_rigify_controls(rig, m, "untouched")
+    names, want, _ = bone_ends(bpy, rig, [1, 6, 12])
+    rig.pose.bones["upper_arm_fk.L"].scale = (1.3, 1.3, 1.3)
+    rig.pose.bones["hand_fk.R"].location = (0.05, 0.0, 0.0)
+    bake_rigify_controls(rig, m, "touched")
+    np.testing.assert_allclose(bone_ends(bpy, rig, [1, 6, 12])[1], want, atol=1e-5)

@@ -193,6 +193,20 @@ def rest_curves(pb, names, T):
     return curves
 
 
+def offset_curves(pb, names, curves, T):
+    """Curves keying at rest the location and scale of the bones ``names`` that ``curves`` do not key, where the
+    pose has them off rest (a bone moved or scaled by hand, or by the Action the take replaces): unkeyed, that
+    offset would stay on every frame of the take."""
+    keyed = {c[0] for c in curves}
+    out = []
+    for n in names:
+        for what, rest in (("location", (0.0, 0.0, 0.0)), ("scale", (1.0, 1.0, 1.0))):
+            path = f'pose.bones["{_escape(n)}"].{what}'
+            if path not in keyed and not np.allclose(tuple(getattr(pb[n], what)), rest, rtol=0.0, atol=1e-6):
+                out += [(path, i, n, np.full(T, v)) for i, v in enumerate(rest)]
+    return out
+
+
 def overriding(obj, bones) -> str | None:
     """What on ``obj`` overrides the keys a bake puts on ``bones``, for the report: their constraints (an IK, a Copy
     Rotation: Blender applies them after the Action, so the bone does not follow its keys) and drivers on their
@@ -248,6 +262,7 @@ def bake_poses(obj, root_pos, rotvecs, action_name: str, frame_start: int = 1, *
         channels = ActionChannels(action, obj)
         curves = channel_array(binding, quats, loc, rotation=lambda bone, q: rotation_curves(obj.pose.bones[bone], q))
         curves += rest_curves(obj.pose.bones, unkeyed_ancestors(obj, binding.bone_names), len(rotvecs))
+        curves += offset_curves(obj.pose.bones, binding.bone_names, curves, len(rotvecs))
         write_keys(channels, curves, frames)
     except BaseException:  # no half-written Action left behind
         bpy.data.actions.remove(action)

@@ -30,7 +30,8 @@ import numpy as np
 from ..core.errors import KinectSynthError
 from ..core.retarget import (CORE_JOINTS, ROOT_MOTION_MODES, TargetSkeleton, detect_bone_map, load_bone_map,
                              retarget)
-from .bake import ActionChannels, BakeResult, rest_curves, rotation_curves, unkeyed_ancestors, write_keys
+from .bake import (ActionChannels, BakeResult, offset_curves, rest_curves, rotation_curves, unkeyed_ancestors,
+                   write_keys)
 from .convert import _escape
 
 
@@ -196,6 +197,7 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
         curves += rest_curves(pb, [root_bone], len(motion))
     keyed = set(res.bone_names) | set(res.locations) | ({root_bone} if root_bone else set())
     curves += rest_curves(pb, unkeyed_ancestors(obj, keyed), len(motion))
+    curves += offset_curves(pb, sorted(keyed), curves, len(motion))
     frames = frame_start + np.arange(len(motion), dtype=np.float64)
     import bpy
 
@@ -1075,6 +1077,7 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
             for i in range(3):
                 curves.append((path, i, c, v[:, i]))
         curves += rest_curves(pb, at_rest, T)
+        curves += offset_curves(pb, controls + finger_controls + list(fixed), curves, T)
         for n in RIGIFY_SWITCHES:
             curves.append((f'pose.bones["{_escape(n)}"]["IK_FK"]', 0, n, np.ones(T)))
         frames = frame_start + np.arange(T, dtype=np.float64)
