@@ -534,3 +534,103 @@ def test_a_panel_bake_shows_its_progress_in_the_status_bar(addon, default_db):
     shown = [t for t in ctx.status if t]
     assert shown and all(t.startswith("Kinect Synth bake: ") and t.endswith("(Esc cancels)") for t in shown)
     assert ctx.status[-1] is None  # cleared
+
+
+def test_bake_onto_a_rig_in_edit_mode_keys_its_edited_bones(addon):
+    """An armature in Edit Mode holds its edits in edit bones its bones do not have yet: Bake keys the rest pose as
+    edited (a bone rolled in Edit Mode, unsaved), not the one Edit Mode was entered with, and the rig is still in
+    Edit Mode after, its edits kept; a bone renamed in Edit Mode is a clear error, not a KeyError."""
+    bpy = addon
+    from kinect_synth_addon.core.skeleton import default_skeleton
+
+    path = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    motion = load_motion(path).resampled(30.0).slice(0, 30)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    bpy.ops.ksynth.add_rig()
+    s = scene.kinect_synth
+    rig = s.target
+    s.source_path, s.clip_mode, s.frame_end = str(path), "clip", 30
+    bpy.ops.object.mode_set(mode="EDIT")
+    rig.data.edit_bones["lfemur"].roll = 1.2  # the thigh's rest rotation changes, its joints stay
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    assert rig.mode == "EDIT" and rig.data.edit_bones["lfemur"].roll == pytest.approx(1.2)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    P = default_skeleton().fk(motion.root_pos, motion.rotvecs)
+    for t in (0, 15, 29):
+        scene.frame_set(t + 1)
+        got = np.array([rig.pose.bones[j].head for j in JOINTS])
+        np.testing.assert_allclose(got, P[t], atol=1e-5)
+
+    bpy.ops.object.mode_set(mode="EDIT")
+    rig.data.edit_bones["lhumerus"].name = "upper_arm"
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.ksynth.bake()
+    assert "KeyError" not in str(err.value) and "lhumerus" in str(err.value), err.value
+
+
+def test_bake_says_which_constraints_and_drivers_override_its_keys(addon, capfd):
+    """Blender applies a bone's constraints (an IK) and drivers after the Action: the baked bones do not follow
+    the take (here the left arm 1 m off) and nothing said so. The report names them; muted ones are not named."""
+    bpy = addon
+    from kinect_synth_addon.core.skeleton import default_skeleton
+
+    path = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    bpy.ops.ksynth.add_rig()
+    s = scene.kinect_synth
+    rig = s.target
+    s.source_path, s.clip_mode, s.frame_end = str(path), "clip", 20
+    goal = bpy.data.objects.new("hand_goal", None)
+    scene.collection.objects.link(goal)
+    goal.location = (0.5, -0.5, 1.0)
+    ik = rig.pose.bones["lradius"].constraints.new("IK")
+    ik.target, ik.chain_count = goal, 2
+    rig.pose.bones["rhumerus"].driver_add("rotation_quaternion", 1).driver.expression = "0.3"
+    capfd.readouterr()
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    out = capfd.readouterr()
+    text = out.out + out.err
+    assert "2 constraint(s) or driver(s) override the keys" in text, text
+    assert "lradius (IK)" in text and "rhumerus (a driver on rotation_quaternion)" in text, text
+    motion = load_motion(path).resampled(30.0)
+    scene.frame_set(10)
+    P = default_skeleton().fk(motion.root_pos[9:10], motion.rotvecs[9:10])[0]
+    assert np.linalg.norm(np.array(rig.pose.bones["lwrist"].head) - P[JOINTS.index("lwrist")]) > 0.1  # the IK's
+
+    ik.mute = True
+    rig.animation_data.drivers[0].mute = True
+    capfd.readouterr()
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    out = capfd.readouterr()
+    assert "override the keys" not in out.out + out.err
+
+
+def test_a_bone_moved_or_scaled_before_the_bake_is_keyed_at_rest(addon):
+    """The take keys the bones' rotations (and the root's location): a bone's location or scale left off rest, by
+    hand or by the Action the take replaces (here hand-keyed), stayed on every frame of the take (the left arm
+    0.3 m off). Those channels are keyed at rest, so the take is the engine's."""
+    bpy = addon
+    from kinect_synth_addon.core.skeleton import default_skeleton
+
+    path = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    bpy.ops.ksynth.add_rig()
+    s = scene.kinect_synth
+    rig = s.target
+    s.source_path, s.clip_mode, s.frame_end = str(path), "clip", 20
+    pb = rig.pose.bones
+    pb["lclavicle"].location = (0.1, 0.0, 0.0)
+    pb["lclavicle"].keyframe_insert("location", frame=1)
+    pb["lhumerus"].scale = (1.5, 1.5, 1.5)
+    pb["lhumerus"].keyframe_insert("scale", frame=1)
+    scene.frame_set(1)
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    assert len(_curves(bpy, rig)) == 119 + 6  # the two bones' location and scale, at rest
+    motion = load_motion(path).resampled(30.0).slice(0, 20)
+    P = default_skeleton().fk(motion.root_pos, motion.rotvecs)
+    for f in (5, 20):
+        scene.frame_set(f)
+        np.testing.assert_allclose(np.array([pb[j].head for j in JOINTS]), P[f - 1], atol=1e-5)

@@ -716,3 +716,104 @@ def test_the_panels_bake_solves_a_rigify_rig_a_slice_per_tick(bpy, rig):
     finally:
         operators.shutdown()
         kinect_synth_addon.unregister()
+
+
+def test_a_rigify_rig_in_edit_mode_is_baked_as_in_object_mode(bpy, rig):
+    """In Edit Mode an armature's pose is not evaluated: the controls' solve must not run on it so (its body
+    landed metres off); the bake leaves Edit Mode for the solve and goes back into it, with the same keys as
+    in Object Mode."""
+    from kinect_synth_addon.blender.retarget_bake import bake_take
+
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 12)
+    want = bake_take(rig, m, "object_mode")[0]
+    bpy.context.view_layer.objects.active = rig
+    bpy.ops.object.mode_set(mode="EDIT")
+    got = bake_take(rig, m, "edit_mode")[0]
+    assert rig.mode == "EDIT"
+    _assert_same_keys(_keys(got.action, rig), _keys(want.action, rig))
+
+
+def test_rigify_controls_are_keyed_in_their_own_rotation_mode(bpy, rig):
+    """Rigify's shoulder controls are Euler (YXZ): their keys go on rotation_euler and their mode stays, so the
+    rig's other Actions still play on them (the bake left them in quaternions); the deforming bones land where
+    they do when the shoulders are quaternion controls."""
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.blender.retarget_bake import bake_rigify_controls
+
+    pb = rig.pose.bones
+    assert pb["shoulder.L"].rotation_mode == "YXZ"
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 12)
+    res = bake_rigify_controls(rig, m, "euler")
+    assert pb["shoulder.L"].rotation_mode == pb["shoulder.R"].rotation_mode == "YXZ"
+    paths = {fc.data_path for fc in action_fcurves(res.action, rig)}
+    assert 'pose.bones["shoulder.L"].rotation_euler' in paths
+    assert 'pose.bones["shoulder.L"].rotation_quaternion' not in paths
+    names, heads, _ = bone_ends(bpy, rig, [1, 6, 12])
+    for side in "LR":
+        pb[f"shoulder.{side}"].rotation_mode = "QUATERNION"
+    bake_rigify_controls(rig, m, "quaternion")
+    np.testing.assert_allclose(bone_ends(bpy, rig, [1, 6, 12])[1], heads, atol=1e-5)
+
+
+@pytest.mark.parametrize("how", ["disabled", "collection_disabled", "collection_excluded", "rest_position"])
+def test_a_hidden_rigify_rig_is_solved_as_a_visible_one(bpy, rig, how):
+    """A rig disabled in viewports, or in a collection disabled or excluded in the view layer, is not evaluated:
+    its solve read a pose that did not follow the controls (the toes turned about, solved on the real rig at three
+    times the cost); in Rest Position its pose is not evaluated (the keys metres off). It is shown, in its pose, for
+    the solve: the same keys as on the visible rig, and hidden (in Rest Position) again after."""
+    from kinect_synth_addon.blender.retarget_bake import bake_rigify_controls
+
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 12)
+    want = bake_rigify_controls(rig, m, "visible")
+    col = bpy.data.collections.new("characters")
+    bpy.context.scene.collection.children.link(col)
+    for c in list(rig.users_collection):
+        c.objects.unlink(rig)
+    col.objects.link(rig)
+    if how == "disabled":
+        rig.hide_viewport = True
+    elif how == "collection_disabled":
+        col.hide_viewport = True
+    elif how == "collection_excluded":
+        bpy.context.view_layer.layer_collection.children[col.name].exclude = True
+    else:
+        rig.data.pose_position = "REST"
+    report = {}
+    got = bake_rigify_controls(rig, m, "hidden", report=report)
+    assert report["solved_on"] == "proxy" and report["proxy_mismatch"] < 1e-5, report
+    _assert_same_keys(_keys(got.action, rig), _keys(want.action, rig))
+    assert list(rig.users_collection) == [col] and rig.hide_viewport == (how == "disabled")
+    assert rig.data.pose_position == ("REST" if how == "rest_position" else "POSE")
+
+
+def test_a_take_pushed_down_to_the_nla_does_not_change_the_next_rigify_bake(bpy, rig):
+    """A take pushed down into an NLA track (unmuted, as to sequence takes) animates the controls while the next
+    take is solved: the fingers' closed form read the strip's pose as the rig's rest (the fingers 6 cm off). The
+    solve turns the NLA off meanwhile: the keys are those of a bake on a rig without it, and the NLA is on after."""
+    from kinect_synth_addon.blender.retarget_bake import bake_rigify_controls
+
+    walk = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 12)
+    other = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(40, 52)
+    want = _keys(bake_rigify_controls(rig, walk, "alone").action, rig)
+    first = bake_rigify_controls(rig, other, "first")
+    ad = rig.animation_data
+    ad.nla_tracks.new().strips.new("first", 1, first.action)  # pushed down
+    ad.action = None
+    got = bake_rigify_controls(rig, walk, "second")
+    _assert_same_keys(_keys(got.action, rig), want)
+    assert ad.use_nla and ad.action == got.action
+
+
+def test_a_control_scaled_or_moved_by_hand_is_keyed_at_rest(bpy, rig):
+    """The solve takes each control at unit scale and its own location: an FK control scaled (or moved) by hand
+    kept that on the take (the arm 16 cm off). It is keyed at rest: the deforming bones are where they are on a
+    rig nobody touched."""
+    from kinect_synth_addon.blender.retarget_bake import bake_rigify_controls
+
+    m = load_motion(require_data(*CMU_WALK)).resampled(30.0).slice(0, 12)
+    bake_rigify_controls(rig, m, "untouched")
+    names, want, _ = bone_ends(bpy, rig, [1, 6, 12])
+    rig.pose.bones["upper_arm_fk.L"].scale = (1.3, 1.3, 1.3)
+    rig.pose.bones["hand_fk.R"].location = (0.05, 0.0, 0.0)
+    bake_rigify_controls(rig, m, "touched")
+    np.testing.assert_allclose(bone_ends(bpy, rig, [1, 6, 12])[1], want, atol=1e-5)

@@ -96,7 +96,7 @@ class LiveSession:
 
         obj = self._target()
         self.binding = check_target(obj)
-        # the bones' own rotation modes, given back when the take writes no Action (a rehearsal, a cancel)
+        # the take poses quaternions; the bones get their own rotation modes back when it ends (stop)
         self._modes = {n: obj.pose.bones[n].rotation_mode for n in self.binding.bone_names}
         prepare_pose_bones(obj, self.binding)
         names = list(obj.pose.bones.keys())
@@ -424,6 +424,7 @@ class LiveSession:
         self.finished = True
         parts = []
         try:
+            self._restore_modes()  # before the bake: its keys go in each bone's own rotation mode
             if self._timer_registered and bpy.app.timers.is_registered(self.timer_function):
                 bpy.app.timers.unregister(self.timer_function)
             self._timer_registered = False
@@ -454,8 +455,6 @@ class LiveSession:
             parts.append(f"{type(e).__name__}: {e}")
             self.error = self.error or parts[-1]
         finally:
-            if self.result is None:
-                self._restore_modes()
             parts.extend(self._raw_note())
             self.message = "; ".join(parts) or "stopped"
             global _SESSION
@@ -469,8 +468,8 @@ class LiveSession:
         return self.result
 
     def _restore_modes(self):
-        """No Action written: the bones get their rotation modes back (Start set quaternions), so an Euler rig's
-        own Action (a BVH import's) plays as before."""
+        """The take ends: the bones get their rotation modes back (Start set quaternions; the take is keyed in
+        each bone's own mode), so an Euler rig's own Action (a BVH import's) plays as before, the pose kept."""
         try:
             bones = self._target().pose.bones
             for n, mode in self._modes.items():

@@ -3,8 +3,8 @@
 Reads the armature's rest pose (``bone.matrix_local``, ``head_local``,
 ``tail_local``), lets :mod:`core.retarget` do the maths, and writes every
 key in bulk through :mod:`.bake` (``ActionChannels`` + ``write_keys``): one
-quaternion per mapped bone per frame plus the root bone's location, as plain
-keyframes (no constraints are added).
+rotation per mapped bone per frame (in the bone's own rotation mode) plus the
+root bone's location, as plain keyframes (no constraints are added).
 
 On a generated Rigify rig (DEF-/ORG- bones driven by constraints) the keys go on the FK controls instead
 (:func:`bake_rigify_controls`), solved on a stripped copy of the rig that evaluates in a fraction of the
@@ -30,7 +30,8 @@ import numpy as np
 from ..core.errors import KinectSynthError
 from ..core.retarget import (CORE_JOINTS, ROOT_MOTION_MODES, TargetSkeleton, detect_bone_map, load_bone_map,
                              retarget)
-from .bake import ActionChannels, BakeResult, nla_tweak_mode, rest_curves, unkeyed_ancestors, write_keys
+from .bake import (ActionChannels, BakeResult, nla_tweak_mode, offset_curves, rest_curves, rotation_curves,
+                   unkeyed_ancestors, write_keys)
 from .convert import _escape
 
 
@@ -185,27 +186,20 @@ def bake_retargeted(obj, motion, action_name: str | None = None, bone_map=None, 
     bm, mapping, target, mode, root_bone = plan.bone_map, plan.mapping, plan.target, plan.root_motion, plan.root_bone
     res = retarget(motion, target, mapping, root_motion=mode, root_bone=root_bone,
                    copies=bm.resolve_copies(target.names))
-    for name in res.bone_names:
-        obj.pose.bones[name].rotation_mode = "QUATERNION"
+    pb = obj.pose.bones
     curves = []
-    for k, name in enumerate(res.bone_names):
-        path = f'pose.bones["{_escape(name)}"].rotation_quaternion'
-        for i in range(4):
-            curves.append((path, i, name, res.quats[:, k, i]))
+    for k, name in enumerate(res.bone_names):  # in each bone's own rotation mode
+        curves += rotation_curves(pb[name], res.quats[:, k])
     for bone, loc in res.locations.items():
         path = f'pose.bones["{_escape(bone)}"].location'
         for i in range(3):
             curves.append((path, i, bone, loc[:, i]))
     if res.motion_bone is None and root_bone is not None and root_bone not in res.bone_names:
         # no root motion: key the ground-level root at rest, so it stays put whatever was on it before
-        obj.pose.bones[root_bone].rotation_mode = "QUATERNION"
-        rest = np.zeros(len(motion))
-        for what, values in (("rotation_quaternion", (1.0, 0.0, 0.0, 0.0)), ("location", (0.0, 0.0, 0.0))):
-            path = f'pose.bones["{_escape(root_bone)}"].{what}'
-            for i, v in enumerate(values):
-                curves.append((path, i, root_bone, rest + v))
+        curves += rest_curves(pb, [root_bone], len(motion))
     keyed = set(res.bone_names) | set(res.locations) | ({root_bone} if root_bone else set())
-    curves += rest_curves(obj.pose.bones, unkeyed_ancestors(obj, keyed), len(motion))
+    curves += rest_curves(pb, unkeyed_ancestors(obj, keyed), len(motion))
+    curves += offset_curves(pb, sorted(keyed), curves, len(motion))
     frames = frame_start + np.arange(len(motion), dtype=np.float64)
     import bpy
 
@@ -273,27 +267,29 @@ def bake_take_steps(obj, motion, action_name: str, frame_start: int = 1, fps: fl
     are written in bulk and take no steps.  Every take is solved before any Action is made, so closing the
     generator early (or an error) leaves no Action and the armature as it was.  Returns the BakeResults."""
     from .bake import bake_motion
+    from .rig import out_of_edit_mode
 
-    plan = take_target(obj, bone_map, root_motion, onto)
-    takes = [(action_name, motion)]
-    if foot_lock:
-        takes.append((action_name + "_footlock", foot_locked(obj, motion, plan)))
-    writes = []
-    for k, (name, m) in enumerate(takes):
-        if plan is None:
-            writes.append(lambda name=name, m=m: bake_motion(obj, m, name, frame_start, fps=fps,
-                                                             world_space=world_space))
-        elif plan.onto == "controls":
-            label = "the foot-locked take: " if k else ""
-            write = yield from _relay(
-                _rigify_solve_steps(obj, m, name, frame_start, fps, None, True, plan.root_motion, True),
-                lambda p, k=k, label=label: ((k + p[0]) / len(takes), label + p[1]))
-            writes.append(write)
-        else:
-            writes.append(lambda name=name, m=m: bake_retargeted(
-                obj, m, name, bone_map=None if bone_map == "AUTO" else bone_map, frame_start=frame_start, fps=fps,
-                root_motion=root_motion, onto=onto))
-    return [write() for write in writes]
+    with out_of_edit_mode(obj):  # an armature in Edit Mode: its edits in its bones, its pose evaluated
+        plan = take_target(obj, bone_map, root_motion, onto)
+        takes = [(action_name, motion)]
+        if foot_lock:
+            takes.append((action_name + "_footlock", foot_locked(obj, motion, plan)))
+        writes = []
+        for k, (name, m) in enumerate(takes):
+            if plan is None:
+                writes.append(lambda name=name, m=m: bake_motion(obj, m, name, frame_start, fps=fps,
+                                                                 world_space=world_space))
+            elif plan.onto == "controls":
+                label = "the foot-locked take: " if k else ""
+                write = yield from _relay(
+                    _rigify_solve_steps(obj, m, name, frame_start, fps, None, True, plan.root_motion, True),
+                    lambda p, k=k, label=label: ((k + p[0]) / len(takes), label + p[1]))
+                writes.append(write)
+            else:
+                writes.append(lambda name=name, m=m: bake_retargeted(
+                    obj, m, name, bone_map=None if bone_map == "AUTO" else bone_map, frame_start=frame_start,
+                    fps=fps, root_motion=root_motion, onto=onto))
+        return [write() for write in writes]
 
 
 # --- generated Rigify rigs: bake onto the FK controls ---------------------------------------------------------------
@@ -772,6 +768,36 @@ def _pose_controls(obj, quats, locs, t):
 _CHANNELS = ("rotation_quaternion", "rotation_euler", "rotation_axis_angle", "location", "scale")
 
 
+def _show_for_solve(obj, scene, view_layer):
+    """The rig evaluated in ``view_layer``, in its pose, while its controls are solved: disabled in viewports, or
+    only in collections disabled or excluded there, it is not (the solve read a pose that did not follow it: toes
+    turned about, solved on the real rig at three times the cost), and in Rest Position its pose is not (the keys
+    metres off).  It is enabled, in Pose Position and, where its collections keep it out, linked into the scene's
+    own collection meanwhile; returns the function that puts it back as it was."""
+    hidden, position = obj.hide_viewport, obj.data.pose_position
+    if position != "POSE":
+        try:
+            obj.data.pose_position = "POSE"
+        except (AttributeError, RuntimeError, TypeError):  # linked armature data
+            raise KinectSynthError(f"{obj.name!r} is in Rest Position: set its armature to Pose Position for the "
+                                   f"bake") from None
+    if hidden:
+        obj.hide_viewport = False
+    linked = not obj.visible_get(view_layer=view_layer) and not obj.hide_get(view_layer=view_layer)
+    if linked:
+        scene.collection.objects.link(obj)
+
+    def unshow():
+        if linked:
+            scene.collection.objects.unlink(obj)
+        if hidden:
+            obj.hide_viewport = True
+        if position != "POSE":
+            obj.data.pose_position = position
+
+    return unshow
+
+
 def _pose_channels(b):
     """A pose bone's rotation mode and raw channel values (restored exactly by :func:`_set_pose_channels`)."""
     return b.rotation_mode, [tuple(getattr(b, c)) for c in _CHANNELS]
@@ -932,17 +958,19 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
         at_rest.append(RIGIFY_ROOT)
     reset = controls + finger_controls + list(fixed) + at_rest
     saved_action = obj.animation_data.action if obj.animation_data else None
-    if obj.animation_data:
+    saved_nla = obj.animation_data.use_nla if obj.animation_data else None
+    if obj.animation_data:  # the solve poses the rig itself: no Action, and no NLA strip (a take pushed down)
         obj.animation_data.action = None
-    saved = {n: pb[n].matrix_basis.copy() for n in reset}
+        obj.animation_data.use_nla = False
     saved_switch = {n: pb[n]["IK_FK"] for n in RIGIFY_SWITCHES}
-    saved_channels = {n: _pose_channels(pb[n]) for n in reset}  # exactly, for a solve that does not finish
+    saved_channels = {n: _pose_channels(pb[n]) for n in reset}  # restored exactly, rotation modes included
     saved_slot = getattr(obj.animation_data, "action_slot", None) if saved_action is not None else None
     vl = bpy.context.view_layer
     rig_proxy = None
     solved_on, mismatch, proxy_error, proxy_bones = "rig", None, None, None
-    done = False
+    unshow = None
     try:
+        unshow = _show_for_solve(obj, bpy.context.scene, vl)
         for n in controls + finger_controls + list(fixed) + list(RIGIFY_AT_REST):
             pb[n].rotation_mode = "QUATERNION"
         for n in reset:
@@ -1010,24 +1038,23 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
                         e = (float(np.linalg.norm(D[:3, 3] - M[:3, 3])), float(ang), float(aim))
                         finger_err[o] = tuple(max(a, b) for a, b in zip(finger_err.get(o, (0, 0, 0)), e))
                 yield 0.95 + 0.05 * (k + 1) / len(check), "checking the fingers on the rig"
-        done = True
     finally:
         try:
             if rig_proxy is not None:
                 rig_proxy.remove()
-            if done:  # the controls keep the quaternion rotation mode their keys are in
-                for n, m in saved.items():
-                    pb[n].matrix_basis = m
-            else:  # cancelled or failed: every channel as it was, rotation modes included
-                for n, channels in saved_channels.items():
-                    _set_pose_channels(pb[n], channels)
+            for n, channels in saved_channels.items():  # the keys go in each control's own rotation mode
+                _set_pose_channels(pb[n], channels)
             for n, v in saved_switch.items():
                 pb[n]["IK_FK"] = v
+            if saved_nla is not None:
+                obj.animation_data.use_nla = saved_nla
             if saved_action is not None:
                 ad = obj.animation_data
                 ad.action = saved_action
                 if saved_slot is not None and ad.action_slot != saved_slot:
                     ad.action_slot = saved_slot
+            if unshow is not None:
+                unshow()
             obj.update_tag()
         except ReferenceError:  # another file was loaded under a cancelled panel bake: nothing left to restore
             pass
@@ -1046,15 +1073,13 @@ def _rigify_solve_steps(obj, motion, action_name, frame_start, fps, report, prox
         curves = []
         all_quats = {**quats, **finger_q}
         for c in controls + finger_controls + list(fixed):
-            q = continuous_quats(all_quats[c])
-            path = f'pose.bones["{_escape(c)}"].rotation_quaternion'
-            for i in range(4):
-                curves.append((path, i, c, q[:, i]))
+            curves += rotation_curves(pb[c], continuous_quats(all_quats[c]))
         for c, v in locs.items():
             path = f'pose.bones["{_escape(c)}"].location'
             for i in range(3):
                 curves.append((path, i, c, v[:, i]))
         curves += rest_curves(pb, at_rest, T)
+        curves += offset_curves(pb, controls + finger_controls + list(fixed), curves, T)
         for n in RIGIFY_SWITCHES:
             curves.append((f'pose.bones["{_escape(n)}"]["IK_FK"]', 0, n, np.ones(T)))
         frames = frame_start + np.arange(T, dtype=np.float64)
