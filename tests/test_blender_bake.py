@@ -569,19 +569,25 @@ def test_bake_onto_a_rig_in_edit_mode_keys_its_edited_bones(addon):
     assert "KeyError" not in str(err.value) and "lhumerus" in str(err.value), err.value
 
 
+def _rig_with_a_clip(bpy, frames=20):
+    """The sample rig added, the CMU walk 35_01's first ``frames`` frames as its Bake source (clip mode, the scene
+    at 30 fps): (the clip's path, the scene, the rig)."""
+    path = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0
+    bpy.ops.ksynth.add_rig()
+    s = scene.kinect_synth
+    s.source_path, s.clip_mode, s.frame_end = str(path), "clip", frames
+    return path, scene, s.target
+
+
 def test_bake_says_which_constraints_and_drivers_override_its_keys(addon, capfd):
     """Blender applies a bone's constraints (an IK) and drivers after the Action: the baked bones do not follow
     the take (here the left arm 1 m off) and nothing said so. The report names them; muted ones are not named."""
     bpy = addon
     from kinect_synth_addon.core.skeleton import default_skeleton
 
-    path = require_data("mocap", "cmu", "asfamc", "35_01.amc")
-    scene = bpy.context.scene
-    scene.render.fps, scene.render.fps_base = 30, 1.0
-    bpy.ops.ksynth.add_rig()
-    s = scene.kinect_synth
-    rig = s.target
-    s.source_path, s.clip_mode, s.frame_end = str(path), "clip", 20
+    path, scene, rig = _rig_with_a_clip(bpy)
     goal = bpy.data.objects.new("hand_goal", None)
     scene.collection.objects.link(goal)
     goal.location = (0.5, -0.5, 1.0)
@@ -614,13 +620,7 @@ def test_a_bone_moved_or_scaled_before_the_bake_is_keyed_at_rest(addon):
     bpy = addon
     from kinect_synth_addon.core.skeleton import default_skeleton
 
-    path = require_data("mocap", "cmu", "asfamc", "35_01.amc")
-    scene = bpy.context.scene
-    scene.render.fps, scene.render.fps_base = 30, 1.0
-    bpy.ops.ksynth.add_rig()
-    s = scene.kinect_synth
-    rig = s.target
-    s.source_path, s.clip_mode, s.frame_end = str(path), "clip", 20
+    path, scene, rig = _rig_with_a_clip(bpy)
     pb = rig.pose.bones
     pb["lclavicle"].location = (0.1, 0.0, 0.0)
     pb["lclavicle"].keyframe_insert("location", frame=1)
