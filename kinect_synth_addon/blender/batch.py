@@ -12,14 +12,17 @@ folder of them (subfolders too); a mocap clip (.bvh/.amc) stands in for a
 performer (its control points by FK, ``--noise-cm`` adds sensor-like jitter) or, with
 ``--mode clip``, is baked as it is.  Recordings are synthesized over the
 motion database (``--db`` sources, default the data folder's CMU + HDM05
-clips; cached) and each becomes one Action (fake user, 119 F-curves: the 29
-joints' quaternions and the root location) on the rig: the sample rig unless
+clips; cached) and each becomes one Action (fake user; the 29 joints' rotations,
+each in its bone's own rotation mode, and the root location: 119 F-curves on
+the sample rig) on the rig: the sample rig unless
 ``--rig`` names a .blend holding an armature with the engine's joint names.
 
 A bad input is reported by name and the others are still processed; the
 .blend is saved with every good take, also when Ctrl-C or SIGTERM stops the
-batch.  Exit code: 0 all good, 1 some input failed (or nothing to save), 2 bad
-arguments, 128 + the signal (130 Ctrl-C, 143 SIGTERM) when one stopped it.
+batch.  Exit code: 0 all good; 1 some input failed, nothing to save, the output
+could not be saved, or a check before any work failed (--db, --db-cache, the
+output, the rig or character); 2 a usage error (argparse); 128 + the signal
+(130 Ctrl-C, 143 SIGTERM) when one stopped it.
 """
 
 from __future__ import annotations
