@@ -736,6 +736,42 @@ def test_take_files_are_never_overwritten(addon, tmp_path, monkeypatch):
     assert bpy.data.actions[second.result.action.name]["kinect_synth_recording"] == str(second.raw_path)
 
 
+def test_a_recordings_folder_that_cannot_be_written_is_said_at_start(addon, tmp_path, monkeypatch):
+    """The take file's folder unwritable (here a file where the folder should be): Start says so at once, as a
+    warning (the take is still kept as its Action), where before the user learnt it only from the message at
+    Stop; the take is written and its message says the sensor frames were not saved, and why."""
+    from kinect_synth_addon.blender import live, operators, pipeline
+    from kinect_synth_addon.sources.recordings import load_recording
+    from kinect_synth_addon.sources.nite import NITE_LIB
+    from modal_ops import ModalStandIn
+
+    bpy = addon
+    monkeypatch.setenv("KINECT_SYNTH_CACHE", str(tmp_path / "cache"))
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache" / "recordings").write_text("not a folder")
+    (tmp_path / "nite").mkdir()
+    (tmp_path / "nite" / NITE_LIB).touch()
+    monkeypatch.setenv("NITE2_REDIST64", str(tmp_path / "nite"))
+    s = bpy.context.scene.kinect_synth
+    s.source_kind, s.record, s.action_name = "SENSOR", True, "shot"
+    made = operators.KSYNTH_OT_live_start._session(None, bpy.context)
+    assert made.raw_error == f"the Recordings Folder {tmp_path / 'cache' / 'recordings'}: a file, not a folder"
+    op = ModalStandIn(operators.KSYNTH_OT_live_start, bpy)
+    op._started(made)
+    assert op.reports == [({"WARNING"}, f"sensor frames will not be saved: {made.raw_error}; the take is kept as "
+                                        f"its Action only")]
+    seq = load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt"))
+    db = pipeline.load_database([require_data("mocap", "cmu", "asfamc")], tmp_path / "db")
+    session = live.LiveSession(FakeSensor(seq.__class__(seq.timestamps[:30], seq.positions[:30], seq.confidence[:30],
+                                                        seq.joint_names, seq.source, seq.fps), fps=30.0, speed=4.0),
+                               pipeline.make_synthesizer(db, "six", "nn").step, made.target_name,
+                               action_name="shot", raw_path=made.raw_path)
+    live.begin(session, use_timer=True)
+    _drive(session)
+    assert session.error is None and session.result is not None and session.raw_frames == 0
+    assert f"sensor frames not saved: {made.raw_error}" in session.message
+
+
 def test_the_status_line_says_when_the_sensor_sends_nothing(bpy, engine):
     """The status line's figures are measured now: a sensor that sends nothing for a while (the performer out
     of view, a loose cable) shows as such, not as the frame rate of a second ago; frames back, the rate is

@@ -92,6 +92,12 @@ class LiveSession:
         self.raw_path = Path(raw_path) if raw_path is not None and record else None  # the sensor frames' file
         self.raw_frames = 0
         self.raw_error: str | None = None
+        if self.raw_path is not None:  # a folder that cannot be written is said at Start, not only at Stop
+            from ..core.cli import output_problem
+
+            problem = output_problem(self.raw_path.parent, folder=True)
+            if problem:
+                self.raw_error = f"the Recordings Folder {self.raw_path.parent}: {problem}"
         self._raw = None  # its SkeletonWriter, opened on the first frame (the frame's joints), worker thread only
 
         obj = self._target()

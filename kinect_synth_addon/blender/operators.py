@@ -658,9 +658,15 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
                                 frame_start=s.frame_start, world_space=s.world_space, scene=context.scene,
                                 raw_path=raw, prepare=prepare)
 
+    def _started(self, session):
+        """Start's report: a take file that cannot be written is said now (the take is kept as its Action)."""
+        if session.raw_error:
+            self.report({"WARNING"}, f"sensor frames will not be saved: {session.raw_error}; the take is kept "
+                                     f"as its Action only")
+
     def execute(self, context):  # no window: drive the consumer from bpy.app.timers
         try:
-            live.begin(self._session(context), use_timer=True)
+            self._started(live.begin(self._session(context), use_timer=True))
         except Exception as e:
             return _fail(self, e)
         return {"FINISHED"}
@@ -669,7 +675,7 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         if context.window is None:
             return self.execute(context)
         try:
-            live.begin(self._session(context), use_timer=False)
+            self._started(live.begin(self._session(context), use_timer=False))
         except Exception as e:
             return _fail(self, e)
         wm = context.window_manager
