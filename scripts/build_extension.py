@@ -15,8 +15,10 @@ Steps:
    (``kinect_synth_addon/`` becomes the zip's root, so ``__init__.py`` sits beside the
    manifest) and the wheels;
 3. run Blender's own ``blender_ext.py build`` (from the ``bpy`` module, or
-   ``--blender BINARY`` to use ``blender --command extension``), then
-   ``blender_ext.py validate`` on every zip.
+   ``--blender BINARY`` to use ``blender --command extension``; ``--split-platforms``
+   unless ``--universal``), then ``blender_ext.py validate`` on every zip;
+4. check every zip's wheels against its platforms (``check_zip``): Blender's validate
+   reads the manifest only, it does not look at the wheels a zip holds.
 
 Prints one line per produced zip; exit code 1 with a message on failure.
 """
@@ -28,6 +30,7 @@ import re
 import shutil
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -154,9 +157,58 @@ def build(platforms=PLATFORMS, output_dir: Path = ROOT / "dist", universal: bool
     missing = [z.name for z in zips if not z.is_file()]
     if missing:
         raise BuildError(f"blender_ext build did not produce {', '.join(missing)} in {output_dir}")
-    for z in zips:
+    for z, p in zip(zips, [platforms] if universal else [[p] for p in platforms]):
         _run(tool + ["validate", z], f"blender_ext validate {z.name}")
+        check_zip(z, p)
     return zips
+
+
+def wheel_platforms(wheel_name: str) -> set[str]:
+    """The Blender platforms a wheel file name's platform tag is for (every one for ``any``; none for an
+    architecture Blender has no platform for, such as ``win32``)."""
+    out = set()
+    for tag in wheel_name[:-len(".whl")].split("-")[-1].split("."):
+        if tag == "any":
+            return set(PLATFORMS)
+        system = ("windows" if tag.startswith("win") else "macos" if tag.startswith("macosx")
+                  else "linux" if tag.startswith(("manylinux", "musllinux", "linux")) else tag)
+        for arch, suffixes in (("x64", ("_x86_64", "_amd64", "_universal2")),
+                               ("arm64", ("_arm64", "_aarch64", "_universal2"))):
+            if tag.endswith(suffixes):
+                out.add(f"{system}-{arch}")
+    return out
+
+
+def zip_manifest(zip_path: Path) -> dict:
+    """A zip's manifest as Blender reads it: ``[build.generated]`` (``--split-platforms``) replaces
+    ``platforms`` and ``wheels``."""
+    import tomllib
+
+    m = tomllib.loads(zipfile.ZipFile(zip_path).read("blender_manifest.toml").decode("utf-8"))
+    m.update(m.get("build", {}).get("generated", {}))
+    return m
+
+
+def check_zip(zip_path: Path, platforms) -> None:
+    """Raise BuildError unless the zip is for exactly ``platforms`` and holds the wheels it lists, each for one
+    of them, with one CPython 3.11 scipy wheel for every platform."""
+    platforms = sorted(platforms)
+    m = zip_manifest(zip_path)
+    name = Path(zip_path).name
+    if sorted(m.get("platforms", [])) != platforms:
+        raise BuildError(f"{name}: for {m.get('platforms')}, not {platforms}")
+    held = sorted(n[len("wheels/"):] for n in zipfile.ZipFile(zip_path).namelist()
+                  if n.startswith("wheels/") and n.endswith(".whl"))
+    listed = sorted(w.rpartition("/")[2] for w in m.get("wheels", []))
+    if held != listed:
+        raise BuildError(f"{name}: holds the wheels {held}, its manifest lists {listed}")
+    for w in held:
+        if not wheel_platforms(w) & set(platforms):
+            raise BuildError(f"{name}: {w} is for {sorted(wheel_platforms(w))}, not for {platforms}")
+    for p in platforms:
+        scipy = [w for w in held if w.startswith("scipy-") and "-cp311-cp311-" in w and p in wheel_platforms(w)]
+        if len(scipy) != 1:
+            raise BuildError(f"{name}: {len(scipy)} CPython 3.11 scipy wheels for {p} ({scipy}), not one")
 
 
 def main(argv=None) -> int:

@@ -36,16 +36,47 @@ def _blender_ext():
     return sorted(origin.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))[-1]
 
 
+def _manifest():
+    import tomllib
+
+    return tomllib.loads((ROOT / "blender_manifest.toml").read_text())
+
+
+def _zip_manifest(zip_path):
+    """The manifest in a zip, with the [build.generated] table --split-platforms adds (what Blender reads)."""
+    import tomllib
+
+    m = tomllib.loads(zipfile.ZipFile(zip_path).read("blender_manifest.toml").decode())
+    m.update(m.get("build", {}).get("generated", {}))
+    return m
+
+
+def _build_extension_module():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import build_extension
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    return build_extension
+
+
 @pytest.fixture(scope="module")
-def built_zip(tmp_path_factory):
+def platform_zips(tmp_path_factory):
+    """Every platform's zip, as the README's build command makes them (the wheels kept in ./wheels)."""
     _need_bpy()
     out = tmp_path_factory.mktemp("dist")
-    r = subprocess.run([sys.executable, str(BUILD), "--platform", host_platform(), "--output-dir", str(out)],
-                       capture_output=True, text=True, cwd=ROOT)
+    r = subprocess.run([sys.executable, str(BUILD), "--output-dir", str(out)], capture_output=True, text=True,
+                       cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
-    zips = sorted(out.glob("kinect_synth-*.zip"))
-    assert len(zips) == 1, zips
-    return zips[0]
+    m = _manifest()
+    zips = {p: out / f"{m['id']}-{m['version']}-{p.replace('-', '_')}.zip" for p in m["platforms"]}
+    assert sorted(out.glob("kinect_synth-*.zip")) == sorted(zips.values())
+    return zips
+
+
+@pytest.fixture(scope="module")
+def built_zip(platform_zips):
+    return platform_zips[host_platform()]
 
 
 def test_zip_layout_and_validation(built_zip):
@@ -58,9 +89,7 @@ def test_zip_layout_and_validation(built_zip):
     assert "wheels/openni-2.3.0-py3-none-any.whl" in wheels
     assert not any("numpy" in n for n in wheels)  # Blender ships numpy
     assert not any("__pycache__" in n or n.endswith(".pyc") or n.startswith("tests/") for n in names)
-    import tomllib
-
-    m = tomllib.loads(zipfile.ZipFile(built_zip).read("blender_manifest.toml").decode())
+    m = _zip_manifest(built_zip)
     assert m["id"] == "kinect_synth" and m["type"] == "add-on" and m["blender_version_min"] == "4.2.0"
     assert m["license"] == ["SPDX:GPL-3.0-or-later"]
     assert set(m["permissions"]) == {"files", "camera"}  # live capture reads a depth sensor
@@ -69,6 +98,68 @@ def test_zip_layout_and_validation(built_zip):
     # Blender's validator, run again on the zip as it will be distributed
     r = subprocess.run([sys.executable, str(_blender_ext()), "validate", str(built_zip)], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+# the scipy wheel's platform tag each Blender platform needs (CPython 3.11)
+PLATFORM_TAGS = {
+    "linux-x64": r"manylinux[_0-9]*_x86_64(\.manylinux[_0-9]*_x86_64)*",
+    "windows-x64": r"win_amd64",
+    "macos-arm64": r"macosx_\d+_\d+_arm64",
+    "macos-x64": r"macosx_\d+_\d+_x86_64",
+}
+
+
+def test_every_platforms_zip_holds_its_own_wheels(platform_zips):
+    """One zip per platform the manifest claims, each with the pure-Python openni wheel and the scipy wheel of its
+    own platform only, listed in its manifest as the only platform, and Blender's validator passes it."""
+    import re
+
+    assert sorted(platform_zips) == sorted(PLATFORM_TAGS)
+    claimed = {w.rpartition("/")[2] for w in _manifest()["wheels"]}
+    bundled = set()
+    for plat, z in platform_zips.items():
+        wheels = sorted(n[len("wheels/"):] for n in zipfile.ZipFile(z).namelist() if n.startswith("wheels/"))
+        assert len(wheels) == 2 and wheels[0] == "openni-2.3.0-py3-none-any.whl", (plat, wheels)
+        assert re.fullmatch(rf"scipy-1\.13\.1-cp311-cp311-{PLATFORM_TAGS[plat]}\.whl", wheels[1]), (plat, wheels)
+        m = _zip_manifest(z)
+        assert m["platforms"] == [plat], (plat, m["platforms"])
+        assert sorted(m["wheels"]) == ["./wheels/" + w for w in wheels], (plat, m["wheels"])
+        bundled.update(wheels)
+        r = subprocess.run([sys.executable, str(_blender_ext()), "validate", str(z)], capture_output=True, text=True)
+        assert r.returncode == 0, plat + ": " + r.stdout + r.stderr
+    assert bundled == claimed  # every wheel the manifest lists is in one zip or another
+
+
+def _fake_zip(path, platforms, listed, held):
+    text = (ROOT / "blender_manifest.toml").read_text()
+    text += (f"\n[build.generated]\nplatforms = {json.dumps(platforms)}\n"
+             f"wheels = {json.dumps(['./wheels/' + w for w in listed])}\n")
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("blender_manifest.toml", text)
+        zf.writestr("__init__.py", "")
+        for w in held:
+            zf.writestr("wheels/" + w, b"")
+    return path
+
+
+def test_a_zip_with_the_wrong_wheels_is_refused(tmp_path):
+    """Blender's validator reads the manifest only: the build checks each zip's wheels against its platform."""
+    be = _build_extension_module()
+    oni, lin, win = ("openni-2.3.0-py3-none-any.whl", be.SCIPY_WHEELS["linux-x64"][1],
+                     be.SCIPY_WHEELS["windows-x64"][1])
+    be.check_zip(_fake_zip(tmp_path / "ok.zip", ["linux-x64"], [oni, lin], [oni, lin]), ["linux-x64"])
+    be.check_zip(_fake_zip(tmp_path / "all.zip", sorted(be.PLATFORMS), [oni] + [n for _, n in be.SCIPY_WHEELS.values()],
+                           [oni] + [n for _, n in be.SCIPY_WHEELS.values()]), be.PLATFORMS)  # --universal
+    for what, platforms, listed, held in (
+            ("another platform's wheel", ["linux-x64"], [oni, win], [oni, win]),
+            ("a wheel too many", ["linux-x64"], [oni, lin, win], [oni, lin, win]),
+            ("no scipy", ["linux-x64"], [oni], [oni]),
+            ("a listed wheel missing", ["linux-x64"], [oni, lin], [oni]),
+            ("a wheel not listed", ["linux-x64"], [oni], [oni, lin]),
+            ("for another platform", ["windows-x64"], [oni, win], [oni, win])):
+        with pytest.raises(be.BuildError):
+            be.check_zip(_fake_zip(tmp_path / "bad.zip", platforms, listed, held), ["linux-x64"])
+            pytest.fail(what)
 
 
 def test_broken_manifest_is_refused(tmp_path):
