@@ -41,7 +41,8 @@ SCIPY = "scipy==1.13.1"
 OPENNI = "openni==2.3.0"
 OPENNI_WHEEL = "openni-2.3.0-py3-none-any.whl"
 
-# Blender platform -> (pip --platform tag, wheel file name pip produces)
+# Blender platform -> (pip --platform tag, wheel file name pip produces).  No scipy release for CPython 3.11
+# has an arm64 wheel older than macOS 12 (pip finds none for macosx_11_0_arm64): the README says so.
 SCIPY_WHEELS = {
     "linux-x64": ("manylinux_2_17_x86_64", "scipy-1.13.1-cp311-cp311-manylinux_2_17_x86_64.manylinux2014_x86_64.whl"),
     "windows-x64": ("win_amd64", "scipy-1.13.1-cp311-cp311-win_amd64.whl"),

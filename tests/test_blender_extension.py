@@ -162,6 +162,32 @@ def test_a_zip_with_the_wrong_wheels_is_refused(tmp_path):
             pytest.fail(what)
 
 
+BLENDER_MIN_MACOS = (11, 2)  # Blender 4.2's, on Intel and on Apple Silicon
+
+
+def test_a_newer_macos_a_wheel_needs_is_said():
+    """A macOS wheel's tag names the oldest macOS it runs on.  Where that is newer than the macOS the oldest
+    Blender the manifest claims runs on, the README and the manifest's comments say so."""
+    import re
+
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    comments = " ".join(ln.lstrip("#").strip() for ln in (ROOT / "blender_manifest.toml").read_text().splitlines()
+                        if ln.startswith("#"))
+    assert _manifest()["blender_version_min"] == "4.2.0"
+    seen = set()
+    for w in _manifest()["wheels"]:
+        m = re.search(r"macosx_(\d+)_(\d+)_(arm64|x86_64)", w)
+        if m is None:
+            continue
+        need, mac = (int(m[1]), int(m[2])), "Apple Silicon" if m[3] == "arm64" else "Intel Macs"
+        seen.add(mac)
+        if need > BLENDER_MIN_MACOS:
+            said = f"needs macOS {need[0]}{'' if need[1] == 0 else f'.{need[1]}'} or later on {mac}"
+            assert said in readme, (w, said)
+            assert said in comments, (w, said)
+    assert seen == {"Apple Silicon", "Intel Macs"}
+
+
 def test_broken_manifest_is_refused(tmp_path):
     _need_bpy()
     src = tmp_path / "ext"
