@@ -8,8 +8,11 @@ Steps:
 1. fetch the wheels the extension bundles into ./wheels (git-ignored; kept between runs):
    scipy 1.13.1 for CPython 3.11 per platform, straight from the package index
    (``pip download --only-binary=:all:``), and the OpenNI2 bindings ``openni`` 2.3.0,
-   which the index only has as a pure-Python source release, built into a
-   ``py3-none-any`` wheel with ``pip wheel``.  numpy is not bundled: Blender ships it.
+   built from the index's pure-Python source release into a ``py3-none-any`` wheel with
+   ``pip wheel``: the index's only wheel of it is tagged ``py2-none-any``, which Blender
+   does not install on Python 3.  That wheel is downloaded too, to check that the built
+   one holds the very same package files (``check_same_code``).  numpy is not bundled:
+   Blender ships it.
 2. stage the extension in build/extension/: the manifest (its ``platforms`` and
    ``wheels`` narrowed to the platforms asked for), the add-on package
    (``kinect_synth_addon/`` becomes the zip's root, so ``__init__.py`` sits beside the
@@ -40,6 +43,7 @@ MANIFEST = ROOT / "blender_manifest.toml"
 SCIPY = "scipy==1.13.1"
 OPENNI = "openni==2.3.0"
 OPENNI_WHEEL = "openni-2.3.0-py3-none-any.whl"
+OPENNI_INDEX_WHEEL = "openni-2.3.0-py2-none-any.whl"  # the index's own build, only for the check
 
 # Blender platform -> (pip --platform tag, wheel file name pip produces).  No scipy release for CPython 3.11
 # has an arm64 wheel older than macOS 12 (pip finds none for macosx_11_0_arm64): the README says so.
@@ -85,8 +89,30 @@ def fetch_wheels(platforms, wheels_dir: Path, log=print) -> list[Path]:
              f"pip wheel {OPENNI}")
         if not path.is_file():
             raise BuildError(f"pip did not produce {path}")
+    index = wheels_dir / OPENNI_INDEX_WHEEL
+    if not index.is_file():
+        log(f"downloading the index's own {OPENNI} wheel (py2-none-any) to compare ...")
+        _run([sys.executable, "-m", "pip", "download", "--quiet", "--only-binary=:all:", "--no-deps",
+              "--python-version", "2.7", "--implementation", "py", OPENNI, "-d", wheels_dir],
+             f"pip download {OPENNI} (py2-none-any)")
+        if not index.is_file():
+            raise BuildError(f"pip did not produce {index}")
+    check_same_code(path, index)
     out.insert(0, path)
     return out
+
+
+def check_same_code(built: Path, index: Path) -> None:
+    """Raise BuildError unless the two wheels hold the same files with the same bytes, their ``.dist-info``
+    (the tag, the generator, the record) aside."""
+    def files(whl):
+        with zipfile.ZipFile(whl) as zf:
+            return {n: zf.read(n) for n in zf.namelist() if not n.endswith("/") and ".dist-info/" not in n}
+
+    a, b = files(built), files(index)
+    if a != b:
+        differ = sorted(n for n in set(a) | set(b) if a.get(n) != b.get(n))
+        raise BuildError(f"{built.name} is not the code of the index's {index.name}: {', '.join(differ)} differ")
 
 
 def _toml_list(values) -> str:

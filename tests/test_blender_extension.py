@@ -188,6 +188,26 @@ def test_a_newer_macos_a_wheel_needs_is_said():
     assert seen == {"Apple Silicon", "Intel Macs"}
 
 
+def test_the_openni_wheel_holds_the_index_releases_code(tmp_path):
+    """openni 2.3.0's only wheel on the index is tagged py2-none-any (Blender skips it on Python 3): the build
+    makes a py3 one from the release's source, and checks it holds the index wheel's files byte for byte."""
+    be = _build_extension_module()
+    be.fetch_wheels([], ROOT / "wheels", log=lambda msg: None)  # the openni wheels only (cached in ./wheels)
+    built, index = ROOT / "wheels" / be.OPENNI_WHEEL, ROOT / "wheels" / be.OPENNI_INDEX_WHEEL
+    tags = [zipfile.ZipFile(w).read("openni-2.3.0.dist-info/WHEEL").decode() for w in (built, index)]
+    assert "Tag: py3-none-any" in tags[0] and "Tag: py2-none-any" in tags[1], tags
+    be.check_same_code(built, index)
+    for name, change in (("changed.whl", lambda n, data: data + b"\n" if n.endswith("_openni2.py") else data),
+                         ("dropped.whl", lambda n, data: None if n.endswith("nite2.py") else data)):
+        with zipfile.ZipFile(built) as src, zipfile.ZipFile(tmp_path / name, "w") as dst:
+            for n in src.namelist():
+                data = change(n, src.read(n))
+                if data is not None:
+                    dst.writestr(n, data)
+        with pytest.raises(be.BuildError):
+            be.check_same_code(tmp_path / name, index)
+
+
 def test_broken_manifest_is_refused(tmp_path):
     _need_bpy()
     src = tmp_path / "ext"
