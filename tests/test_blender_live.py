@@ -1054,3 +1054,51 @@ def test_a_live_take_gives_the_bones_their_rotation_modes_back(bpy, engine):
     if bpy.app.version >= (4, 4, 0):
         obj.animation_data.action_slot = imported.slots[0]
     np.testing.assert_allclose(heads(), before, atol=1e-5)
+
+
+class ClockResettingSensor(FakeSensor):
+    """A sensor whose clock starts again from zero at frame ``reset_at`` (a device that reconnected mid-take)."""
+
+    def __init__(self, seq, reset_at, **kw):
+        super().__init__(seq, **kw)
+        self.reset_at = reset_at
+
+    def _read_latest(self):
+        f = super()._read_latest()
+        if f is not None and self.i > self.reset_at:
+            f.timestamp = (self.i - 1 - self.reset_at) / self.fps
+        return f
+
+
+def test_a_source_clock_that_goes_back_keeps_the_keys_in_order(bpy, engine, tmp_path):
+    """A sensor whose clock starts again mid-take (a device that reconnected) used to put its later frames among
+    the earlier ones' keys (the take sorted by time: two performances interleaved) and the take file dropped
+    them (it keeps increasing times only).  The take now goes on from its last frame, one frame period on: every
+    frame is keyed in order, the file has every frame, and the message warns, naming the frame and the key."""
+    from kinect_synth_addon.blender import live, pipeline
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    n, reset_at = 90, 60  # frames 61-90 come stamped 0, 1/30, ...: the clock went back 2 s
+    src = ClockResettingSensor(seq.__class__(seq.timestamps[:n], seq.positions[:n], seq.confidence[:n],
+                                             seq.joint_names, seq.source, seq.fps), reset_at, fps=30.0, speed=4.0)
+    raw = tmp_path / "reconnected.csv"
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj,
+                                          action_name="reconnected", raw_path=raw), use_timer=False)
+    seen, t_end = [], time.perf_counter() + 60.0
+    while not session.finished and time.perf_counter() < t_end:
+        session.tick()
+        seen.append(session.status())
+        time.sleep(1 / 120)
+    assert session.error is None and session.result is not None, session.message
+    assert any(st.endswith("; source clock went back at frame 61, take continued") for st in seen), seen[-3:]
+    ts = np.array([r.timestamp for r in session.recorded])
+    assert len(ts) == n and np.all(np.diff(ts) > 0)
+    np.testing.assert_allclose(ts, np.arange(n) / 30.0, atol=1e-9)  # one frame period on, then on its own clock
+    assert session.result.frame_end - session.result.frame_start == n - 1
+    assert ("warning: the source's clock went back 1.97 s at sensor frame 61 of the take (key 61)"
+            in session.message), session.message
+    assert live.report_level(session) == {"WARNING"}
+    kept = load_recording(raw)
+    assert len(kept) == n and np.all(np.diff(kept.timestamps) > 0)

@@ -11,7 +11,10 @@
 * then the worker polls ``source.read_new()`` (every frame since the last
   poll: one, or the second's worth that came while the worker calibrated the
   performer, caught up on when synthesis is fast enough, else only the newest
-  is synthesized), writes them all to the take file when there is one,
+  is synthesized), puts them on one increasing clock (a source whose clock
+  goes back mid-take, a device reconnected or a recording starting over,
+  continues one frame after the last: :meth:`LiveSession._on_one_clock`),
+  writes them all to the take file when there is one,
   runs the synthesizer's ``step`` on each new frame, puts the result in a
   one-slot mailbox (a newer pose replaces an older one that was never shown:
   stale frames are dropped, the viewport never lags behind) and, when
@@ -35,6 +38,7 @@ file replaces the scene.
 
 from __future__ import annotations
 
+import copy
 import threading
 import time
 from collections import deque
@@ -53,6 +57,7 @@ from .rig import bind_armature, object_at, prepare_pose_bones
 TIMER_INTERVAL = 1.0 / 120.0  # how often the consumer looks for a new pose
 RATE_WINDOW = 1.0  # the status line's fps: poses applied in the last second
 STALL_SECONDS = 1.0  # the worker read no frame for this long: the status line says the source sends nothing
+CLOCK_NOTE_SECONDS = 5.0  # the status line says the source's clock went back for this long after it did
 
 
 @dataclass
@@ -119,6 +124,7 @@ class LiveSession:
         self.applied = 0
         self.dropped = 0
         self.error: str | None = None
+        self.warnings: list[str] = []  # said in the message at Stop (the report is then a warning)
         self.source_done = False
         self.running = False
         self.preparing = False  # the worker is loading / opening, no frame read yet
@@ -135,6 +141,15 @@ class LiveSession:
         self._last_active: float | None = None  # when the worker last read a frame or ended a step
         self._stepping_since: float | None = None  # when the worker's step now running began
         self._last_tracked = 0
+        # the take's one clock (worker thread): source time + offset, increasing; each time the source's own clock
+        # went back: (sensor frame number in the take, seconds back, the take time it continued at)
+        self._clock_offset = 0.0
+        self._last_t: float | None = None
+        self._intervals: deque = deque(maxlen=30)
+        self.frames_read = 0
+        self.clock_jumps: list = []
+        self._clock_jump_seen: float | None = None  # perf_counter() of the last one (the status line's note)
+        self._key_of = None  # take time -> scene frame, once the take is baked
         self._thread: threading.Thread | None = None
         self._timer_registered = False
         self._last_redraw = 0.0
@@ -207,6 +222,7 @@ class LiveSession:
                     time.sleep(0.001)
                     continue
                 self._last_active = time.perf_counter()
+                frames = self._on_one_clock(frames)
                 for frame in frames:  # every sensor frame goes to the take file, even those not synthesized
                     self._write_raw(frame)
                 if len(frames) > 1 and not self._keeps_up(frames):
@@ -238,6 +254,45 @@ class LiveSession:
                 self.error = self.error or f"closing the source: {e}"
             self._close_raw()
             self.ready.set()
+
+    def _on_one_clock(self, frames) -> list:
+        """The frames on the take's one increasing clock (worker thread).  A source's clock that goes back or
+        stands still mid-take (a device that reconnected and counts from zero, a recording that starts over)
+        would put its frames among the earlier ones' keys, and the take file keeps only increasing times: such a
+        frame starts a new time base one frame period after the last frame (the recent frames' median interval),
+        the frames after it follow on from it, and the jump is noted (:attr:`clock_jumps`, said in the status
+        line and the message).  A frame whose time changes is a copy: the source's own is left as it is."""
+        out = []
+        for frame in frames:
+            self.frames_read += 1
+            own = float(frame.timestamp)
+            t = own + self._clock_offset
+            if self._last_t is not None and t <= self._last_t:
+                period = (float(np.median(self._intervals)) if self._intervals
+                          else 1.0 / (getattr(self.source, "fps", None) or 30.0))
+                self.clock_jumps.append((self.frames_read, self._last_t - t, self._last_t + period))
+                self._clock_jump_seen = time.perf_counter()
+                self._clock_offset += self._last_t + period - t
+                t = self._last_t + period
+            elif self._last_t is not None:
+                self._intervals.append(t - self._last_t)
+            if t != own:
+                frame = copy.copy(frame)
+                frame.timestamp = t
+            self._last_t = t
+            out.append(frame)
+        return out
+
+    def _clock_warning(self, key_of=None) -> str:
+        """What the source's clock did, for the message (``key_of(t)``: the scene frame of take time ``t``)."""
+        if not self.clock_jumps:
+            return ""
+        n, back, t = self.clock_jumps[0]
+        what = "stood still" if back < 1e-9 else f"went back {back:.2f} s"
+        at = f"sensor frame {n} of the take" + (f" (key {key_of(t)})" if key_of is not None else "")
+        more = f" ({len(self.clock_jumps) - 1} more time(s) after)" if len(self.clock_jumps) > 1 else ""
+        return (f"warning: the source's clock {what} at {at}{more} (a device reconnected, or a recording starting "
+                f"over): the take goes on from its last frame, no frame lost")
 
     def _keeps_up(self, frames) -> bool:
         """True when synthesis (its usual frame: the median, not a calibration's pause) takes under half the
@@ -391,7 +446,10 @@ class LiveSession:
         recent = [t for t in applied if now - t <= RATE_WINDOW]
         fps = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
         lat = float(np.mean(self._latency)) if self._latency else 0.0
-        return f"{fps:.0f} fps, latency {lat:.0f} ms, {self._last_tracked} joints{rec}"
+        note = ""
+        if self._clock_jump_seen is not None and now - self._clock_jump_seen < CLOCK_NOTE_SECONDS:
+            note = f"; source clock went back at frame {self.clock_jumps[-1][0]}, take continued"
+        return f"{fps:.0f} fps, latency {lat:.0f} ms, {self._last_tracked} joints{rec}{note}"
 
     def stats(self) -> dict:
         ms = np.array(self.main_ms) if self.main_ms else np.zeros(1)
@@ -461,6 +519,14 @@ class LiveSession:
             parts.append(f"{type(e).__name__}: {e}")
             self.error = self.error or parts[-1]
         finally:
+            if not self.preparing:
+                try:
+                    warning = self._clock_warning(self._key_of if self.result is not None else None)
+                except Exception as e:  # a message must never fail the stop
+                    warning = f"warning: the source's clock went back ({type(e).__name__}: {e})"
+                if warning:
+                    parts.append(warning)
+                    self.warnings.append(warning)
             parts.extend(self._raw_note())
             self.message = "; ".join(parts) or "stopped"
             global _SESSION
@@ -501,6 +567,7 @@ class LiveSession:
         scene = object_at(self.scene_pointer, bpy.data.scenes) if self.scene_pointer is not None else None
         scene = scene or bpy.context.scene  # renamed, it is found; removed, the take still gets the scene shown
         fps = self.fps or (scene.render.fps / scene.render.fps_base)
+        self._key_of = lambda t: self.frame_start + int(round((t - ts[0]) * fps))  # the scene frame of take time t
         root, rv = resample_timed(ts, root, rv, fps)
         return bake_poses(self._target(), root, rv, self.action_name, self.frame_start, binding=self.binding,
                           world_space=self.world_space, source=getattr(self.source, "name", "live"),
@@ -568,6 +635,14 @@ def push_undo(message: str) -> bool:
 _SESSION: LiveSession | None = None
 _LAST_MESSAGE = [""]
 ALREADY_RUNNING = "live capture is already running: stop it first"
+
+
+def report_level(session) -> set:
+    """The level of a take's closing report: an error, a warning (the take written, with something to know),
+    else info."""
+    if session is not None and session.error:
+        return {"ERROR"}
+    return {"WARNING"} if session is not None and session.warnings else {"INFO"}
 
 
 def current() -> LiveSession | None:

@@ -710,7 +710,7 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         if session is None or session.finished:
             self._end_modal(context)
             msg = (session.message if session is not None else live.last_message()) or "live capture stopped"
-            self.report({"ERROR"} if session is not None and session.error else {"INFO"}, msg)
+            self.report(live.report_level(session), msg)
             return {"FINISHED"}
         return {"PASS_THROUGH"}
 
@@ -739,7 +739,7 @@ class KSYNTH_OT_live_stop(bpy.types.Operator):
     def execute(self, context):
         session = live.current()
         session.stop()  # never raises: problems are in its message
-        self.report({"ERROR"} if session.error else {"INFO"}, session.message)
+        self.report(live.report_level(session), session.message)
         return {"FINISHED"}
 
 
