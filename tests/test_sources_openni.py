@@ -423,3 +423,77 @@ def test_nite_joints_to_kinect_v1():
     assert np.isnan(pos[i["WristLeft"]]).all()  # NiTE has no wrists
     mpos, _ = nite_to_kinect_v1(nite, conf, mirror=True)
     assert mpos[i["ShoulderLeft"]][0] == pytest.approx(-0.2)
+
+
+def _nite_user(uid, frame, dx, mirror=False):
+    """One user as the worker's NiTE tracker sends it: a real Kinect performer's joints (a UTKinect frame, its
+    torso put ``dx`` m sideways of the sensor's centre line) as NiTE's 15 joints in OpenNI world millimetres,
+    through nite_to_kinect_v1."""
+    from kinect_synth_addon.core.naming import KINECT_V1_JOINTS, NITE_JOINTS, NITE_TO_KINECT_V1
+
+    v1 = {n: k for k, n in enumerate(KINECT_V1_JOINTS)}
+    p = np.array([frame.positions[v1[NITE_TO_KINECT_V1[n]]] for n in NITE_JOINTS])
+    p = p + [dx - p[:, 0].mean(), 0.0, 0.0]
+    mm = np.stack([p[:, 0], p[:, 2], p[:, 1]], axis=1) * 1000.0  # Blender (x, depth, up) -> OpenNI (x, up, depth)
+    pos, conf = nite_to_kinect_v1(mm, np.ones(len(NITE_JOINTS)), mirror=mirror)
+    return uid, pos, conf
+
+
+def test_the_nite_user_followed_keeps_the_rig_until_lost_then_the_one_nearest_the_centre(tmp_path):
+    """A fake NiTE user stream (the worker's messages) through the source's frame parsing: the first frame's
+    user drives the rig; a second person walking in nearer the centre, and listed first, does not take it (it
+    did: the first user listed drove the rig); a moment out of sight (0.17 s) gives frames without a skeleton,
+    then the same user again; lost for good (over half a second), the user nearest the sensor's centre line
+    takes it, not the one listed first or seen longest, and keeps it when the other walks to the centre."""
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    seq = load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt"))
+    src = OpenNI2Source(uri="Dummy", nite=tmp_path)  # never opened: only its frame parsing is used
+
+    def users_at(k):
+        fr = seq.frame(k)
+        one, two, three = _nite_user(1, fr, 0.6), _nite_user(2, fr, 0.0 if k < 60 else 1.1), _nite_user(3, fr, -0.2)
+        if k < 10:
+            return [one]
+        if k < 40 or 45 <= k < 60:
+            return [two, one]  # NiTE lists the newcomer first
+        if k < 45:
+            return [two]  # the performer behind the newcomer for 5 frames
+        if k < 90:
+            return [two, three]  # the performer has left; a third person stands near the centre
+        return [_nite_user(2, fr, 0.0), three]  # the second walks to the very centre
+
+    followed = []
+    for k in range(120):
+        m = {"index": k, "timestamp": round(k * 1e6 / 30), "frame_id": k + 1, "depth": None,
+             "skeletons": users_at(k)}
+        f = src._make_frame(m)
+        assert f.users == m["skeletons"]
+        followed.append(f.user_id if f.confidence.any() else None)
+        if f.user_id:
+            chosen = next(u for u in m["skeletons"] if u[0] == f.user_id)
+            np.testing.assert_array_equal(f.positions, chosen[1])
+    assert followed[:40] == [1] * 40
+    assert followed[40:45] == [None] * 5 and followed[45:60] == [1] * 15
+    lost = 59 + 15  # half a second after the performer was last seen
+    assert followed[60:lost] == [None] * 14 and followed[lost:] == [3] * (120 - lost)
+    assert src.user_picker.switches == [(pytest.approx(lost / 30), 1, 3)]
+
+
+def test_the_nite_user_nearest_the_centre_line_is_picked_sideways_mirrored_or_not():
+    """The rule's distance is sideways only (the torso's height is left out) and the same mirrored; between two
+    as far sideways, the nearer one; a frame of users with nothing tracked picks nobody."""
+    from kinect_synth_addon.sources.nite import UserPicker
+    from kinect_synth_addon.sources.recordings import load_recording
+
+    fr = load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt")).frame(0)
+    for mirror in (False, True):
+        tall = _nite_user(4, fr, 0.3, mirror)
+        low = (5, *[a.copy() for a in _nite_user(5, fr, -0.25, mirror)[1:]])
+        low[1][:, 2] -= 1.5  # far below the sensor, yet nearer its centre line sideways
+        assert UserPicker().pick([tall, low], 0.0)[0] == 5
+        far = (6, tall[1] * [-1, 1, 1] + [0.0, 1.0, 0.0], tall[2])  # as far sideways, on the other side, 1 m on
+        near = (7, tall[1], tall[2])
+        assert UserPicker().pick([far, near], 0.0)[0] == 7
+    empty = (8, np.full((20, 3), np.nan), np.zeros(20))
+    assert UserPicker().pick([empty], 0.0) is None

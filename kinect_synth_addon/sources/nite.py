@@ -4,13 +4,18 @@ NiTE2 (PrimeSense's user tracker) is proprietary, in no package registry and
 never bundled: the user points the add-on preference 'NiTE2 redist folder'
 at the folder holding ``libNiTE2.so`` / ``NiTE2.dll`` (and its ``NiTE2/``
 data folder).  The tracker then runs inside the OpenNI2 worker process
-(:mod:`.openni_device`) and each frame carries up to two users' skeletons:
-NiTE's 15 joints mapped onto :data:`~..core.naming.KINECT_V1_JOINTS` with
+(:mod:`.openni_device`) and each frame carries the skeleton of every user it
+tracks: NiTE's 15 joints mapped onto :data:`~..core.naming.KINECT_V1_JOINTS` with
 :data:`~..core.naming.NITE_TO_KINECT_V1` (``HipCenter`` derived as the
 midpoint of the hips, inferred), converted from OpenNI world coordinates
 (millimetres, x toward the image's right, y up, z away from the sensor) to
 Blender's frame with :func:`.camera_space.camera_to_blender` (``x_axis=
 "sensor_right"``, mirrored when the depth stream is mirrored).
+
+One of them drives the rig, picked by :class:`UserPicker`: the user followed
+is kept for as long as NiTE tracks them (a moment out of sight, up to
+:data:`LOST_AFTER` seconds, does not hand the rig to someone else); then the
+user nearest the sensor's centre line is picked.
 
 Without NiTE2 everything else still works: depth streaming and recording to
 .oni, .oni playback, and skeleton recordings (UTKinect, MSR Action3D,
@@ -42,7 +47,7 @@ elif sys.platform == "darwin":
 else:
     NITE_LIB = "libNiTE2.so"
 
-MAX_USERS = 2
+LOST_AFTER = 0.5  # seconds (the source's clock) without the followed user before another is picked
 
 WHAT_STILL_WORKS = (
     "Without NiTE2 you can still stream and record depth from an OpenNI2 sensor to .oni, play .oni recordings, "
@@ -110,6 +115,62 @@ def nite_to_kinect_v1(joints_mm: np.ndarray, nite_conf: np.ndarray, mirror: bool
     return pos, conf
 
 
+def _torso(pos, conf):
+    """The mean of a skeleton's tracked joints (Blender frame), or None when none is tracked."""
+    pos, conf = np.asarray(pos, dtype=np.float64), np.asarray(conf, dtype=np.float64)
+    seen = (conf > 0) & np.isfinite(pos).all(axis=-1)
+    return pos[seen].mean(axis=0) if seen.any() else None
+
+
+class UserPicker:
+    """Which of the users NiTE tracks drives the rig (a second person walking in must not take it over).
+
+    * The user followed is kept for as long as NiTE tracks them.  A frame without them (a moment behind
+      someone else) has no skeleton, so the rig holds; only after :data:`LOST_AFTER` seconds without them
+      (of the source's clock; at once if that clock went back) are they lost.
+    * At the first frame with anyone in it, and once the followed user is lost, the user nearest the
+      sensor's centre line is picked: the smallest sideways distance of their torso (the mean of their
+      tracked joints) from the line straight out of the sensor, their height left out (a sensor on a shelf
+      sees everyone below it); between two as near, the one nearer the sensor, then the lower id.
+
+    ``pick`` is called once per frame, in order; :attr:`switches` lists ``(time, from user, to user)``.
+    """
+
+    def __init__(self, lost_after: float = LOST_AFTER):
+        self.lost_after = float(lost_after)
+        self.user: Optional[int] = None
+        self.last_seen: Optional[float] = None
+        self.switches: list = []
+
+    def reset(self) -> None:
+        self.user, self.last_seen, self.switches = None, None, []
+
+    def pick(self, users, timestamp: float):
+        """The entry of ``users`` (``(id, positions (20, 3), confidence (20,))`` each, as the worker sends them)
+        that drives the rig at ``timestamp`` (seconds), or None (nobody, or the followed user out of sight)."""
+        t = float(timestamp)
+        if self.user is not None:
+            for u in users:
+                if int(u[0]) == self.user:
+                    self.last_seen = t
+                    return u
+            if 0.0 <= t - self.last_seen < self.lost_after:
+                return None  # out of sight for a moment: nobody else takes the rig meanwhile
+        best, best_key = None, None
+        for u in users:
+            c = _torso(u[1], u[2])
+            if c is None:
+                continue
+            key = (abs(float(c[0])), float(c[1]), int(u[0]))  # sideways from the centre line, distance, id
+            if best_key is None or key < best_key:
+                best, best_key = u, key
+        if best is not None:
+            if self.user is not None and int(best[0]) != self.user:
+                self.switches.append((t, self.user, int(best[0])))
+            self.user, self.last_seen = int(best[0]), t
+        return best
+
+
 class WorkerTracker:  # pragma: no cover - needs NiTE2 (never available in CI); runs in the worker
     """NiTE2 user tracker on an open OpenNI2 device (used inside the worker process)."""
 
@@ -130,7 +191,8 @@ class WorkerTracker:  # pragma: no cover - needs NiTE2 (never available in CI); 
     def read(self, wait: float):
         """(depth (H, W) uint16, timestamp us, frame id, skeletons) or None.
 
-        ``skeletons``: up to two (user id, positions (20, 3), confidence (20,)).
+        ``skeletons``: every tracked user's (user id, positions (20, 3), confidence (20,)), in NiTE's order
+        (the parent's :class:`UserPicker` chooses who drives the rig).
         """
         nite2 = self.nite2
         deadline = time.monotonic() + wait
@@ -156,8 +218,8 @@ class WorkerTracker:  # pragma: no cover - needs NiTE2 (never available in CI); 
                     self.tracking.discard(uid)
                     continue
                 sk = user.skeleton
-                if sk.state != nite2.SkeletonState.NITE_SKELETON_TRACKED or len(skeletons) >= MAX_USERS:
-                    continue
+                if sk.state != nite2.SkeletonState.NITE_SKELETON_TRACKED:
+                    continue  # every tracked user is sent: the picker must see the one it follows
                 pts = np.zeros((len(NITE_JOINTS), 3))
                 cf = np.zeros(len(NITE_JOINTS))
                 for k in range(len(NITE_JOINTS)):

@@ -224,6 +224,9 @@ class OpenNI2Source(Source):
         if keep_frames is None:
             keep_frames = None if self.stepping else 64
         self.frames: collections.deque = collections.deque(maxlen=keep_frames)
+        from .nite import UserPicker
+
+        self.user_picker = UserPicker()  # which NiTE user drives the rig (nite.UserPicker's rule)
         self.info: dict = {}
         self.intrinsics: Optional[Intrinsics] = None
         self.delivered = 0  # frames returned to the caller
@@ -346,11 +349,12 @@ class OpenNI2Source(Source):
         conf = np.zeros(j)
         user = 0
         skels = m.get("skeletons") or []
-        if skels:
-            user, pos, conf = skels[0]
+        chosen = self.user_picker.pick(skels, m["timestamp"] / 1e6)
+        if chosen is not None:
+            user, pos, conf = chosen
         f = SkeletonFrame(timestamp=m["timestamp"] / 1e6, positions=pos, confidence=conf,
                           frame_index=m["index"], user_id=user, depth=m["depth"], intrinsics=self.intrinsics)
-        f.users = skels  # every tracked user (NiTE: up to two) as (id, positions, confidence)
+        f.users = skels  # every user NiTE tracks as (id, positions, confidence); user_id: the one picked
         f.device_frame_id = m.get("frame_id")
         return f
 
@@ -485,6 +489,7 @@ class OpenNI2Source(Source):
         self._failed = None
         self._pending = 0
         self.delivered = self.received = 0
+        self.user_picker.reset()
         self.frames.clear()
         self._inbox.clear()
         self._control = queue.Queue()
