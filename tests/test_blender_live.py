@@ -1102,3 +1102,50 @@ def test_a_source_clock_that_goes_back_keeps_the_keys_in_order(bpy, engine, tmp_
     assert live.report_level(session) == {"WARNING"}
     kept = load_recording(raw)
     assert len(kept) == n and np.all(np.diff(kept.timestamps) > 0)
+
+
+def test_live_refuses_a_rig_in_edit_mode_and_says_what_to_do(addon, engine):
+    """Edit Mode shows the bones at rest: a take started there recorded with no pose in the viewport. Start
+    now refuses, before loading anything, saying to Tab out (the rig stays in Edit Mode, its edits kept); so
+    does a session made by a script.  Tabbed into Edit Mode mid-take, the take goes on and the status line says
+    the pose is hidden there, until the rig is out of it again."""
+    from kinect_synth_addon.blender import live, pipeline, prefs
+
+    bpy = addon
+    db, seq, _ = engine
+    s = _live_settings(bpy, require_data("mocap", "cmu", "asfamc"), require_data("mocap", "cmu", "asfamc", "35_01.amc"),
+                       action="edit_mode_take")  # a take Start would otherwise begin
+    pipeline.keep_database(db, prefs.db_sources(bpy.context, s), prefs.cache_path(bpy.context))
+    rig = s.target or bpy.context.active_object
+    bpy.context.view_layer.objects.active = rig
+    bpy.ops.object.mode_set(mode="EDIT")
+    rig.data.edit_bones["lhumerus"].roll = 0.5
+    said = f"'{rig.name}' is in Edit Mode, which shows its bones at rest, never the live pose: Tab to Object or " \
+           f"Pose Mode, then Start (your bone edits are kept)"
+    with pytest.raises(RuntimeError, match="is in Edit Mode") as ei:
+        bpy.ops.ksynth.live_start()
+    assert said in str(ei.value) and live.current() is None
+    with pytest.raises(KinectSynthError) as ei:
+        live.LiveSession(FakeSensor(seq), pipeline.make_synthesizer(db, "six", "nn").step, rig)
+    assert str(ei.value) == said
+    assert rig.mode == "EDIT" and rig.data.edit_bones["lhumerus"].roll == pytest.approx(0.5)
+
+    bpy.ops.object.mode_set(mode="POSE")
+    n = 60
+    src = FakeSensor(seq.__class__(seq.timestamps[:n], seq.positions[:n], seq.confidence[:n], seq.joint_names,
+                                   seq.source, seq.fps), fps=30.0)
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, rig,
+                                          action_name="tabbed"), use_timer=False)
+    while session.applied < 3 and not session.finished:
+        session.tick()
+        time.sleep(0.01)
+    hidden = "is in Edit Mode, which hides the live pose: Tab out to see it"
+    assert hidden not in session.status()
+    bpy.ops.object.mode_set(mode="EDIT")
+    session.tick()
+    assert session.status().endswith(f"; '{rig.name}' {hidden}"), session.status()
+    bpy.ops.object.mode_set(mode="POSE")
+    session.tick()
+    assert hidden not in session.status()
+    _drive(session)
+    assert session.error is None and f"take 'tabbed': {n} frames recorded" in session.message, session.message

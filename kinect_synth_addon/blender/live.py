@@ -449,6 +449,12 @@ class LiveSession:
         note = ""
         if self._clock_jump_seen is not None and now - self._clock_jump_seen < CLOCK_NOTE_SECONDS:
             note = f"; source clock went back at frame {self.clock_jumps[-1][0]}, take continued"
+        try:
+            obj = self._target()
+        except (KinectSynthError, ReferenceError):  # gone: the next tick ends the take and says so
+            obj = None
+        if obj is not None and obj.mode == "EDIT":  # tabbed in mid-take: the take goes on, unseen
+            note += f"; {obj.name!r} is in Edit Mode, which hides the live pose: Tab out to see it"
         return f"{fps:.0f} fps, latency {lat:.0f} ms, {self._last_tracked} joints{rec}{note}"
 
     def stats(self) -> dict:
@@ -586,11 +592,27 @@ def drives(obj) -> bool:
     return obj is not None and obj.type == "ARMATURE" and not resolve_bone_names(obj.data.bones.keys())[1]
 
 
+def in_edit_mode(obj) -> str:
+    """Why Live does not start on an armature in Edit Mode, and what to do (empty when it is not in it).
+
+    Edit Mode shows the bones at rest, never a pose: the take would record unseen.  Live does not switch the
+    mode itself (as Bake does for its one synchronous step): a take runs for minutes while the animator works
+    in the viewport, and Stop would put them back in Edit Mode, where the take just recorded does not show
+    either.  Refused at Start, it costs one Tab."""
+    if obj is None or getattr(obj, "mode", None) != "EDIT":
+        return ""
+    return (f"{obj.name!r} is in Edit Mode, which shows its bones at rest, never the live pose: Tab to Object "
+            f"or Pose Mode, then Start (your bone edits are kept)")
+
+
 def check_target(obj):
     """The armature's binding for Live, or the error that says what to do (the operator checks this before
     it loads the database)."""
     from .retarget_bake import check_animatable
 
+    problem = in_edit_mode(obj)
+    if problem:
+        raise KinectSynthError(problem)
     check_animatable(obj)  # a linked rig would show the take and lose its keys on save
     try:
         return bind_armature(obj)
