@@ -101,6 +101,7 @@ def test_bake_resamples_to_scene_rate_and_reports_errors(addon):
     s.source_path = str(path)
     s.clip_mode = "clip"
     s.frame_start, s.frame_end = 1, 60
+    s.use_frame_end = True  # End Frame on: up to End only
     assert bpy.ops.ksynth.bake() == {"FINISHED"}
     curves = _curves(bpy, s.target)
     k = _keys(curves[('pose.bones["lfemur"].rotation_quaternion', 0)])
@@ -294,6 +295,7 @@ def test_bake_keeps_the_hand_keyed_action_it_replaces(addon, tmp_path, capfd):
     old_slot = rig.animation_data.action_slot if bpy.app.version >= (4, 4, 0) else None
     s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
     s.clip_mode, s.frame_end, s.action_name = "clip", 20, "take"
+    s.use_frame_end = True  # End Frame on: up to End only
     capfd.readouterr()
     assert bpy.ops.ksynth.bake() == {"FINISHED"}
     out = capfd.readouterr()
@@ -357,6 +359,7 @@ def test_bake_in_nla_tweak_mode_is_refused_and_changes_nothing(addon):
     rig = s.target
     s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
     s.clip_mode, s.frame_end, s.action_name = "clip", 10, "take"
+    s.use_frame_end = True  # End Frame on: up to End only
     req = operators.bake_request(bpy.context)
     motion = operators.bake_motion(req)
     strip_action = _tweak_a_strip(bpy, rig)
@@ -387,6 +390,7 @@ def test_a_deleted_target_is_not_baked(addon):
     rig = s.target
     s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
     s.clip_mode, s.frame_end = "clip", 10
+    s.use_frame_end = True  # End Frame on: up to End only
     req = operators.bake_request(bpy.context)
     motion = operators.bake_motion(req)
     for o in bpy.context.scene.objects:
@@ -412,6 +416,7 @@ def test_bake_refuses_the_depth_sensor_source(addon):
     s = bpy.context.scene.kinect_synth
     s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
     s.clip_mode, s.frame_end = "clip", 10
+    s.use_frame_end = True  # End Frame on: up to End only
     s.source_kind = "SENSOR"
     assert bpy.ops.ksynth.bake.poll() is False
     with pytest.raises(RuntimeError, match="Bake works on a file; record a live take with Start/Stop"):
@@ -436,6 +441,7 @@ def test_an_unexpected_error_is_one_line_in_the_ui_not_a_traceback(addon, tmp_pa
     s = bpy.context.scene.kinect_synth
     s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
     s.clip_mode, s.frame_end = "clip", 10
+    s.use_frame_end = True  # End Frame on: up to End only
     for op in (bpy.ops.ksynth.bake, bpy.ops.ksynth.build_database, bpy.ops.ksynth.live_start):
         with pytest.raises(RuntimeError) as err:
             op()
@@ -551,6 +557,7 @@ def test_bake_onto_a_rig_in_edit_mode_keys_its_edited_bones(addon):
     s = scene.kinect_synth
     rig = s.target
     s.source_path, s.clip_mode, s.frame_end = str(path), "clip", 30
+    s.use_frame_end = True  # End Frame on: up to End only
     bpy.ops.object.mode_set(mode="EDIT")
     rig.data.edit_bones["lfemur"].roll = 1.2  # the thigh's rest rotation changes, its joints stay
     assert bpy.ops.ksynth.bake() == {"FINISHED"}
@@ -578,6 +585,7 @@ def _rig_with_a_clip(bpy, frames=20):
     bpy.ops.ksynth.add_rig()
     s = scene.kinect_synth
     s.source_path, s.clip_mode, s.frame_end = str(path), "clip", frames
+    s.use_frame_end = True  # End Frame on: up to End only
     return path, scene, s.target
 
 
@@ -634,3 +642,63 @@ def test_a_bone_moved_or_scaled_before_the_bake_is_keyed_at_rest(addon):
     for f in (5, 20):
         scene.frame_set(f)
         np.testing.assert_allclose(np.array([pb[j].head for j in JOINTS]), P[f - 1], atol=1e-5)
+
+
+def test_the_end_frame_is_its_own_setting_and_may_be_before_frame_1(addon):
+    """End Frame says whether End is used, so End is a frame like any other (0 meant the whole take, so a take
+    could not end before frame 1): off bakes the whole take, End greyed out; on bakes up to End, also at or
+    below 0; an End before Start is refused."""
+    from kinect_synth_addon.blender import panels
+    from test_blender_panels import draw
+
+    bpy = addon
+    bpy.ops.ksynth.add_rig()
+    s = bpy.context.scene.kinect_synth
+    s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
+    s.clip_mode, s.action_name = "clip", "take"
+    assert not s.use_frame_end and draw(panels.KSYNTH_PT_bake, bpy.context).props_active["frame_end"] is False
+    s.frame_start, s.frame_end = -9, 0
+    assert not s.use_frame_end  # editing End does not turn it on
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    rig = s.target
+    whole = _keys(_curves(bpy, rig)[('pose.bones["root"].location', 0)])[:, 0]
+    assert whole[0] == -9 and whole[-1] > 0 and len(whole) > 10  # the whole take, past End
+    s.use_frame_end = True
+    assert draw(panels.KSYNTH_PT_bake, bpy.context).props_active["frame_end"] is True
+    assert bpy.ops.ksynth.bake() == {"FINISHED"}
+    np.testing.assert_array_equal(_keys(_curves(bpy, rig)[('pose.bones["root"].location', 0)])[:, 0],
+                                  np.arange(-9, 1))
+    s.frame_end = -10
+    with pytest.raises(RuntimeError, match="end frame -10 is before start frame -9"):
+        bpy.ops.ksynth.bake()
+
+
+def test_a_file_from_before_end_frame_keeps_its_end(addon, tmp_path):
+    """A file saved before End Frame existed has End stored and no toggle: opened, its End means what it meant
+    (0 the whole take, above 0 the last frame), and the toggle shows it; a file saved since keeps its toggle as
+    it was, also when End was edited with it off."""
+    from kinect_synth_addon.blender import props
+
+    bpy = addon
+    files = {}
+    for name, end in (("old_end", 20), ("old_whole", 0), ("new_off", 20)):
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        bpy.ops.ksynth.add_rig()
+        s = bpy.context.scene.kinect_synth
+        s.frame_end = end
+        if name.startswith("old"):
+            s.property_unset("use_frame_end")  # what the add-on wrote before: End, and no toggle
+        files[name] = tmp_path / f"{name}.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(files[name]))
+    seen = {}
+    for name, path in files.items():
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+        s = bpy.context.scene.kinect_synth
+        seen[name] = (s.use_frame_end, s.frame_end)
+        if name == "old_end":
+            s.source_path = str(require_data("mocap", "cmu", "asfamc", "35_01.amc"))
+            s.clip_mode = "clip"
+            assert bpy.ops.ksynth.bake() == {"FINISHED"}
+            assert len(_keys(_curves(bpy, s.target)[('pose.bones["root"].location', 0)])) == 20
+    assert seen == {"old_end": (True, 20), "old_whole": (False, 0), "new_off": (False, 20)}
+    assert props.upgrade_settings() == 0  # once is enough: the toggle is stored now

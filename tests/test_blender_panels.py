@@ -9,17 +9,22 @@ operators, and whether the row was greyed out).
 class Layout:
     """A UILayout stand-in: every row, column or split is another Layout; items are recorded on the root."""
 
-    def __init__(self, root=None, enabled=True):
+    def __init__(self, root=None, enabled=True, parent=None):
         self._root = root or self
+        self._parent = parent
         self.items = [] if root is None else None
         self.props_enabled = {} if root is None else None  # property name -> drawn enabled (not greyed out)
+        self.props_active = {} if root is None else None  # property name -> drawn active (not greyed, editable)
         self.enabled = enabled
         self.active = True
         self.use_property_split = self.use_property_decorate = False
         self.scale_y = 1.0
 
     def _sub(self, *args, **kw):
-        return Layout(self._root, self.enabled)
+        return Layout(self._root, self.enabled, parent=self)
+
+    def _is_active(self):  # an inactive layout greys out everything in it, as Blender's does
+        return self.active and (self._parent is None or self._parent._is_active())
 
     row = column = split = box = _sub
 
@@ -29,6 +34,7 @@ class Layout:
     def prop(self, data, name, **kw):
         self._root.items.append(("prop", name, kw.get("text")))
         self._root.props_enabled[name] = self.enabled
+        self._root.props_active[name] = self._is_active()
 
     def operator(self, idname, text=None, icon="NONE", **kw):
         self._root.items.append(("operator", idname, self.enabled))

@@ -145,6 +145,7 @@ def test_a_plain_linked_engine_rig_is_refused_by_bake_and_live(addon, tmp_path):
     s.target = linked
     s.source_path = str(require_data(*CMU_WALK))
     s.clip_mode, s.frame_end = "clip", 20
+    s.use_frame_end = True  # End Frame on: up to End only
     n_actions = len(bpy.data.actions)
     with pytest.raises(RuntimeError, match=r"library override first \(Object > Library Override > Make\)"):
         bpy.ops.ksynth.bake()
@@ -528,6 +529,7 @@ def test_bake_panel_takes_a_bone_map_file(addon, tmp_path):
     obj = build_armature(bpy, hero, "Hero")
     s = bpy.context.scene.kinect_synth
     s.target, s.source_path, s.clip_mode, s.frame_end = obj, str(require_data(*BANDAI_KICK)), "clip", 30
+    s.use_frame_end = True  # End Frame on: up to End only
     with pytest.raises(RuntimeError, match="no bone map preset fits this armature"):
         bpy.ops.ksynth.bake()
     s.bone_map = "FILE"
@@ -551,6 +553,7 @@ def test_world_space_on_a_character_says_it_is_not_used(addon, capfd):
     obj = build_armature(bpy, mixamo_rig(), "MixamoRig")
     s = bpy.context.scene.kinect_synth
     s.target, s.source_path, s.clip_mode, s.frame_end = obj, str(require_data(*BANDAI_KICK)), "clip", 10
+    s.use_frame_end = True  # End Frame on: up to End only
     keys = {}
     for world in (False, True):
         s.world_space, s.action_name = world, f"kick_{world}"

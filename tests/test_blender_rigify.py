@@ -646,6 +646,7 @@ def test_the_panels_bake_solves_a_rigify_rig_a_slice_per_tick(bpy, rig):
         s.target = rig
         s.source_path, s.clip_mode = str(require_data(*CMU_WALK)), "clip"
         s.frame_start, s.frame_end, s.action_name = 1, 48, "panel"
+        s.use_frame_end = True  # End Frame on: up to End only
         job = operators.BAKE_JOB
         timer = event("TIMER")
 

@@ -418,8 +418,9 @@ def bake_request(context) -> dict:
     obj = _target(context, s)
     path = _source_file(s)
     mode = s.clip_mode if pipeline.is_mocap(path) else "synth"
-    if s.frame_end and s.frame_end < s.frame_start:
-        raise KinectSynthError(f"end frame {s.frame_end} is before start frame {s.frame_start}")
+    frame_end = s.frame_end if s.use_frame_end else None  # None: the whole take
+    if frame_end is not None and frame_end < s.frame_start:
+        raise KinectSynthError(f"end frame {frame_end} is before start frame {s.frame_start}")
     from .retarget_bake import take_target
 
     bone_map = s.bone_map
@@ -447,7 +448,7 @@ def bake_request(context) -> dict:
             "db_sources": db_sources(context, s) if mode != "clip" else None, "cache": cache_path(context),
             "joints": s.joint_set, "method": s.method, "noise_cm": s.noise_cm, "smooth": s.smooth,
             "smooth_strength": s.smooth_strength, "quality": s.bake_quality.lower(),
-            "frame_start": s.frame_start, "frame_end": s.frame_end,
+            "frame_start": s.frame_start, "frame_end": frame_end,
             "fps": _scene_fps(context.scene) if s.match_scene_fps else None,
             "action_name": s.action_name.replace("{name}", path.stem) if s.action_name.strip() else path.stem,
             "world_space": s.world_space, "bone_map": bone_map, "foot_lock": s.foot_lock,
@@ -466,7 +467,7 @@ def bake_motion(req: dict, progress=None, cancel=None):
                                      method=req["method"], noise_cm=req["noise_cm"], progress=phase(0.2, 1.0),
                                      cancel=cancel, smooth=req["smooth"], smooth_strength=req["smooth_strength"],
                                      quality=req["quality"])
-    if req["frame_end"]:
+    if req["frame_end"] is not None:
         n = req["frame_end"] - req["frame_start"] + 1
         motion = motion.resampled(req["fps"] or motion.fps).slice(0, n)
     return motion

@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 import bpy
+from bpy.app.handlers import persistent
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 
 def _is_armature(self, obj):
     return obj.type == "ARMATURE"
+
+
+def _end_frame_edited(self, context):
+    """End was edited: its toggle is stored with it, as it is (off unless turned on), so a file saved now is
+    never read as one from before the toggle (see :func:`upgrade_settings`)."""
+    if not self.is_property_set("use_frame_end"):
+        self.use_frame_end = self.use_frame_end
 
 
 class KSYNTH_PG_settings(bpy.types.PropertyGroup):
@@ -107,8 +115,11 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
     action_name: StringProperty(name="Action", default="KinectSynthTake",
                                 description="Name of the new Action ('{name}' becomes the input's name)")
     frame_start: IntProperty(name="Start", default=1, description="Scene frame of the take's first key")
-    frame_end: IntProperty(name="End", default=0, min=0,
-                           description="Last scene frame to bake (0: the whole take)")
+    use_frame_end: BoolProperty(name="End Frame", default=False,
+                                description="Bake up to the End frame only (off: the whole take)")
+    frame_end: IntProperty(name="End", default=250, update=_end_frame_edited,
+                           description="Last scene frame to bake when End Frame is on (it may be before frame 1, "
+                                       "as Start may)")
     smooth: BoolProperty(name="Smooth Take", default=True,
                          description="Smooth the whole take without lag before and after synthesis (off: exactly "
                                      "the poses the live view would show)")
@@ -130,9 +141,44 @@ class KSYNTH_PG_settings(bpy.types.PropertyGroup):
 classes = (KSYNTH_PG_settings,)
 
 
+def upgrade_settings(scenes=None) -> int:
+    """Scenes saved before End Frame existed: their End meant the whole take at 0 and a last frame above it.
+    Such a scene has End stored and no End Frame toggle; it gets the toggle its End meant (on for an End above
+    0).  Returns how many scenes were changed."""
+    changed = 0
+    for scene in (bpy.data.scenes if scenes is None else scenes):
+        s = getattr(scene, "kinect_synth", None)
+        if s is None or getattr(scene, "library", None) is not None:  # a linked scene is not ours to change
+            continue
+        if s.is_property_set("frame_end") and not s.is_property_set("use_frame_end"):
+            s.use_frame_end = s.frame_end > 0
+            changed += 1
+    return changed
+
+
+@persistent
+def _on_load_post(*_args):
+    upgrade_settings()
+
+
+def _upgrade_open_file():  # the add-on enabled with a file open (bpy.data is not readable in register())
+    try:
+        upgrade_settings()
+    except (AttributeError, RuntimeError):
+        pass
+    return None
+
+
 def register_props():
     bpy.types.Scene.kinect_synth = PointerProperty(type=KSYNTH_PG_settings)
+    if _on_load_post not in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.append(_on_load_post)
+    bpy.app.timers.register(_upgrade_open_file, first_interval=0.0)
 
 
 def unregister_props():
+    if bpy.app.timers.is_registered(_upgrade_open_file):
+        bpy.app.timers.unregister(_upgrade_open_file)
+    if _on_load_post in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_on_load_post)
     del bpy.types.Scene.kinect_synth
