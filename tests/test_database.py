@@ -189,3 +189,63 @@ def test_no_readable_file_says_why(files, tmp_path):
     with pytest.raises(KinectSynthError, match=r"none of the 1 motion file\(s\) .* could be read: .*"
                                                r"HDM_bd_broken_001_120.amc:5"):
         MotionDatabase.build([tmp_path])
+
+
+# numpy's savez leaves its zip writer to the garbage collector when interrupted, which then cannot close it
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_cache_save_that_fails_or_is_interrupted_leaves_no_temporary_file(db, tmp_path, monkeypatch):
+    """A cache is written to a temporary file beside it, then renamed over it. A save that fails (here the
+    process's file size limit, as a full disk would) or is interrupted (a real SIGINT mid-write: Ctrl-C, or
+    the batch's SIGTERM, which it turns into the same KeyboardInterrupt) removes that file and leaves the
+    cache that was there as it was."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cache = tmp_path / "motiondb.npz"
+    db.save(cache, key="old")
+    before = cache.read_bytes()
+    assert len(before) > 300_000  # larger than the size limit below: the save fails part way
+    code = ("import resource, signal, sys\n"
+            "from kinect_synth_addon.core.database import MotionDatabase\n"
+            "db = MotionDatabase.load(sys.argv[1])\n"
+            "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"  # a write past the limit fails with EFBIG
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, resource.RLIM_INFINITY))\n"
+            "db.save(sys.argv[1], key='new')\n")
+    r = subprocess.run([sys.executable, "-c", code, str(cache)], cwd=root, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 1 and "OSError: [Errno 27] File too large" in r.stderr, r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["motiondb.npz"]
+    assert cache.read_bytes() == before
+
+    real_open = open
+
+    class SigintMidWrite:  # the file the save writes, with a real SIGINT sent to this process after 100 kB
+        def __init__(self, *args):
+            self.f, self.n = real_open(*args), 0
+
+        def write(self, data):
+            self.n += len(data)
+            if self.n > 100_000:
+                os.kill(os.getpid(), signal.SIGINT)
+            return self.f.write(data)
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+    monkeypatch.setattr(dbmod, "open", SigintMidWrite, raising=False)
+    with pytest.raises(KeyboardInterrupt):
+        db.save(cache, key="new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["motiondb.npz"]
+    assert cache.read_bytes() == before
+    monkeypatch.undo()
+    db.save(cache, key="new")  # uninterrupted, it is replaced
+    assert MotionDatabase.load(cache, key="new").clip_names == db.clip_names

@@ -9,6 +9,7 @@ cross clip boundaries.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -340,6 +341,8 @@ class MotionDatabase:
 
     # ------------------------------------------------------------------
     def save(self, path, key: str = "") -> None:
+        """Write the cache: to a temporary file beside ``path``, renamed over it when complete, so a reader
+        never sees half a file; a save that fails or is interrupted removes the temporary file."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         header = {
@@ -350,11 +353,16 @@ class MotionDatabase:
         }
         # a private temporary name: two processes building the same cache never share it
         tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        with open(tmp, "wb") as f:
-            np.savez(f, header=np.array(json.dumps(header)), rotvecs=self.rotvecs, root_height=self.root_height,
-                     root_motion=self.root_motion, features=self.features, clip_starts=self.clip_starts,
-                     clip_stops=self.clip_stops, clip_skeleton=self.clip_skeleton)
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "wb") as f:
+                np.savez(f, header=np.array(json.dumps(header)), rotvecs=self.rotvecs, root_height=self.root_height,
+                         root_motion=self.root_motion, features=self.features, clip_starts=self.clip_starts,
+                         clip_stops=self.clip_stops, clip_skeleton=self.clip_skeleton)
+            os.replace(tmp, path)
+        except BaseException:  # a full disk, Ctrl-C (the batch's SIGTERM too): no half-written file left beside it
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise
 
     @classmethod
     def load(cls, path, key: str | None = None) -> "MotionDatabase":
