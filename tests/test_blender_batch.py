@@ -525,3 +525,38 @@ def test_an_output_that_cannot_be_saved_at_the_end_keeps_the_takes_elsewhere(bpy
         f"the 1 Action(s) are saved in {spare} instead" in log, log
     bpy.ops.wm.open_mainfile(filepath=str(spare))
     assert [a.name for a in bpy.data.actions] == ["02_01"]
+
+
+def test_an_output_without_the_blend_suffix_is_saved_with_it(bpy, tmp_path):
+    """``--output takes`` was saved as a file named ``takes``, which Blender's file browser does not show as a
+    .blend: it is saved as takes.blend, as Save As names it, and the log says so before any work. The check
+    that the output is not the --target-rig file is of that name too: ``--output hero --target-rig
+    hero.blend`` is refused before any work, the character's file untouched."""
+    from kinect_synth_addon.blender import rig
+
+    clip = require_data("mocap", "cmu", "bvh", "02_01.bvh")
+    env = dict(os.environ, HOME=str(tmp_path))
+
+    def run(*args):
+        r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(clip),
+                            "--mode", "clip", *args], capture_output=True, text=True, env=env, timeout=300)
+        return r.returncode, r.stdout + r.stderr
+
+    rc, log = run("--output", str(tmp_path / "takes"))
+    out = tmp_path / "takes.blend"
+    assert rc == 0, log
+    assert (f"batch_bake: note: --output {tmp_path / 'takes'} has no .blend suffix: the takes are saved as "
+            f"{out}") in log, log
+    assert f"saved {out} with 1 Action(s)" in log and not (tmp_path / "takes").exists()
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    assert [a.name for a in bpy.data.actions] == ["02_01"]
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    rig.build_rig(bpy.context, with_body=False)
+    hero = tmp_path / "hero.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(hero))
+    saved = hero.read_bytes()
+    rc, log = run("--output", str(tmp_path / "hero"), "--target-rig", str(hero))
+    assert rc == 1, log
+    assert f"batch_bake: error: --output {hero} is the --target-rig file" in log and "[1/1]" not in log, log
+    assert hero.read_bytes() == saved and not (tmp_path / "hero").exists()

@@ -99,6 +99,16 @@ def check_database_args(sources, cache) -> None:
             raise KinectSynthError(f"--db-cache {cache}: {problem}")
 
 
+def blend_output(path: Path) -> tuple[Path, str | None]:
+    """The file ``--output`` names, as Blender's Save As names it: a name without the ``.blend`` suffix gets it
+    (``takes`` is saved as ``takes.blend``), with a note for the log; None when it is as given.  A folder is
+    left as it is, for :func:`check_output` to refuse.  The suffixes Blender opens as .blend files are kept."""
+    if path.name.lower().endswith((".blend", ".ble", ".blend.gz")) or path.expanduser().is_dir():
+        return path, None
+    blend = path.with_name(path.name + ".blend")
+    return blend, f"--output {path} has no .blend suffix: the takes are saved as {blend}"
+
+
 def check_output(path: Path, target_rig: Path | None = None) -> None:
     """The .blend can be written where asked: checked before any work, so no bake is lost at the end.
     Not over the ``--target-rig`` file: the output links the character from it, and Blender cannot save
@@ -181,7 +191,8 @@ def parse(argv):
     ap = argparse.ArgumentParser(prog="batch_bake.py", description="Bake recordings to Actions in a .blend.")
     ap.add_argument("--input", "-i", nargs="+", required=True, type=Path,
                     help="recordings or folders of them (searched through their subfolders)")
-    ap.add_argument("--output", "-o", required=True, type=Path, help="the .blend to write")
+    ap.add_argument("--output", "-o", required=True, type=Path,
+                    help="the .blend to write (a name without the .blend suffix gets it)")
     ap.add_argument("--db", nargs="+", type=Path, default=None,
                     help="motion database sources: .bvh/.amc files or folders (default: the data folder's CMU + HDM05 "
                          "clips, mocap/cmu/asfamc and mocap/hdm05)")
@@ -371,6 +382,9 @@ def run(argv=None) -> int:
     fps = float(args.fps)
     scene.render.fps = max(1, int(round(fps)))
     scene.render.fps_base = scene.render.fps / fps
+    args.output, note = blend_output(args.output)  # before the checks: they are of the file to be written
+    if note:
+        log(f"batch_bake: note: {note}")
     try:
         check_output(args.output, args.target_rig)
         check_database_args(args.db, args.db_cache)
