@@ -560,3 +560,53 @@ def test_an_output_without_the_blend_suffix_is_saved_with_it(bpy, tmp_path):
     assert rc == 1, log
     assert f"batch_bake: error: --output {hero} is the --target-rig file" in log and "[1/1]" not in log, log
     assert hero.read_bytes() == saved and not (tmp_path / "hero").exists()
+
+
+def test_the_batch_says_which_constraints_and_drivers_override_its_keys(bpy, tmp_path):
+    """As the panel's Bake does: an IK and a driver on bones the batch keys are applied after the Action, so
+    the takes would not play as baked. The batch names them before any work and again at the end, on the
+    Kinect Synth rig (--rig) and on a character (--target-rig, through its bone map); muted, nothing is said."""
+    from kinect_synth_addon.blender import rig
+    from test_blender_retarget import build_armature
+    from test_retarget import mixamo_rig
+
+    clip = require_data("mocap", "cmu", "bvh", "02_01.bvh")
+    env = dict(os.environ, HOME=str(tmp_path))
+
+    def rigged(name, build, ik_bone, driven_bone):
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        obj = build()
+        goal = bpy.data.objects.new("hand_goal", None)
+        bpy.context.scene.collection.objects.link(goal)
+        ik = obj.pose.bones[ik_bone].constraints.new("IK")
+        ik.target, ik.chain_count = goal, 2
+        obj.pose.bones[driven_bone].driver_add("rotation_quaternion", 1).driver.expression = "0.3"
+        path = tmp_path / f"{name}.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(path))
+        ik.mute = True
+        obj.animation_data.drivers[0].mute = True
+        muted = tmp_path / f"{name}_muted.blend"
+        bpy.ops.wm.save_as_mainfile(filepath=str(muted))
+        return obj.name, path, muted
+
+    def run(*args):
+        r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(clip),
+                            "--mode", "clip", "--output", str(tmp_path / "o.blend"), *args],
+                           capture_output=True, text=True, env=env, timeout=300)
+        return r.returncode, r.stdout + r.stderr
+
+    for opt, (name, path, muted), ik_bone, driven_bone in (
+            ("--rig", rigged("rig", lambda: rig.build_rig(bpy.context, with_body=False), "lradius", "rhumerus"),
+             "lradius", "rhumerus"),
+            ("--target-rig", rigged("hero", lambda: build_armature(bpy, mixamo_rig(), "Hero"),
+                                    "mixamorig:LeftForeArm", "mixamorig:RightArm"),
+             "mixamorig:LeftForeArm", "mixamorig:RightArm")):
+        rc, log = run(opt, str(path))
+        assert rc == 0, log
+        said = (f"2 constraint(s) or driver(s) override the keys on the bones they are on: {ik_bone} (IK), "
+                f"{driven_bone} (a driver on rotation_quaternion); mute them to see the take as baked")
+        before, _, after = log.partition("[1/1] 02_01.bvh: Action")
+        assert f"batch_bake: warning: on {name!r}, {said}" in before, log
+        assert f"batch_bake: warning: the 1 Action(s) on {name!r} do not play as baked: {said}" in after, log
+        rc, log = run(opt, str(muted))
+        assert rc == 0 and "override the keys" not in log, log

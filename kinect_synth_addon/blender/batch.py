@@ -47,7 +47,7 @@ from ..sources.recordings import detect_format
 from . import bake, pipeline, rig
 from .pipeline import MODES, is_mocap
 from .prefs import cache_path, default_db_sources
-from .retarget_bake import bake_retargeted, foot_locked, plan_target
+from .retarget_bake import bake_retargeted, foot_locked, overridden_keys, plan_target
 from .rig import bind_armature
 
 # an installed extension has no data folder: without --db the batch says to give one
@@ -399,6 +399,10 @@ def run(argv=None) -> int:
     except KinectSynthError as e:
         log(f"batch_bake: error: {e}")
         return 1
+    # the same for every take (one armature): said before any work, and again with the summary at the end
+    overridden = overridden_keys(obj, plan)
+    if overridden:
+        log(f"batch_bake: warning: on {obj.name!r}, {overridden}")
     files = collect_inputs(args.input, log)
     if not files:
         log("batch_bake: error: no recordings to bake in " + ", ".join(map(str, args.input)))
@@ -500,6 +504,8 @@ def run(argv=None) -> int:
         log("batch_bake: nothing baked, no file written")
     if warned:
         log(f"batch_bake: {len(warned)} take(s) baked with warnings (see above): " + ", ".join(warned))
+    if overridden and baked:
+        log(f"batch_bake: warning: the {len(baked)} Action(s) on {obj.name!r} do not play as baked: {overridden}")
     if failed:
         log(f"batch_bake: {len(failed)} of {len(files)} input(s) failed: " + ", ".join(n for n, _ in failed))
     if stopped is not None:

@@ -421,7 +421,7 @@ def bake_request(context) -> dict:
     frame_end = s.frame_end if s.use_frame_end else None  # None: the whole take
     if frame_end is not None and frame_end < s.frame_start:
         raise KinectSynthError(f"end frame {frame_end} is before start frame {s.frame_start}")
-    from .retarget_bake import take_target
+    from .retarget_bake import overridden_keys, take_target
 
     bone_map = s.bone_map
     if bone_map == "FILE":
@@ -430,16 +430,9 @@ def bake_request(context) -> dict:
         bone_map = bpy.path.abspath(s.bone_map_file)
     plan = take_target(obj, bone_map, s.root_motion, s.bake_onto)  # a map that does not fit stops it here
     notes = []
-    if plan is None or plan.onto == "bones":  # (a Rigify rig's controls are solved with its constraints)
-        from .bake import overriding
-        from .rig import bind_armature
-
-        bones = list(bind_armature(obj).bone_names if plan is None else plan.mapping)
-        if plan is not None and plan.root_bone:
-            bones.append(plan.root_bone)
-        note = overriding(obj, bones)
-        if note:
-            notes.append(note)
+    note = overridden_keys(obj, plan)  # an IK, a driver: the keys would not be what the rig shows
+    if note:
+        notes.append(note)
     if s.world_space and plan is not None:  # a character's path is its Root Motion's
         notes.append(f"World Space is for the Kinect Synth rig: on {obj.name!r} the take follows the armature "
                      f"object (Root Motion sets its path)")

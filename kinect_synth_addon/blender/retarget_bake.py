@@ -236,6 +236,22 @@ def take_target(obj, bone_map="AUTO", root_motion="AUTO", onto="AUTO") -> Target
     return plan_target(obj, None if bone_map == "AUTO" else bone_map, root_motion, onto)
 
 
+def overridden_keys(obj, plan: TargetPlan | None) -> str | None:
+    """What on ``obj`` overrides the keys a bake puts on its bones (:func:`.bake.overriding`'s report: an IK, a
+    driver), or None; ``plan``: :func:`take_target`'s or :func:`plan_target`'s, None for an engine-named rig's
+    bones.  The panel's Bake and the batch say it before they solve a take.  A Rigify rig's controls are
+    solved with its constraints: nothing overrides those keys."""
+    from .bake import overriding
+    from .rig import bind_armature
+
+    if plan is not None and plan.onto != "bones":
+        return None
+    bones = list(bind_armature(obj).bone_names if plan is None else plan.mapping)
+    if plan is not None and plan.root_bone:
+        bones.append(plan.root_bone)
+    return overriding(obj, bones)
+
+
 def foot_locked(obj, motion, plan: TargetPlan | None):
     """The take foot-locked for ``obj`` (``plan``: :func:`take_target`'s): on the legs of the character it goes
     on (:func:`core.retarget.foot_lock_on`), so that character's feet stay planted, not only the engine's."""
