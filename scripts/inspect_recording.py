@@ -5,7 +5,10 @@
     blender --background --factory-startup --python scripts/inspect_recording.py -- PATH [...]
 
 Works on every format ``kinect_synth_addon.sources.recordings`` knows
-(Kinect Synth takes, Kinect v2 CSV, UTKinect, MSR Action3D, .oni).  Formats
+(Kinect Synth takes, Kinect v2 CSV, UTKinect, MSR Action3D, .oni), and on the
+mocap clips (.bvh, .amc) the Bake and the batch take as stand-in performers,
+read as they read them (``core.motion.inspect_motion``: the skeleton or joint
+map, units and the clip's problems besides frames, rate and joints).  Formats
 can add their own options and facts: a registered ``FormatSpec`` with
 ``add_arguments(parser)`` adds options here (e.g. ``--checksums`` for .oni)
 and its ``inspect(path, options)`` receives the parsed options as a dict.
@@ -24,7 +27,9 @@ from _common import script_args  # noqa: E402  (sets the import path)
 
 import numpy as np  # noqa: E402
 
+from kinect_synth_addon.core.database import MOTION_SUFFIXES  # noqa: E402
 from kinect_synth_addon.core.errors import KinectSynthError  # noqa: E402
+from kinect_synth_addon.core.motion import inspect_motion  # noqa: E402
 from kinect_synth_addon.sources import recordings  # noqa: E402
 
 BASE_OPTIONS = ("path", "json", "format")
@@ -32,7 +37,7 @@ BASE_OPTIONS = ("path", "json", "format")
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="inspect_recording.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("path", help="recording file")
+    p.add_argument("path", help="recording file, or a mocap clip (.bvh, .amc)")
     p.add_argument("--json", action="store_true", help="print the facts as JSON")
     p.add_argument("--format", help="skip detection; one of: " + ", ".join(s.name for s in recordings.formats()))
     for spec in recordings.formats():
@@ -93,14 +98,19 @@ def format_text(info: dict) -> str:
             + (f"   mean {info['mean_rate']:.2f} /s" if info.get("mean_rate") else ""))
         names = info["joint_names"]
         lines.append(f"joints:    {len(names)} ({', '.join(names)})")
-        o = info["overall"]
-        lines.append(f"tracking:  tracked {_pct(o['tracked'])}  inferred {_pct(o['inferred'])}  "
-                     f"missing {_pct(o['missing'])}  (tracked: confidence >= {recordings.TRACKED_MIN:g})")
-        lines.append(f"  {'joint':<16}{'tracked':>9}{'inferred':>10}{'missing':>9}")
-        for name, s in info["joints"].items():
-            lines.append(f"  {name:<16}{_pct(s['tracked']):>9}{_pct(s['inferred']):>10}{_pct(s['missing']):>9}")
+        if "overall" in info:  # a recording's tracking (a mocap clip has none)
+            o = info["overall"]
+            lines.append(f"tracking:  tracked {_pct(o['tracked'])}  inferred {_pct(o['inferred'])}  "
+                         f"missing {_pct(o['missing'])}  (tracked: confidence >= {recordings.TRACKED_MIN:g})")
+            lines.append(f"  {'joint':<16}{'tracked':>9}{'inferred':>10}{'missing':>9}")
+            for name, s in info["joints"].items():
+                lines.append(f"  {name:<16}{_pct(s['tracked']):>9}{_pct(s['inferred']):>10}{_pct(s['missing']):>9}")
         shown |= {"frames", "duration", "fps", "measured_rate", "mean_rate", "joint_names", "overall", "joints",
                   "start_time"}
+    for key in ("skeleton", "units", "bake"):  # a mocap clip's (inspect_motion)
+        if key in info:
+            lines.append(f"{key + ':':<11}{info[key]}")
+            shown.add(key)
     warnings = info.get("warnings") or []
     shown.add("warnings")
     if warnings:
@@ -117,7 +127,10 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     options = {k: v for k, v in vars(args).items() if k not in BASE_OPTIONS}
     try:
-        info = recordings.inspect_recording(args.path, format=args.format, options=options)
+        if args.format is None and Path(args.path).suffix.lower() in MOTION_SUFFIXES:
+            info = inspect_motion(args.path)
+        else:
+            info = recordings.inspect_recording(args.path, format=args.format, options=options)
     except KinectSynthError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -83,3 +83,37 @@ def test_read_text_file(tmp_path):
     p.write_bytes(b"ab\ncd\n\x00\x00")
     with pytest.raises(MotionFileError, match=r"t\.txt:3: binary data"):
         read_text_file(p, "AMC")
+
+
+def test_inspect_motion_describes_a_clip_as_the_bake_reads_it(tmp_path):
+    """``inspect_recording.py`` on a mocap clip: its frames, rate, duration and own joints, the skeleton (an
+    AMC's .asf) or joint map (a BVH of another skeleton: the preset its names fit) it is read with, its units,
+    and its problems: a 60 fps CMU trial that the bake reads at 120 fps, a truncated file (the reader's error)."""
+    from kinect_synth_addon.core.motion import inspect_motion
+
+    amc = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    info = inspect_motion(amc)
+    clip = load_motion(amc)
+    assert (info["format"], info["frames"], info["fps"]) == ("amc", len(clip), 120.0)
+    assert info["duration"] == pytest.approx(len(clip) / 120.0)
+    assert info["skeleton"] == str(amc.parent / "35.asf") and info["joint_names"][:3] == ["root", "lhipjoint", "lfemur"]
+    assert info["units"] == "5.64 cm per ASF length unit" and info["warnings"] == []
+
+    bandai = require_data("mocap", "bandai", "dataset-1", "data", "dataset-1_kick_normal_001.bvh")
+    info = inspect_motion(bandai)
+    assert info["format"] == "bvh" and info["skeleton"] == "joint map 'bandai', the preset its joint names fit"
+    assert info["fps"] == pytest.approx(30.0, abs=1e-3) and info["frames"] == len(load_motion(bandai))
+    assert len(info["joint_names"]) == 22 and "UpperArm_L" in info["joint_names"] and info["units"] == "cm"
+    cmu = inspect_motion(require_data("mocap", "cmu", "bvh", "02_01.bvh"))
+    assert cmu["skeleton"] == "the CMU skeleton's joints, by name (no joint map)" and len(cmu["joint_names"]) == 31
+
+    # CMU's trial table lists 33_01 at 60 fps: the same real clip under that name is said to play twice as fast
+    (tmp_path / "33.asf").write_bytes((amc.parent / "35.asf").read_bytes())
+    (tmp_path / "33_01.amc").write_bytes(amc.read_bytes())
+    info = inspect_motion(tmp_path / "33_01.amc")
+    assert info["warnings"] == ["its frame rate is 60 fps (CMU's trial table), but the Bake and the batch read every "
+                                "AMC take at 120 fps: it would play 2x as fast"]
+    cut = tmp_path / "cut.bvh"
+    cut.write_bytes(require_data("mocap", "cmu", "bvh", "02_01.bvh").read_bytes()[:20000])
+    with pytest.raises(MotionFileError, match=r"cut.bvh:\d+: file truncated in frame 17"):
+        inspect_motion(cut)

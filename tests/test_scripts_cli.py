@@ -58,6 +58,31 @@ def test_inspect_recording_in_blender_describes_a_real_take(tmp_path):
     assert info["format"] == "utkinect" and info["frames"] == 545 and len(info["joint_names"]) == 20
 
 
+def test_inspect_recording_describes_the_mocap_clips_the_batch_takes(tmp_path):
+    """A .bvh or .amc, which the batch bakes as a stand-in performer, is described (frames, rate, joints, the
+    skeleton or joint map it is read with), not refused as an unknown recording; a truncated one is an error."""
+    import json
+
+    from conftest import require_data
+
+    amc = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    r = as_blender("inspect_recording.py", str(amc), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "format:    amc (ASF/AMC motion clip)" in r.stdout and "frames:    358   duration 2.983 s" in r.stdout
+    assert f"skeleton:  {amc.parent / '35.asf'}" in r.stdout and "joints:    31 (root, lhipjoint," in r.stdout
+    assert "tracking" not in r.stdout
+    daz = require_data("mocap", "cmu-daz", "SheffieldML-GPmat-bvh", "11_01.bvh")
+    r = as_blender("inspect_recording.py", str(daz), "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["format"] == "bvh" and info["frames"] == 598 and info["skeleton"].startswith("joint map 'cmu_daz'")
+    cut = tmp_path / "cut.amc"
+    cut.write_bytes(amc.read_bytes()[:20000])
+    (tmp_path / "35.asf").write_bytes((amc.parent / "35.asf").read_bytes())
+    r = as_blender("inspect_recording.py", str(cut), cwd=tmp_path)
+    assert r.returncode == 2 and f"error: {cut}:" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
 def test_batch_bake_ignores_blenders_own_arguments(tmp_path):
     # Blender's "--background --python FILE" must not reach argparse; what follows "--" must
     r = as_blender("batch_bake.py", "--input", str(tmp_path / "take.txt"), cwd=tmp_path)

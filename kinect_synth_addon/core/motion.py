@@ -125,3 +125,50 @@ def load_motion(path, asf=None, joint_map=None, **kw) -> Motion:
 
         return load_amc(p, asf if asf is not None else find_asf(p), **kw)
     raise MotionFileError(p, f"unsupported motion file type {p.suffix!r} (expected .bvh or .amc)")
+
+
+def inspect_motion(path) -> dict:
+    """What ``scripts/inspect_recording.py`` says of a mocap clip (.bvh, .amc), read as the Bake and the batch
+    read it (:func:`load_motion`): its frames, rate and duration, the file's own joints, the skeleton or joint
+    map it is read with, its units and its problems (``warnings``).  A file that cannot be read raises the
+    reader's error (``file:line: problem``), as the bake would."""
+    import os
+
+    from .catalog import file_fps
+
+    p = Path(path)
+    m = load_motion(p)
+    info = {"path": os.fspath(p), "format": p.suffix.lower().lstrip(".")}
+    warnings = []
+    if info["format"] == "bvh":
+        from .bvh import parse_bvh
+        from .jointmap import find_library_map
+
+        names = [j.name for j in parse_bvh(p).joints]
+        library, used = find_library_map(p), m.meta.get("joint_map")
+        info["description"] = "BVH motion clip"
+        info["skeleton"] = ("the CMU skeleton's joints, by name (no joint map)" if used is None else
+                            f"joint map {used!r} from {library}" if library is not None else
+                            f"joint map {used!r}, the preset its joint names fit")
+    else:
+        from .asfamc import parse_asf
+
+        asf = parse_asf(m.meta["asf"])
+        names = ["root", *asf.bones]
+        info["description"] = "ASF/AMC motion clip"
+        info["skeleton"] = m.meta["asf"]
+        info["units"] = f"{asf.metres_per_unit * 100:.2f} cm per ASF length unit"
+        rate = file_fps(p, default=0.0)  # the database's: CMU's trial table, or an HDM05 name's rate
+        if not rate:
+            warnings.append(f"AMC files carry no frame rate, and neither CMU's trial table nor the file name gives "
+                            f"this one's: read at {m.fps:g} fps")
+        elif rate != m.fps:
+            warnings.append(f"its frame rate is {rate:g} fps (CMU's trial table), but the Bake and the batch read "
+                            f"every AMC take at {m.fps:g} fps: it would play {m.fps / rate:g}x as fast")
+    info.update({"frames": len(m), "duration": m.duration, "fps": m.fps, "joint_names": names,
+                 "units": info.get("units") or m.meta.get("units"),
+                 "bake": "a stand-in performer (its control points by FK; the paper's six with joints auto), "
+                         "or its own poses with clip mode",
+                 "warnings": warnings})
+    return info
+
