@@ -420,7 +420,7 @@ def test_an_output_that_exists_is_said_to_be_replaced_and_kept_as_blend1(bpy, tm
 
 def test_progress_lines_say_the_time_elapsed_and_about_how_long_is_left(tmp_path):
     """Each take's line gives the batch's elapsed time and, but for the last, an estimate of the time left
-    (by the size of the recordings left: a long take costs more than a short one)."""
+    (by the length of the takes left: a long take costs more than a short one)."""
     import re
 
     msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
@@ -610,3 +610,32 @@ def test_the_batch_says_which_constraints_and_drivers_override_its_keys(bpy, tmp
         assert f"batch_bake: warning: the 1 Action(s) on {name!r} do not play as baked: {said}" in after, log
         rc, log = run(opt, str(muted))
         assert rc == 0 and "override the keys" not in log, log
+
+
+def test_the_time_left_is_estimated_by_the_takes_lengths_not_their_file_sizes(tmp_path):
+    """A 120 fps BVH is a large file and a quick take (its work is its frames on the engine's 30 fps timeline):
+    by file size, the 2.9 s CMU walk after a 3.5 s MSR take (7x its bytes) was estimated at 7x the first take's
+    time. The estimate is by the takes' lengths, read without parsing their frames (the BVH's header, the
+    recording's ends: each the loaded clip's length here), so it is the first take's time scaled by 2.9/3.5."""
+    import re
+
+    from kinect_synth_addon.blender import pipeline
+    from kinect_synth_addon.core.motion import load_motion
+
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates", "a01_s01_e01_skeleton3D.txt")
+    bvh = require_data("mocap", "cmu", "bvh", "02_01.bvh")
+    for clip in (bvh, require_data("mocap", "cmu", "asfamc", "35_01.amc"),
+                 require_data("mocap", "bandai", "dataset-1", "data", "dataset-1_kick_normal_001.bvh")):
+        assert pipeline.take_seconds(clip) == pytest.approx(load_motion(clip).duration, abs=1e-9), clip
+    first, second = pipeline.take_seconds(msr), pipeline.take_seconds(bvh)
+    assert first == pytest.approx(3.533, abs=1e-3) and bvh.stat().st_size > 6 * msr.stat().st_size
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(msr), str(bvh),
+                        "--output", str(tmp_path / "o.blend"), *_small_db_args(tmp_path), "--quality", "draft"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log
+    m = re.search(rf"^\[1/2\] {msr.name}: Action .*, (\d+\.\d\d) s \(.*; elapsed \d+:\d\d, about (\d+):(\d\d) left$",
+                  log, re.M)
+    assert m, log
+    took, left = float(m.group(1)), 60 * int(m.group(2)) + int(m.group(3))
+    assert abs(left - took * second / first) <= 0.5 + 0.01, log  # (the clock shows whole seconds)

@@ -202,3 +202,23 @@ def test_inspect_script_on_truncated_take(tmp_path, data_root):
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["truncated"] is True and 0 < info["frames"] < len(seq) and info["warnings"]
+
+
+def test_take_seconds_reads_a_takes_length_from_its_ends(tmp_path):
+    """A batch weighs the takes it has left by their length, read without parsing their frames (the first
+    and last frames' times, or MSR's line count): on every real recording it is the loaded take's length, and
+    on Kinect Synth takes (CSV, JSON) too, one cut off mid-line (a crash) within a frame of its last."""
+    for fmt, files in _real_files().items():
+        for f in files:
+            seq = load_recording(f, on_error="keep")
+            got = recordings.take_seconds(f)
+            assert got == pytest.approx(seq.timestamps[-1] - seq.timestamps[0], abs=1e-9), (fmt, f)
+    seq = load_recording(require_data("kinect", "utkinect", "joints_s01_e01.txt"))
+    for suffix in (".csv", ".json"):
+        path = save_recording(seq, tmp_path / f"take{suffix}")
+        assert recordings.take_seconds(path) == pytest.approx(70.0, abs=1e-6)
+        cut = tmp_path / f"cut{suffix}"
+        cut.write_bytes(path.read_bytes()[:-300])
+        assert 70.0 - 2 / 30 <= recordings.take_seconds(cut) <= 70.0
+    assert recordings.take_seconds(tmp_path / "gone.txt") is None  # no file: no length, no error
+    assert recordings.take_seconds(require_data("depth", "skeltrack") / "README") is None

@@ -308,6 +308,19 @@ def collect_inputs(paths, log):
     return [(f, str(f) if counts[shown] > 1 else shown) for f, shown in out]
 
 
+def take_lengths(files) -> list:
+    """How much work each input is, for the time-left estimate: its take's length in seconds, read cheaply
+    (:func:`pipeline.take_seconds`: a BVH's header, a recording's first and last times; a take's work is its
+    frames on the engine's 30 fps timeline, not its file's size: a 120 fps BVH is large and quick).  An input
+    whose length cannot be read so is weighed by its size, at the seconds per byte of those whose length was
+    read (by its size alone when none was)."""
+    seconds = [pipeline.take_seconds(f) for f, _ in files]
+    sizes = [f.stat().st_size if f.is_file() else 0 for f, _ in files]
+    known = [(s, b) for s, b in zip(seconds, sizes) if s is not None]
+    per_byte = sum(s for s, _ in known) / max(sum(b for _, b in known), 1) if known else 1.0
+    return [s if s is not None else b * per_byte for s, b in zip(seconds, sizes)]
+
+
 def action_name_for(template, path: Path, n_inputs: int) -> str:
     if not template:
         return path.stem
@@ -418,8 +431,8 @@ def run(argv=None) -> int:
     failed, baked, warned = [], [], []
     t_all = time.perf_counter()
     stopped, done = None, 0  # done: the inputs baked or failed
-    sizes = [f.stat().st_size if f.is_file() else 0 for f, _ in files]  # what is left to do, in bytes
-    work = [0.0, 0]  # seconds spent baking takes (no database load) and the bytes they held
+    lengths = take_lengths(files)  # what is left to do: the takes' lengths
+    work = [0.0, 0.0]  # seconds spent baking takes (no database load) and the takes' lengths
     with interruptible():
         try:
             for i, (f, shown) in enumerate(files, 1):
@@ -465,12 +478,12 @@ def run(argv=None) -> int:
                 res = results[-1]
                 names = " and ".join(repr(r.action.name) for r in results)
                 work[0] += dt
-                work[1] += sizes[i - 1]
-                left = sum(sizes[i:]) * work[0] / max(work[1], 1)  # takes cost about their recording's size
+                work[1] += lengths[i - 1]
+                left = sum(lengths[i:]) * work[0] / work[1] if work[1] > 0 else None  # takes cost their length
                 log(f"{tag}: Action {names}, frames {res.frame_start}-{res.frame_end}, "
                     f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time); "
                     f"elapsed {clock_text(time.perf_counter() - t_all)}"
-                    + (f", about {clock_text(left)} left" if i < len(files) else ""))
+                    + (f", about {clock_text(left)} left" if i < len(files) and left is not None else ""))
                 warnings = [renamed(take_name, r.action.name) for (take_name, _), r in zip(takes, results)
                             if r.action.name != take_name]
                 warnings += motion.meta.get("warnings", [])

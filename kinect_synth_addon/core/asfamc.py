@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import MotionFileError
-from .motion import MAX_ABS_VALUE, Motion, read_text_file
+from .motion import MAX_ABS_VALUE, Motion, file_end_lines, read_text_file
 from .naming import FOLDED_ASF_BONES, JOINTS, PARENT_NAMES
 from .rotations import Y_UP_TO_Z_UP, euler_to_matrix, matrix_to_rotvec
 from .skeleton import N_JOINTS, Skeleton
@@ -349,6 +349,18 @@ def parse_amc(path, asf: Asf):
     if not frames:
         raise fault("no frames (empty or not an AMC file)", None)
     return result(len(frames))
+
+
+def amc_seconds(path, fps: float = 120.0) -> float | None:
+    """An AMC clip's length in seconds at ``fps``, from its first and last frame numbers (the file's two ends:
+    the frames between are not read; they are numbered one after another); None when no frame number is
+    found there."""
+    head, tail = file_end_lines(path)
+    first = next((int(s) for s in head if _FRAME_RE.match(s)), None)
+    last = next((int(s) for s in reversed(tail) if _FRAME_RE.match(s)), None)
+    if first is None or last is None or last < first:
+        return None
+    return (last - first + 1) / fps
 
 
 def load_asf(path) -> Skeleton:

@@ -225,6 +225,24 @@ def parse_bvh(path) -> Bvh:
     return Bvh(str(path), joints, frame_time, values)
 
 
+def bvh_seconds(path) -> float | None:
+    """A BVH clip's length in seconds from its MOTION header (``Frames:`` times ``Frame Time:``), the frames not
+    read; None when the header does not say."""
+    frames = None
+    with open(path, "rb") as f:
+        for raw in f:
+            key, _, value = raw.decode("latin-1").strip().partition(":")
+            key = key.strip().lower()
+            try:
+                if key == "frames":
+                    frames = int(value)
+                elif key == "frame time":
+                    return frames * float(value) if frames is not None else None
+            except ValueError:
+                return None
+    return None
+
+
 def _isfloat(t):
     try:
         float(t)

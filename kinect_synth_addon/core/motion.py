@@ -91,6 +91,20 @@ def read_text_file(path, kind: str) -> str:
         return raw.decode("latin-1")
 
 
+def file_end_lines(path, n_bytes: int = 65536) -> tuple[list, list]:
+    """The non-blank lines (stripped) in the first and in the last ``n_bytes`` of a text file: a cheap look at
+    a long take's first and last frames, the rest of the file not read.  The last line may be cut short
+    (a take being written), the first of the tail is cut where the tail begins: a line of the head or tail
+    lists that does not parse is to be skipped."""
+    with open(path, "rb") as f:
+        head = f.read(n_bytes)
+        size = f.seek(0, 2)
+        f.seek(max(size - n_bytes, len(head)))
+        tail = head + f.read() if size <= 2 * n_bytes else f.read()
+    lines = [[s for s in (ln.strip() for ln in part.decode("latin-1").splitlines()) if s] for part in (head, tail)]
+    return lines[0], lines[1]
+
+
 def load_motion(path, asf=None, joint_map=None, **kw) -> Motion:
     """Load a BVH or AMC file (AMC finds its ASF: see :func:`asfamc.find_asf`).
 

@@ -22,9 +22,11 @@ captures: 33.0 ms, i.e. 30 fps, with occasional dropped frames).
 from __future__ import annotations
 
 import os
+from typing import Optional
 
 import numpy as np
 
+from ..core.motion import file_end_lines
 from ..core.naming import KINECT_V1_JOINTS, KINECT_V2_JOINTS, KINECT_V2_TO_V1, KINECT_V2_UNMAPPED
 from ..core.signal import INFERRED, NOT_TRACKED, TRACKED, SkeletonSequence
 from ._common import (MAX_ABS_DEFAULT, TableFault, add_invalid_warning, check_on_error,
@@ -60,6 +62,13 @@ def sniff(path, head: bytes) -> bool:
     except ValueError:
         return False
     return all(s in (0.0, 1.0, 2.0) for s in states)
+
+
+def take_seconds(path) -> Optional[float]:
+    """The take's length in seconds from its first and last lines' timestamps (the file's two ends only)."""
+    head, tail = file_end_lines(path)
+    full = [s.split(",") for s in tail if len(s.rstrip(",").split(",")) == NCOLS]  # the last may be cut short
+    return (int(full[-1][0]) - int(head[0].split(",")[0])) / TICKS_PER_SECOND
 
 
 def _build(path, values, linenos, max_abs, mirror) -> SkeletonSequence:

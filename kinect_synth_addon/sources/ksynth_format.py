@@ -59,6 +59,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..core.errors import KinectSynthError
+from ..core.motion import file_end_lines
 from ..core.naming import KINECT_V1_JOINTS
 from ..core.signal import SkeletonFrame, SkeletonSequence
 from ._common import (MAX_ABS_DEFAULT, RecordingError, add_invalid_warning, check_on_error, finish, invalidate,
@@ -176,6 +177,21 @@ def _fail(asm: _Assembler, problem: str, line, on_error: str, max_abs: float) ->
         seq.meta["faulty"] = True
         return seq
     raise RecordingError(asm.path, problem, line, partial=seq)
+
+
+_JSON_TIME = re.compile(r'"t"\s*:\s*([-+0-9.eE]+)')
+
+
+def take_seconds(path) -> Optional[float]:
+    """A take's length in seconds from its first and last frames' times (the file's two ends only): CSV rows
+    (a ``#`` comment and the header row are not frames), or JSON frames' ``"t"``."""
+    head, tail = file_end_lines(path)
+    if Path(path).suffix.lower() == ".json":
+        times = [[float(m) for s in part for m in _JSON_TIME.findall(s)] for part in (head, tail)]
+    else:
+        times = [[float(s.split(",", 1)[0]) for s in part if not s.startswith("#") and _is_float(s.split(",", 1)[0])]
+                 for part in (head, tail)]
+    return times[1][-1] - times[0][0]
 
 
 def _parse_settings(text: str) -> dict:

@@ -70,6 +70,14 @@ def sniff(path, head: bytes) -> bool:
     return len(full) >= min(N_MSR, 2) or "skeleton" in Path(path).name
 
 
+def take_seconds(path) -> float:
+    """The take's length in seconds from its line count (:data:`N_MSR` lines a frame at :data:`FPS`), no line
+    parsed."""
+    with open(path, "rb") as f:
+        lines = sum(1 for raw in f if raw.strip())
+    return (lines // N_MSR - 1) / FPS
+
+
 def parse_name(path) -> dict:
     m = _NAME_RE.search(Path(path).name)
     if not m:

@@ -25,7 +25,9 @@ whose name starts with ``oni`` or ``openni`` and that define
 loader, ``inspect`` extras and command-line options such as
 ``--checksums`` without this module knowing about them).  A spec's
 ``add_arguments(parser)`` adds options to ``scripts/inspect_recording.py``;
-its ``inspect(path, options)`` returns extra facts (dict) for the report.
+its ``inspect(path, options)`` returns extra facts (dict) for the report;
+its ``seconds(path)`` the take's length read cheaply (no frame parsed), which
+a batch weighs the takes it has left by (:func:`take_seconds`).
 """
 
 from __future__ import annotations
@@ -65,6 +67,7 @@ class FormatSpec:
     inspect: Optional[Callable[[Path, dict], dict]] = None
     add_arguments: Optional[Callable] = None
     priority: int = 0
+    seconds: Optional[Callable[[Path], Optional[float]]] = None  # the take's length, read cheaply (no frame parsed)
 
     def matches_name(self, path: Path) -> bool:
         if self.name_pattern and re.search(self.name_pattern, path.name):
@@ -194,6 +197,17 @@ def load_recording(path, format: Optional[str] = None, **opts) -> SkeletonSequen
     return spec.load(path, **opts)
 
 
+def take_seconds(path) -> Optional[float]:
+    """About how long a recording's take is, in seconds, read cheaply: from its first and last frames' times
+    or its line count (the format's ``seconds``), the frames between not parsed, so a batch can weigh the
+    takes it has left.  None when the format has no such reading or the file does not give one."""
+    try:
+        spec = detect_format(path)
+        return float(spec.seconds(Path(path))) if spec.seconds is not None else None
+    except (KinectSynthError, OSError, ValueError, IndexError):
+        return None
+
+
 # ---------------------------------------------------------------------------
 # statistics
 
@@ -293,19 +307,21 @@ def _inspect_oni(path, options: dict) -> dict:
 
 register_format(FormatSpec(
     "kinect-synth-json", "Kinect Synth skeleton take, JSON", ksynth_format.sniff_json,
-    ksynth_format.load_ksynth_json, (".json",), priority=30))
+    ksynth_format.load_ksynth_json, (".json",), priority=30, seconds=ksynth_format.take_seconds))
 register_format(FormatSpec(
     "kinect-synth-csv", "Kinect Synth skeleton take, CSV", ksynth_format.sniff_csv,
-    ksynth_format.load_ksynth_csv, (".csv",), priority=30))
+    ksynth_format.load_ksynth_csv, (".csv",), priority=30, seconds=ksynth_format.take_seconds))
 register_format(FormatSpec(
     "kinect-v2-csv", "Kinect v2 body CSV (timestamp, 25 x X,Y,Z,state)", kinect_v2_csv.sniff,
-    kinect_v2_csv.load_kinect_v2_csv, (".csv",), priority=20))
+    kinect_v2_csv.load_kinect_v2_csv, (".csv",), priority=20, seconds=kinect_v2_csv.take_seconds))
 register_format(FormatSpec(
     "utkinect", "UTKinect-Action3D joints_sXX_eYY.txt (frame, 20 x x y z)", utkinect.sniff,
-    utkinect.load_utkinect, (".txt",), name_pattern=r"^joints_s\d+_e\d+", priority=10))
+    utkinect.load_utkinect, (".txt",), name_pattern=r"^joints_s\d+_e\d+", priority=10,
+    seconds=utkinect.take_seconds))
 register_format(FormatSpec(
     "msr-action3d", "MSR Action3D *_skeleton3D.txt (20 lines of x y z c per frame)", msr_action3d.sniff,
-    msr_action3d.load_msr_action3d, (".txt",), name_pattern=r"_skeleton3D\.txt$", priority=5))
+    msr_action3d.load_msr_action3d, (".txt",), name_pattern=r"_skeleton3D\.txt$", priority=5,
+    seconds=msr_action3d.take_seconds))
 register_format(FormatSpec(
     "oni", "OpenNI .oni recording (depth/colour streams; skeletons need the OpenNI source)", _sniff_oni,
     None, (".oni",), inspect=_inspect_oni, priority=40))

@@ -40,6 +40,7 @@ from typing import Optional
 import numpy as np
 
 from ..core.errors import KinectSynthError
+from ..core.motion import file_end_lines
 from ..core.naming import KINECT_V1_JOINTS
 from ..core.signal import SkeletonSequence
 from ._common import (MAX_ABS_DEFAULT, RecordingError, TableFault, add_invalid_warning, check_on_error,
@@ -73,6 +74,13 @@ def sniff(path, head: bytes) -> bool:
     except ValueError:
         return False
     return vals[0].is_integer()
+
+
+def take_seconds(path) -> Optional[float]:
+    """The take's length in seconds from its first and last lines' frame numbers (the file's two ends only)."""
+    head, tail = file_end_lines(path)
+    full = [s.split() for s in tail if len(s.split()) == NCOLS]  # the last line may be cut short
+    return (float(full[-1][0]) - float(head[0].split()[0])) / CLOCK_FPS
 
 
 def _build(path, values, linenos, duplicates, max_abs, mirror, meta_extra=None) -> SkeletonSequence:
