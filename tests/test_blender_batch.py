@@ -624,9 +624,15 @@ def test_the_time_left_is_estimated_by_the_takes_lengths_not_their_file_sizes(tm
 
     msr = require_data("kinect", "msr-action3d", "real_world_coordinates", "a01_s01_e01_skeleton3D.txt")
     bvh = require_data("mocap", "cmu", "bvh", "02_01.bvh")
-    for clip in (bvh, require_data("mocap", "cmu", "asfamc", "35_01.amc"),
+    amc = require_data("mocap", "cmu", "asfamc", "35_01.amc")
+    sixty = tmp_path / "sixty" / "33_01.amc"  # CMU's trial table lists 33_01 at 60 fps: the real clip so named
+    sixty.parent.mkdir()
+    sixty.write_bytes(amc.read_bytes())
+    (sixty.parent / "33.asf").write_bytes((amc.parent / "35.asf").read_bytes())
+    for clip in (bvh, amc, sixty,
                  require_data("mocap", "bandai", "dataset-1", "data", "dataset-1_kick_normal_001.bvh")):
         assert pipeline.take_seconds(clip) == pytest.approx(load_motion(clip).duration, abs=1e-9), clip
+    assert pipeline.take_seconds(sixty) == pytest.approx(2 * pipeline.take_seconds(amc))
     first, second = pipeline.take_seconds(msr), pipeline.take_seconds(bvh)
     assert first == pytest.approx(3.533, abs=1e-3) and bvh.stat().st_size > 6 * msr.stat().st_size
     r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(msr), str(bvh),

@@ -88,7 +88,7 @@ def test_read_text_file(tmp_path):
 def test_inspect_motion_describes_a_clip_as_the_bake_reads_it(tmp_path):
     """``inspect_recording.py`` on a mocap clip: its frames, rate, duration and own joints, the skeleton (an
     AMC's .asf) or joint map (a BVH of another skeleton: the preset its names fit) it is read with, its units,
-    and its problems: a 60 fps CMU trial that the bake reads at 120 fps, a truncated file (the reader's error)."""
+    and its problems: an AMC whose rate nothing gives, a truncated file (the reader's error)."""
     from kinect_synth_addon.core.motion import inspect_motion
 
     amc = require_data("mocap", "cmu", "asfamc", "35_01.amc")
@@ -107,12 +107,20 @@ def test_inspect_motion_describes_a_clip_as_the_bake_reads_it(tmp_path):
     cmu = inspect_motion(require_data("mocap", "cmu", "bvh", "02_01.bvh"))
     assert cmu["skeleton"] == "the CMU skeleton's joints, by name (no joint map)" and len(cmu["joint_names"]) == 31
 
-    # CMU's trial table lists 33_01 at 60 fps: the same real clip under that name is said to play twice as fast
+    # CMU's trial table lists 33_01 at 60 fps: the same real clip under that name is read at that rate
     (tmp_path / "33.asf").write_bytes((amc.parent / "35.asf").read_bytes())
     (tmp_path / "33_01.amc").write_bytes(amc.read_bytes())
     info = inspect_motion(tmp_path / "33_01.amc")
-    assert info["warnings"] == ["its frame rate is 60 fps (CMU's trial table), but the Bake and the batch read every "
-                                "AMC take at 120 fps: it would play 2x as fast"]
+    assert (info["fps"], info["frames"], info["warnings"]) == (60.0, len(clip), [])
+    assert info["duration"] == pytest.approx(len(clip) / 60.0)
+    # a name neither the table nor HDM05's pattern knows: read at 120 fps, and said
+    (tmp_path / "own").mkdir()
+    (tmp_path / "own" / "walk.amc").write_bytes(amc.read_bytes())
+    (tmp_path / "own" / "walk.asf").write_bytes((amc.parent / "35.asf").read_bytes())
+    info = inspect_motion(tmp_path / "own" / "walk.amc")
+    assert info["fps"] == 120.0 and info["warnings"] == [
+        "AMC files carry no frame rate, and neither CMU's trial table nor the file name gives this one's: read at "
+        "120 fps"]
     cut = tmp_path / "cut.bvh"
     cut.write_bytes(require_data("mocap", "cmu", "bvh", "02_01.bvh").read_bytes()[:20000])
     with pytest.raises(MotionFileError, match=r"cut.bvh:\d+: file truncated in frame 17"):

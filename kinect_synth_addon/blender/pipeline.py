@@ -128,7 +128,7 @@ def load_signal(path, noise_cm: float = 0.0, dropout: float = 0.0, seed: int = 0
 
 def take_seconds(path) -> float | None:
     """About how long an input's take is, in seconds, read cheaply (a BVH's header, an AMC's first and last
-    frame numbers at the 120 fps its take is read at, a recording's first and last times or line count: no
+    frame numbers at the rate its take is read at, a recording's first and last times or line count: no
     frame parsed), or None: what a batch weighs the takes it has left by (a take's work is its frames on the
     engine's 30 fps timeline, whatever the file's rate or size)."""
     p = Path(path)
@@ -139,8 +139,9 @@ def take_seconds(path) -> float | None:
             return bvh_seconds(p)
         if p.suffix.lower() == ".amc":
             from ..core.asfamc import amc_seconds
+            from ..core.catalog import file_fps
 
-            return amc_seconds(p)
+            return amc_seconds(p, file_fps(p))
     except (OSError, ValueError):
         return None
     from ..sources.recordings import take_seconds as recording_seconds

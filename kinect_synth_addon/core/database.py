@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .catalog import actor_of, file_class, file_fps
+from .catalog import actor_of, file_class
 from .errors import KinectSynthError, MotionFileError
 from .motion import load_motion
 from .naming import KINECT_V1_JOINTS
@@ -317,9 +317,7 @@ class MotionDatabase:
             if cancel is not None and cancel():
                 raise BuildCancelled("database build cancelled")
             try:
-                m = load_motion(p)
-                if p.suffix.lower() == ".amc":
-                    m.fps = file_fps(p)
+                m = load_motion(p)  # an AMC at its rate (catalog.file_fps)
                 motions.append(m)
             except MotionFileError as e:
                 if strict:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .catalog import actor_of, file_class, file_fps
+from .catalog import actor_of, file_class
 from .checks import Number, Whole, shown
 from .control import calibrate_performer, control_signal_from_motion
 from .database import MotionDatabase, collect_motion_files
@@ -106,9 +106,7 @@ def evaluate(db_sources, test_sources, joints=PAPER_SIX, methods=METHODS, noise_
     log(f"database: {db.summary()}")
     clips = []
     for i, f in enumerate(test_files):
-        m = load_motion(f, asf=asf) if f.suffix.lower() == ".amc" else load_motion(f)
-        if f.suffix.lower() == ".amc":
-            m.fps = file_fps(f)
+        m = load_motion(f, asf=asf) if f.suffix.lower() == ".amc" else load_motion(f)  # an AMC at its rate
         gt = m.resampled(fps)
         sig = control_signal_from_motion(gt, fps=None, noise_cm=noise_cm, dropout=dropout, outliers=outliers,
                                          seed=seed + i)

@@ -108,6 +108,8 @@ def file_end_lines(path, n_bytes: int = 65536) -> tuple[list, list]:
 def load_motion(path, asf=None, joint_map=None, **kw) -> Motion:
     """Load a BVH or AMC file (AMC finds its ASF: see :func:`asfamc.find_asf`).
 
+    An AMC is read at its rate from CMU's trial table or an HDM05 name (:func:`.catalog.file_fps`;
+    120 fps when neither gives one) unless ``fps`` is given.
     A BVH of another skeleton (Bandai, Daz, Mixamo, Rokoko...) goes through a
     joint map (:mod:`.jointmap`): ``joint_map`` names a preset or a JSON file;
     when None, the library's own map file in the BVH's folder or one above it
@@ -136,7 +138,9 @@ def load_motion(path, asf=None, joint_map=None, **kw) -> Motion:
         return load_mapped_bvh(p, None, **kw)
     if ext == ".amc":
         from .asfamc import find_asf, load_amc
+        from .catalog import file_fps
 
+        kw.setdefault("fps", file_fps(p))  # an AMC has no rate: CMU's trial table's, or an HDM05 name's
         return load_amc(p, asf if asf is not None else find_asf(p), **kw)
     raise MotionFileError(p, f"unsupported motion file type {p.suffix!r} (expected .bvh or .amc)")
 
@@ -172,13 +176,9 @@ def inspect_motion(path) -> dict:
         info["description"] = "ASF/AMC motion clip"
         info["skeleton"] = m.meta["asf"]
         info["units"] = f"{asf.metres_per_unit * 100:.2f} cm per ASF length unit"
-        rate = file_fps(p, default=0.0)  # the database's: CMU's trial table, or an HDM05 name's rate
-        if not rate:
+        if not file_fps(p, default=0.0):  # load_motion's rate: CMU's trial table, or an HDM05 name's
             warnings.append(f"AMC files carry no frame rate, and neither CMU's trial table nor the file name gives "
                             f"this one's: read at {m.fps:g} fps")
-        elif rate != m.fps:
-            warnings.append(f"its frame rate is {rate:g} fps (CMU's trial table), but the Bake and the batch read "
-                            f"every AMC take at {m.fps:g} fps: it would play {m.fps / rate:g}x as fast")
     info.update({"frames": len(m), "duration": m.duration, "fps": m.fps, "joint_names": names,
                  "units": info.get("units") or m.meta.get("units"),
                  "bake": "a stand-in performer (its control points by FK; the paper's six with joints auto), "
