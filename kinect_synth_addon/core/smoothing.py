@@ -124,12 +124,19 @@ def _rts_back(filt, pred, smoothed_next):
     return x + G00 * dx + G01 * dv, v + G10 * dx + G11 * dv, na, nb, nc
 
 
-def _forward(z: np.ndarray, ok: np.ndarray, noise, accel):
+def _forward(z: np.ndarray, ok: np.ndarray, noise, accel, states: bool = True):
     """The Kalman filter of :class:`_CV` over ``z`` (T, C): (filtered states (T, 5, C), predicted
     states (T, 5, C), row 0 unused; each state is x, v and the covariance a, b, c) and the
-    innovations' log-likelihood per channel."""
+    innovations' log-likelihood per channel.  Without ``states``, only the log-likelihood is kept
+    (the states are None): a filter run to compare figures needs no (T, 5, C) arrays."""
     T, C = z.shape
     kf = _CV(C, noise, accel)
+    if not states:
+        for t in range(T):
+            if t > 0:
+                kf.predict()
+            kf.update(z[t], ok[t])
+        return None, None, kf.loglik
     filt = np.empty((T, 5, C))
     pred = np.empty((T, 5, C))
     for t in range(T):
@@ -137,6 +144,9 @@ def _forward(z: np.ndarray, ok: np.ndarray, noise, accel):
             pred[t] = kf.predict()
         filt[t] = kf.update(z[t], ok[t])
     return filt, pred, kf.loglik
+
+
+_GAIN_BLOCK = 1024  # frames whose RTS gains :func:`_backward` works out together
 
 
 def _backward(filt: np.ndarray, pred: np.ndarray, variance: bool = True):
@@ -153,15 +163,18 @@ def _backward(filt: np.ndarray, pred: np.ndarray, variance: bool = True):
             sm = _rts_back(filt[t], pred[t + 1], sm)
             out[t], var[t] = sm[0], sm[2]
         return out, var
-    G00, G01, G10, G11 = _rts_gains(*filt[:-1, 2:].transpose(1, 0, 2), *pred[1:, 2:].transpose(1, 0, 2))
     x, v = filt[:, 0], filt[:, 1]
     xp, vp = pred[:, 0], pred[:, 1]
     sx, sv = x[-1], v[-1]
     out[-1] = sx
-    for t in range(T - 2, -1, -1):
-        dx, dv = sx - xp[t + 1], sv - vp[t + 1]
-        sx, sv = x[t] + G00[t] * dx + G01[t] * dv, v[t] + G10[t] * dx + G11[t] * dv
-        out[t] = sx
+    for hi in range(T - 1, 0, -_GAIN_BLOCK):  # frames lo..hi-1's gains at once: a long take's memory stays flat
+        lo = max(hi - _GAIN_BLOCK, 0)
+        G00, G01, G10, G11 = _rts_gains(*filt[lo:hi, 2:].transpose(1, 0, 2), *pred[lo + 1:hi + 1, 2:].transpose(1, 0, 2))
+        for t in range(hi - 1, lo - 1, -1):
+            i = t - lo
+            dx, dv = sx - xp[t + 1], sv - vp[t + 1]
+            sx, sv = x[t] + G00[i] * dx + G01[i] * dv, v[t] + G10[i] * dx + G11[i] * dv
+            out[t] = sx
     return out, None
 
 
@@ -190,7 +203,7 @@ def fit_accel(z: np.ndarray, noise, grid, pool: int = 1) -> np.ndarray:
     grid = np.asarray(grid, dtype=np.float64)
     G = len(grid)
     _, _, ll = _forward(np.tile(z, (1, G)), np.ones((T, C * G), dtype=bool),
-                        np.tile(np.broadcast_to(noise, (C,)), G), np.repeat(grid, C))
+                        np.tile(np.broadcast_to(noise, (C,)), G), np.repeat(grid, C), states=False)
     return grid[_likeliest(ll, G, C, pool)]
 
 
@@ -321,17 +334,25 @@ def smooth_poses(root: np.ndarray, rotvecs: np.ndarray, accel_deg: float = 0.6, 
     if noise_deg is not None:
         s = np.full(J, np.radians(noise_deg) / 2.0)
     sr = float(noise_level(root, np.ones_like(root, dtype=bool))) if noise_cm is None else noise_cm / 100.0
-    # one filter pass over the quaternions (under each figure of the grid, to pick the likeliest per
-    # joint, as fit_accel does) and the root, then the RTS pass back over the channels kept
+    # per joint, the likeliest figure of the grid (as fit_accel does: a filter pass under each, keeping
+    # only the likelihoods), then the filter pass of the figures picked and the root, and the RTS pass
+    # back.  Each channel's filter is its own, so this is the grid's pass cut to the channels kept; the
+    # two passes keep the states of 4J + 3 channels, not of G x 4J + 3 (a long take's memory)
     C = 4 * J
     grid = np.radians(np.asarray(accel_grid_deg if accel_grid_deg is not None else [accel_deg], dtype=np.float64)) / 2
     G = len(grid)
-    zz = np.concatenate([np.tile(z, (1, G)), root], axis=1)
-    noise = np.concatenate([np.tile(np.repeat(np.maximum(s, 1e-9), 4), G), np.full(3, max(sr, 1e-9))])
-    accel = np.concatenate([np.repeat(grid, C), np.full(3, accel_cm / 100.0)])
-    filt, pred, ll = _forward(zz, np.ones(zz.shape, dtype=bool), noise, accel)
-    keep_cols = np.concatenate([_likeliest(ll[:G * C], G, C, 4) * C + np.arange(C), G * C + np.arange(3)])
-    out, _ = _backward(filt[:, :, keep_cols], pred[:, :, keep_cols], variance=False)
+    qnoise = np.repeat(np.maximum(s, 1e-9), 4)
+    if G > 1:
+        _, _, ll = _forward(np.tile(z, (1, G)), np.ones((T, G * C), dtype=bool), np.tile(qnoise, G),
+                            np.repeat(grid, C), states=False)
+        qaccel = grid[_likeliest(ll, G, C, 4)]
+    else:
+        qaccel = np.full(C, grid[0])
+    zz = np.concatenate([z, root], axis=1)
+    noise = np.concatenate([qnoise, np.full(3, max(sr, 1e-9))])
+    accel = np.concatenate([qaccel, np.full(3, accel_cm / 100.0)])
+    filt, pred, _ = _forward(zz, np.ones(zz.shape, dtype=bool), noise, accel)
+    out, _ = _backward(filt, pred, variance=False)
     sm = out[:, :C].reshape(T, J, 4)
     keep = s == 0.0
     sm[:, keep] = q[:, keep]
