@@ -227,8 +227,8 @@ def _run_in_profile(script_text, tmp_path, *args):
     script.write_text(script_text)
     env = dict(os.environ, HOME=str(home))
     env.pop("BLENDER_USER_RESOURCES", None)
-    for var in ("KINECT_SYNTH_CACHE", "KINECT_SYNTH_DATA"):  # an installed-only user has neither
-        env.pop(var, None)
+    for var in ("KINECT_SYNTH_CACHE", "KINECT_SYNTH_DATA", "KINECT_SYNTH_RECORDINGS", "XDG_DATA_HOME"):
+        env.pop(var, None)  # an installed-only user has none of Kinect Synth's; XDG's default
     r = subprocess.run([sys.executable, str(script), *map(str, args)], capture_output=True, text=True, env=env,
                        cwd=tmp_path, timeout=300)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -353,11 +353,13 @@ print("RESULT " + json.dumps(out))
 
 def test_uninstall_keeps_the_live_recordings(built_zip, tmp_path):
     """Blender deletes an extension's user folder when it is uninstalled: the sensor takes Live records by default
-    are the user's own and must not be in it (the database cache, which can be rebuilt, is)."""
+    are the user's own and must not be in it (the database cache, which can be rebuilt, is), nor in a cache
+    folder (~/.cache, which cleaners empty): they go in the user's data folder (XDG's on Linux)."""
     home, out = _run_in_profile(UNINSTALL, tmp_path, built_zip)
     assert out["uninstall"] == ["FINISHED"]
     assert out["cache"].startswith(out["user_folder"])
-    assert out["take"].startswith(str(home)) and not out["take"].startswith(out["user_folder"])
+    assert not out["take"].startswith(out["user_folder"])
+    assert Path(out["take"]).parent == home / ".local" / "share" / "kinect_synth" / "recordings"
     assert out["take_kept"]
 
 

@@ -706,7 +706,7 @@ def test_take_files_are_never_overwritten(addon, tmp_path, monkeypatch):
     bpy = addon
     from kinect_synth_addon.sources.nite import NITE_LIB
 
-    monkeypatch.setenv("KINECT_SYNTH_CACHE", str(tmp_path / "cache"))  # where a checkout's recordings go
+    monkeypatch.setenv("KINECT_SYNTH_RECORDINGS", str(tmp_path / "cache" / "recordings"))
     (tmp_path / "nite").mkdir()
     (tmp_path / "nite" / NITE_LIB).touch()  # a NiTE2 folder for Start's check (the test's sensor is a fake)
     monkeypatch.setenv("NITE2_REDIST64", str(tmp_path / "nite"))
@@ -736,6 +736,26 @@ def test_take_files_are_never_overwritten(addon, tmp_path, monkeypatch):
     assert bpy.data.actions[second.result.action.name]["kinect_synth_recording"] == str(second.raw_path)
 
 
+def test_recorded_takes_default_to_the_users_data_folder_not_a_cache(addon, tmp_path, monkeypatch):
+    """With the Recordings Folder preference empty, the takes go in the user's data folder (XDG's on Linux:
+    ``$XDG_DATA_HOME``, else ``~/.local/share``), not in ``~/.cache``, which cleaners empty, nor in the
+    database cache's folder; ``KINECT_SYNTH_RECORDINGS`` names another."""
+    import sys
+
+    from kinect_synth_addon.blender.prefs import recordings_path
+
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("KINECT_SYNTH_CACHE", str(tmp_path / "cache"))
+    for var in ("KINECT_SYNTH_RECORDINGS", "XDG_DATA_HOME"):
+        monkeypatch.delenv(var, raising=False)
+    assert recordings_path(addon.context) == tmp_path / "home" / ".local" / "share" / "kinect_synth" / "recordings"
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg"))
+    assert recordings_path(addon.context) == tmp_path / "xdg" / "kinect_synth" / "recordings"
+    monkeypatch.setenv("KINECT_SYNTH_RECORDINGS", str(tmp_path / "takes"))
+    assert recordings_path(addon.context) == tmp_path / "takes"
+
+
 def test_a_recordings_folder_that_cannot_be_written_is_said_at_start(addon, tmp_path, monkeypatch):
     """The take file's folder unwritable (here a file where the folder should be): Start says so at once, as a
     warning (the take is still kept as its Action), where before the user learnt it only from the message at
@@ -746,7 +766,7 @@ def test_a_recordings_folder_that_cannot_be_written_is_said_at_start(addon, tmp_
     from modal_ops import ModalStandIn
 
     bpy = addon
-    monkeypatch.setenv("KINECT_SYNTH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("KINECT_SYNTH_RECORDINGS", str(tmp_path / "cache" / "recordings"))
     (tmp_path / "cache").mkdir()
     (tmp_path / "cache" / "recordings").write_text("not a folder")
     (tmp_path / "nite").mkdir()

@@ -23,7 +23,8 @@ class KSYNTH_AP_preferences(bpy.types.AddonPreferences):
     )
     recordings_dir: StringProperty(name="Recordings Folder", subtype="DIR_PATH",
                                    description="Where Live saves the sensor frames of every recorded take "
-                                               "(empty: ~/.cache/kinect_synth/recordings, kept when the "
+                                               "(empty: recordings in your user data folder, "
+                                               "~/.local/share/kinect_synth on Linux; kept when the "
                                                "extension is uninstalled)")
     cache_dir: StringProperty(name="Cache Folder", subtype="DIR_PATH",
                               description="Database cache (empty: the extension's user folder)")
@@ -104,12 +105,13 @@ def cache_path(context=None, create: bool = True) -> Path:
 
 
 def recordings_path(context=None) -> Path:
-    """Where Live saves a recorded take's sensor frames: the preference, else ``recordings`` in the core's cache
-    folder, never the extension's user folder (Blender deletes that when the extension is uninstalled, and
-    these takes are the user's own).  Made by the take's writer when it has a frame."""
+    """Where Live saves a recorded take's sensor frames: the preference, else the core's
+    :func:`~..core.paths.recordings_dir` (in the user's data folder), never a cache folder (one may be
+    cleared) nor the extension's user folder (Blender deletes that when the extension is uninstalled): these
+    takes are the user's own.  Made by the take's writer when it has a frame."""
     p = get_prefs(context)
     if p is not None and p.recordings_dir.strip():
         return Path(bpy.path.abspath(p.recordings_dir.strip()))
-    from ..core.paths import cache_dir
+    from ..core.paths import recordings_dir
 
-    return cache_dir(create=False) / "recordings"
+    return recordings_dir()

@@ -14,6 +14,7 @@ from .errors import DataNotFoundError
 
 ENV_DATA = "KINECT_SYNTH_DATA"
 ENV_CACHE = "KINECT_SYNTH_CACHE"
+ENV_RECORDINGS = "KINECT_SYNTH_RECORDINGS"
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
@@ -38,3 +39,26 @@ def cache_dir(create: bool = True) -> Path:
     if create:
         path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def user_data_dir() -> Path:
+    """The folder of the user's own files that Kinect Synth writes (Live's recorded takes): not a cache folder,
+    which may be cleared, nor Blender's extension folder, which an uninstall deletes.  Linux (and other
+    Unix): ``$XDG_DATA_HOME/kinect_synth`` (default ``~/.local/share/kinect_synth``); macOS:
+    ``~/Library/Application Support/Kinect Synth``; Windows: ``%APPDATA%\\Kinect Synth``.  Not created here."""
+    import sys
+
+    if sys.platform == "win32":
+        base = os.environ.get("APPDATA")
+        return (Path(base) if base else Path.home() / "AppData" / "Roaming") / "Kinect Synth"
+    if sys.platform == "darwin":
+        return Path.home() / "Library" / "Application Support" / "Kinect Synth"
+    base = os.environ.get("XDG_DATA_HOME", "").strip()
+    return (Path(base).expanduser() if base else Path.home() / ".local" / "share") / "kinect_synth"
+
+
+def recordings_dir() -> Path:
+    """Where Live saves recorded takes by default: ``KINECT_SYNTH_RECORDINGS``, else ``recordings`` in
+    :func:`user_data_dir`.  Made by the take's writer when it has a frame."""
+    env = os.environ.get(ENV_RECORDINGS, "").strip()
+    return Path(env).expanduser() if env else user_data_dir() / "recordings"
