@@ -1169,3 +1169,85 @@ def test_live_refuses_a_rig_in_edit_mode_and_says_what_to_do(addon, engine):
     assert hidden not in session.status()
     _drive(session)
     assert session.error is None and f"take 'tabbed': {n} frames recorded" in session.message, session.message
+
+
+class FakeNiTESensor:
+    """A NiTE sensor stand-in: the worker's frame messages (every user NiTE tracks, as test_sources_openni's fake
+    user stream makes them from a real UTKinect performer) paced at ``fps``, through the real OpenNI2Source's
+    frame parsing and its user picker.  ``users_at(k)``: the users of frame ``k``."""
+
+    def __new__(cls, seq, users_at, n, fps=30.0, speed=1.0, nite="unused"):
+        from kinect_synth_addon.sources.openni_device import OpenNI2Source
+
+        class _Sensor(OpenNI2Source):
+            def _open(self):
+                self.t0, self.i = time.perf_counter(), 0
+
+            @property
+            def finished(self):
+                return self.i >= n
+
+            def _read_new(self):
+                due = min(n, int((time.perf_counter() - self.t0) * speed * fps) + 1)
+                out = []
+                while self.i < due:
+                    m = {"index": self.i, "timestamp": round(self.i * 1e6 / fps), "frame_id": self.i + 1,
+                         "depth": None, "skeletons": users_at(self.i)}
+                    out.append(self._make_frame(m))
+                    self.i += 1
+                return out
+
+            def _read_latest(self):
+                new = self._read_new()
+                return new[-1] if new else None
+
+            def _close(self):
+                pass
+
+        src = _Sensor(uri="Dummy", nite=nite)  # never opened for real: no worker process
+        src.name, src.fps = "fake NiTE sensor", fps
+        return src
+
+
+def test_the_status_line_and_the_message_say_which_nite_user_the_rig_follows(bpy, engine, monkeypatch):
+    """NiTE tracks several people and its user picker chooses the one who drives the rig; Live did not say
+    whom, nor that the rig passed to another.  The status line now names the user followed, says for a few
+    seconds that the rig switched (and why: the nearest the centre, the one followed lost), and the message at
+    Stop names the users and the sensor frame (and key) of the switch."""
+    from kinect_synth_addon.blender import live, pipeline
+    from test_sources_openni import _nite_user
+
+    db, seq, _ = engine
+    obj = _new_scene(bpy)
+    monkeypatch.setattr(live, "USER_NOTE_SECONDS", 0.3)  # the switch's note, short enough to see it end
+
+    def users_at(k):
+        fr = seq.frame(k)
+        if k < 30:  # the performer, and a bystander far to the side
+            return [_nite_user(2, fr, 1.1), _nite_user(1, fr, 0.6)]
+        return [_nite_user(2, fr, 1.1), _nite_user(3, fr, -0.2)]  # the performer left; another near the centre
+
+    n = 120
+    src = FakeNiTESensor(seq, users_at, n, fps=30.0, speed=2.0)
+    session = live.begin(live.LiveSession(src, pipeline.make_synthesizer(db, "six", "nn").step, obj,
+                                          action_name="two_people"), use_timer=False)
+    seen, t_end = [], time.perf_counter() + 60.0
+    while not session.finished and time.perf_counter() < t_end:
+        session.tick()
+        seen.append((src.i, session.status()))
+        time.sleep(1 / 120)
+    assert session.error is None and session.result is not None, session.message
+    [(t, was, now)] = src.user_picker.switches  # the performer lost about half a second after last seen
+    lost = round(t * 30)
+    assert (was, now) == (1, 3) and 29 + 15 <= lost <= 29 + 16
+    assert session.user_switches == [(lost + 1, pytest.approx(t), 1, 3)]  # sensor frame numbers count from 1
+    before = [st for i, st in seen if 5 < i < lost and " fps" in st]
+    switched = [st for _i, st in seen if "switched" in st]
+    after = [st for i, st in seen if i > lost + 30 and " fps" in st]
+    assert before and all(st.endswith("; following NiTE user 1") for st in before), before[-3:]
+    assert switched and all(st.endswith("; switched to NiTE user 3 (nearest the centre; user 1 lost)")
+                            for st in switched), switched[-3:]
+    assert after and after[-1].endswith("; following NiTE user 3"), after[-3:]
+    assert (f"followed NiTE user 1, then user 3 from sensor frame {lost + 1} (key {lost + 1}) (the user nearest "
+            f"the centre, once the one followed was lost)") in session.message, session.message
+    assert live.report_level(session) == {"INFO"}  # who is followed is not a problem

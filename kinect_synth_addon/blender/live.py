@@ -58,6 +58,7 @@ TIMER_INTERVAL = 1.0 / 120.0  # how often the consumer looks for a new pose
 RATE_WINDOW = 1.0  # the status line's fps: poses applied in the last second
 STALL_SECONDS = 1.0  # the worker read no frame for this long: the status line says the source sends nothing
 CLOCK_NOTE_SECONDS = 5.0  # the status line says the source's clock went back for this long after it did
+USER_NOTE_SECONDS = 5.0  # the status line says another NiTE user took the rig for this long after they did
 
 
 @dataclass
@@ -149,6 +150,10 @@ class LiveSession:
         self.frames_read = 0
         self.clock_jumps: list = []
         self._clock_jump_seen: float | None = None  # perf_counter() of the last one (the status line's note)
+        # each time the source's user picker (NiTE: several people in view) gave the rig to another user:
+        # (sensor frame number in the take, its take time, the user lost, the user now followed)
+        self.user_switches: list = []
+        self._user_switch_seen: float | None = None  # perf_counter() of the last one (the status line's note)
         self._key_of = None  # take time -> scene frame, once the take is baked
         self._thread: threading.Thread | None = None
         self._timer_registered = False
@@ -222,7 +227,9 @@ class LiveSession:
                     time.sleep(0.001)
                     continue
                 self._last_active = time.perf_counter()
+                own_times, first = [float(f.timestamp) for f in frames], self.frames_read + 1
                 frames = self._on_one_clock(frames)
+                self._note_user_switches(frames, own_times, first)
                 for frame in frames:  # every sensor frame goes to the take file, even those not synthesized
                     self._write_raw(frame)
                 if len(frames) > 1 and not self._keeps_up(frames):
@@ -282,6 +289,27 @@ class LiveSession:
             self._last_t = t
             out.append(frame)
         return out
+
+    def _note_user_switches(self, frames, own_times, first) -> None:
+        """The source's picker gave the rig to another user in these frames (worker thread): note the sensor
+        frame it did at (``first``: the number of ``frames[0]`` in the take) and its time on the take's clock."""
+        switches = getattr(getattr(self.source, "user_picker", None), "switches", None) or []
+        for t, lost, now in switches[len(self.user_switches):]:
+            k = next((i for i, own in enumerate(own_times) if own == t), len(frames) - 1)
+            self.user_switches.append((first + k, float(frames[k].timestamp), lost, now))
+            self._user_switch_seen = time.perf_counter()
+
+    def _user_note(self, key_of=None) -> str:
+        """Who the source's picker followed, for the message (``key_of(t)``: the scene frame of take time ``t``)."""
+        picker = getattr(self.source, "user_picker", None)
+        if picker is None:
+            return ""
+        if not self.user_switches:
+            return f"followed NiTE user {picker.user}" if picker.user is not None else "NiTE tracked no user"
+        then = ", ".join(f"user {now} from sensor frame {n}" + (f" (key {key_of(t)})" if key_of is not None else "")
+                         for n, t, _lost, now in self.user_switches)
+        return (f"followed NiTE user {self.user_switches[0][2]}, then {then} (the user nearest the centre, once "
+                f"the one followed was lost)")
 
     def _clock_warning(self, key_of=None) -> str:
         """What the source's clock did, for the message (``key_of(t)``: the scene frame of take time ``t``)."""
@@ -447,8 +475,17 @@ class LiveSession:
         fps = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
         lat = float(np.mean(self._latency)) if self._latency else 0.0
         note = ""
+        picker = getattr(self.source, "user_picker", None)
+        if picker is not None:  # several people in view (NiTE): say whom the rig follows
+            if self._user_switch_seen is not None and now - self._user_switch_seen < USER_NOTE_SECONDS:
+                _n, _t, lost, user = self.user_switches[-1]
+                note = f"; switched to NiTE user {user} (nearest the centre; user {lost} lost)"
+            elif picker.user is not None:
+                note = f"; following NiTE user {picker.user}"
+            else:
+                note = "; no NiTE user tracked yet"
         if self._clock_jump_seen is not None and now - self._clock_jump_seen < CLOCK_NOTE_SECONDS:
-            note = f"; source clock went back at frame {self.clock_jumps[-1][0]}, take continued"
+            note += f"; source clock went back at frame {self.clock_jumps[-1][0]}, take continued"
         try:
             obj = self._target()
         except (KinectSynthError, ReferenceError):  # gone: the next tick ends the take and says so
@@ -526,6 +563,12 @@ class LiveSession:
             self.error = self.error or parts[-1]
         finally:
             if not self.preparing:
+                try:
+                    followed = self._user_note(self._key_of if self.result is not None else None)
+                except Exception as e:  # a message must never fail the stop
+                    followed = f"the NiTE user followed is not known ({type(e).__name__}: {e})"
+                if followed:
+                    parts.append(followed)
                 try:
                     warning = self._clock_warning(self._key_of if self.result is not None else None)
                 except Exception as e:  # a message must never fail the stop

@@ -50,6 +50,9 @@ class Source:
     name: str = "source"
     #: nominal frame rate, when known
     fps: Optional[float] = None
+    #: a source that tracks several people sets a picker here (:class:`.nite.UserPicker`: ``user``, the one
+    #: followed, and ``switches``, each time another took over), which Live names in its status line
+    user_picker = None
 
     def __init__(self) -> None:
         self._is_open = False

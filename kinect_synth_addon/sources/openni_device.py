@@ -226,7 +226,8 @@ class OpenNI2Source(Source):
         self.frames: collections.deque = collections.deque(maxlen=keep_frames)
         from .nite import UserPicker
 
-        self.user_picker = UserPicker()  # which NiTE user drives the rig (nite.UserPicker's rule)
+        # which NiTE user drives the rig (nite.UserPicker's rule); depth only (no NiTE): nobody to pick
+        self.user_picker = UserPicker() if nite is not None else None
         self.info: dict = {}
         self.intrinsics: Optional[Intrinsics] = None
         self.delivered = 0  # frames returned to the caller
@@ -349,7 +350,7 @@ class OpenNI2Source(Source):
         conf = np.zeros(j)
         user = 0
         skels = m.get("skeletons") or []
-        chosen = self.user_picker.pick(skels, m["timestamp"] / 1e6)
+        chosen = self.user_picker.pick(skels, m["timestamp"] / 1e6) if self.user_picker is not None else None
         if chosen is not None:
             user, pos, conf = chosen
         f = SkeletonFrame(timestamp=m["timestamp"] / 1e6, positions=pos, confidence=conf,
@@ -489,7 +490,8 @@ class OpenNI2Source(Source):
         self._failed = None
         self._pending = 0
         self.delivered = self.received = 0
-        self.user_picker.reset()
+        if self.user_picker is not None:
+            self.user_picker.reset()
         self.frames.clear()
         self._inbox.clear()
         self._control = queue.Queue()
