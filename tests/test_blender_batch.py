@@ -644,4 +644,49 @@ def test_the_time_left_is_estimated_by_the_takes_lengths_not_their_file_sizes(tm
                   log, re.M)
     assert m, log
     took, left = float(m.group(1)), 60 * int(m.group(2)) + int(m.group(3))
-    assert abs(left - took * second / first) <= 0.5 + 0.01, log  # (the clock shows whole seconds)
+    from kinect_synth_addon.blender.batch import time_left
+
+    # by length: the fixed cost per take and the cost per second of take (one take done: the fit's prior)
+    assert abs(left - time_left([(first, took)], [second])) <= 0.5 + 0.02, log  # (the clock shows whole seconds)
+
+
+def test_the_time_left_counts_a_fixed_cost_per_take_and_a_cost_per_second_of_take(bpy, tmp_path):
+    """Each take costs about a second whatever its length (the performer's calibration), so scaled by length
+    alone the time left after short takes ran high: after two MSR takes (3.5 and 2.2 s of take, over a second
+    each) the 70 s UTKinect take was estimated at 70 / 5.7 times their time (about 30 s; it takes a third of
+    that).  The time is now fitted as a fixed cost per take plus a cost per second of take, by least squares
+    over the takes done, leaning on a fixed cost of a second (at most half the quickest take's time) as much as
+    on one take."""
+    import re
+
+    from kinect_synth_addon.blender import batch
+
+    assert batch.time_left([], [10.0]) is None
+    # takes that cost exactly 1 s + 0.1 s per second of take: the fit finds it
+    assert batch.time_left([(10.0, 2.0), (20.0, 3.0), (30.0, 4.0)], [40.0, 50.0]) == pytest.approx(2 + 9.0)
+    # one take: the fixed cost is the prior's (a second, at most half its time), the rest its length's
+    assert batch.time_left([(3.5, 1.4)], [70.0]) == pytest.approx(0.7 + 70 * 0.7 / 3.5)
+    assert batch.time_left([(3.5, 3.0)], [70.0, 2.0]) == pytest.approx(2 * 1.0 + 72 * 2.0 / 3.5)
+    # a longer take that was quicker (noise) gives no negative cost per second: the fixed cost alone
+    assert batch.time_left([(2.0, 3.0), (40.0, 1.0)], [100.0]) == pytest.approx((3.0 + 1.0 + 0.5) / 3)
+
+    msr = require_data("kinect", "msr-action3d", "real_world_coordinates")
+    takes = [msr / "a01_s01_e01_skeleton3D.txt", msr / "a02_s01_e01_skeleton3D.txt",
+             require_data("kinect", "utkinect", "joints_s01_e01.txt")]
+    lengths = batch.take_lengths([(f, f.name) for f in takes])
+    assert lengths == pytest.approx([3.533, 2.2, 70.0], abs=1e-3)
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", *map(str, takes),
+                        "--output", str(tmp_path / "o.blend"), *_small_db_args(tmp_path), "--quality", "draft"],
+                       capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)), timeout=600)
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log
+    took = [float(re.search(rf"^\[{i}/3\] {f.name}: Action .*, (\d+\.\d\d) s \(", log, re.M).group(1))
+            for i, f in enumerate(takes, 1)]
+    m = re.search(rf"^\[2/3\] {takes[1].name}: Action .*; elapsed \d+:\d\d, about (\d+):(\d\d) left$", log, re.M)
+    assert m, log
+    left = 60 * int(m.group(1)) + int(m.group(2))
+    fitted = batch.time_left(list(zip(lengths[:2], took[:2])), lengths[2:])
+    assert abs(left - fitted) <= 0.5 + 0.1, log  # (the clock shows whole seconds; the times are logged rounded)
+    by_length = sum(took[:2]) / sum(lengths[:2]) * lengths[2]  # the old estimate
+    assert left < 0.7 * by_length, log
+    assert abs(left - took[2]) < abs(by_length - took[2]), log  # nearer what the long take really took

@@ -50,6 +50,8 @@ from .prefs import cache_path, default_db_sources
 from .retarget_bake import bake_retargeted, foot_locked, overridden_keys, plan_target
 from .rig import bind_armature
 
+FIXED_COST_GUESS = 1.0  # s a take costs whatever its length (mostly the performer's calibration): the fit's prior
+
 # an installed extension has no data folder: without --db the batch says to give one
 DB_HINT = "give the database's sources with --db: folders (or files) of .bvh/.amc clips"
 
@@ -321,6 +323,33 @@ def take_lengths(files) -> list:
     return [s if s is not None else b * per_byte for s, b in zip(seconds, sizes)]
 
 
+def time_left(done, lengths_left) -> float | None:
+    """About how long the takes left will take, or None before any take is done.
+
+    ``done``: ``(length s, time s)`` of each take baked; ``lengths_left``: the lengths of the takes left
+    (:func:`take_lengths`).  A take's time is fitted as a fixed cost per take (the performer's calibration,
+    about a second, whatever the take's length) plus a cost per second of take, ``a + b * length``, by least
+    squares over the takes done.  The fit also leans on a fixed cost of :data:`FIXED_COST_GUESS` (at most half
+    the quickest take's time) as much as on one take: one take done, or takes of about one length, cannot tell
+    the two costs apart, and scaled by length alone, short takes made the long ones after them look far
+    longer than they are.  Neither cost is below zero."""
+    if not done:
+        return None
+    lengths = [float(n) for n, _ in done]
+    times = [float(t) for _, t in done]
+    prior = min(FIXED_COST_GUESS, 0.5 * min(times))
+    # least squares of [1, L] (a, b) = t over the takes, plus the row [1, 0] (a, b) = prior: the normal equations
+    n, sl, sll = len(done) + 1, sum(lengths), sum(x * x for x in lengths)
+    st, slt = sum(times) + prior, sum(x * t for x, t in zip(lengths, times))
+    det = n * sll - sl * sl  # > 0 but when every take done is of length 0 (the prior row makes it regular)
+    a, b = ((st * sll - sl * slt) / det, (n * slt - sl * st) / det) if det > 0 else (0.0, -1.0)
+    if b < 0:  # longer takes were quicker (noise), or no length to go by: the fixed cost alone
+        a, b = st / n, 0.0
+    elif a < 0:  # longer takes cost more than in proportion: the length alone
+        a, b = 0.0, slt / sll
+    return a * len(lengths_left) + b * sum(lengths_left)
+
+
 def action_name_for(template, path: Path, n_inputs: int) -> str:
     if not template:
         return path.stem
@@ -432,7 +461,7 @@ def run(argv=None) -> int:
     t_all = time.perf_counter()
     stopped, done = None, 0  # done: the inputs baked or failed
     lengths = take_lengths(files)  # what is left to do: the takes' lengths
-    work = [0.0, 0.0]  # seconds spent baking takes (no database load) and the takes' lengths
+    work = []  # each take baked: its length and the seconds spent baking it (no database load)
     with interruptible():
         try:
             for i, (f, shown) in enumerate(files, 1):
@@ -477,9 +506,8 @@ def run(argv=None) -> int:
                 done = i
                 res = results[-1]
                 names = " and ".join(repr(r.action.name) for r in results)
-                work[0] += dt
-                work[1] += lengths[i - 1]
-                left = sum(lengths[i:]) * work[0] / work[1] if work[1] > 0 else None  # takes cost their length
+                work.append((lengths[i - 1], dt))
+                left = time_left(work, lengths[i:])  # a fixed cost per take plus one per second of take
                 log(f"{tag}: Action {names}, frames {res.frame_start}-{res.frame_end}, "
                     f"{res.n_curves} curves, {dt:.2f} s ({dur / dt if dt > 0 else float('inf'):.1f}x real time); "
                     f"elapsed {clock_text(time.perf_counter() - t_all)}"
