@@ -249,3 +249,61 @@ def test_a_cache_save_that_fails_or_is_interrupted_leaves_no_temporary_file(db, 
     monkeypatch.undo()
     db.save(cache, key="new")  # uninterrupted, it is replaced
     assert MotionDatabase.load(cache, key="new").clip_names == db.clip_names
+
+
+def test_the_temporary_file_of_a_killed_save_is_removed_when_the_cache_folder_is_next_written(db, tmp_path, capfd):
+    """A save killed mid-write (kill -9; a SIGTERM outside the batch) runs no clean-up: its temporary file
+    stayed beside the cache for good.  The next save into the folder removes it, silently, as it does any save
+    temporary whose process (the pid in its name) is gone; never one of a live process, which may be saving
+    right now, nor a file whose name a save does not write."""
+    import signal
+    import subprocess
+    import sys
+    import warnings
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cache = tmp_path / "motiondb-k.npz"
+    db.save(cache, key="k")
+    code = ("import sys, time\n"
+            "from kinect_synth_addon.core import database as dbmod\n"
+            "db = dbmod.MotionDatabase.load(sys.argv[1])\n"
+            "real_open = open\n"
+            "class Stalls:\n"  # the file the save writes, stalled after 100 kB: the parent kills it there
+            "    def __init__(self, *a): self.f, self.n = real_open(*a), 0\n"
+            "    def write(self, data):\n"
+            "        self.n += len(data)\n"
+            "        if self.n > 100_000:\n"
+            "            self.f.flush(); print('mid-write', flush=True); time.sleep(120)\n"
+            "        return self.f.write(data)\n"
+            "    def __getattr__(self, name): return getattr(self.f, name)\n"
+            "    def __enter__(self): return self\n"
+            "    def __exit__(self, *exc): self.f.close()\n"
+            "dbmod.open = Stalls\n"
+            "db.save(sys.argv[1], key='new')\n")
+    killed = subprocess.Popen([sys.executable, "-c", code, str(cache)], cwd=root, stdout=subprocess.PIPE, text=True)
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    try:
+        assert killed.stdout.readline().strip() == "mid-write"
+        killed.send_signal(signal.SIGKILL)
+        killed.wait(timeout=30)
+        left = [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+        assert len(left) == 1 and left[0].startswith(f"motiondb-k.npz.{killed.pid}."), left
+        assert (tmp_path / left[0]).stat().st_size > 0  # half a cache
+        kept = [f"motiondb-k.npz.{live.pid}.140234.tmp",  # a live process's save, maybe being written now
+                f"motiondb-other.npz.{os.getpid()}.1.tmp",  # this process's own
+                f"notes.npz.{killed.pid}.1.tmp",  # not a name a save here writes
+                f"motiondb-k.npz.{killed.pid}.tmp"]
+        for name in kept:
+            (tmp_path / name).write_bytes(b"partial")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            db.save(tmp_path / "motiondb-other.npz", key="other")  # another cache into the same folder
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+            ["motiondb-k.npz", "motiondb-other.npz", *kept])
+        assert capfd.readouterr() == ("", "")  # nothing said
+        assert MotionDatabase.load(cache, key="k").clip_names == db.clip_names  # the killed save's cache as it was
+    finally:
+        for p in (killed, live):
+            p.kill()
+            p.wait(timeout=30)

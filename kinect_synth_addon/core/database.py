@@ -13,6 +13,8 @@ import contextlib
 import hashlib
 import json
 import os
+import re
+import sys
 import threading
 import time
 import zipfile
@@ -30,6 +32,8 @@ from .skeleton import (FORWARD, Skeleton, global_rotations_frames_last, mean_ske
                        sensor_specs)
 
 DB_VERSION = 4
+# the temporary file a cache save writes (MotionDatabase.save): "<cache name>.<pid>.<thread id>.tmp"
+_SAVE_TMP = re.compile(r"^(?P<cache>.+\.npz)\.(?P<pid>\d+)\.\d+\.tmp$")
 MOTION_SUFFIXES = (".bvh", ".amc")
 
 
@@ -340,9 +344,12 @@ class MotionDatabase:
     # ------------------------------------------------------------------
     def save(self, path, key: str = "") -> None:
         """Write the cache: to a temporary file beside ``path``, renamed over it when complete, so a reader
-        never sees half a file; a save that fails or is interrupted removes the temporary file."""
+        never sees half a file; a save that fails or is interrupted removes the temporary file.  The temporary
+        files of saves whose process was killed (``kill -9``, a crash) are removed first
+        (:func:`remove_dead_saves`)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
+        remove_dead_saves(path)
         header = {
             "version": DB_VERSION, "key": key, "fps": self.fps,
             "clip_names": self.clip_names, "clip_sources": self.clip_sources,
@@ -421,6 +428,59 @@ class MotionDatabase:
         db.meta["cache_path"] = str(path)
         db.meta["from_cache"] = False
         return db
+
+
+def _process_alive(pid: int) -> bool:
+    """False only when no process ``pid`` runs on this machine (when in doubt: true)."""
+    if pid <= 0:
+        return True
+    if sys.platform == "win32":  # os.kill(pid, 0) would end the process there (TerminateProcess)
+        import ctypes
+
+        kernel32 = ctypes.WinDLL("kernel32", use_last_error=True)
+        kernel32.OpenProcess.restype = ctypes.c_void_p
+        kernel32.OpenProcess.argtypes = (ctypes.c_ulong, ctypes.c_int, ctypes.c_ulong)
+        kernel32.GetExitCodeProcess.argtypes = (ctypes.c_void_p, ctypes.POINTER(ctypes.c_ulong))
+        kernel32.CloseHandle.argtypes = (ctypes.c_void_p,)
+        handle = kernel32.OpenProcess(0x1000, False, pid)  # PROCESS_QUERY_LIMITED_INFORMATION
+        if not handle:
+            return ctypes.get_last_error() != 87  # ERROR_INVALID_PARAMETER: no such process
+        try:
+            code = ctypes.c_ulong()
+            return not kernel32.GetExitCodeProcess(handle, ctypes.byref(code)) or code.value == 259  # STILL_ACTIVE
+        finally:
+            kernel32.CloseHandle(handle)
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # e.g. another user's process: it is there
+        return True
+    return True
+
+
+def remove_dead_saves(path) -> list:
+    """Remove the temporary files beside the cache ``path`` that saves left when their process was killed
+    (``kill -9``, a crash, a SIGTERM outside the batch: nothing ran to remove them), and return them.  Only
+    the names :meth:`MotionDatabase.save` writes (a ``motiondb-*.npz`` cache's, or ``path``'s), and only
+    those whose process (the pid in the name) is gone: a live one may be saving right now.  Silent: a file
+    that cannot be removed is left for the next save."""
+    path = Path(path)
+    removed = []
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        return removed
+    for p in entries:
+        m = _SAVE_TMP.match(p.name)
+        if m is None or not (m["cache"].startswith("motiondb-") or m["cache"] == path.name):
+            continue
+        if _process_alive(int(m["pid"])):
+            continue
+        with contextlib.suppress(OSError):
+            p.unlink()
+            removed.append(p)
+    return removed
 
 
 def default_sources():
