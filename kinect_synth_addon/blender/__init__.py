@@ -24,6 +24,11 @@ def register():
     props.register_props()
     bpy.types.VIEW3D_MT_armature_add.append(operators.menu_add_rig)
     live.register()
+    from ..core.deps import scipy_problem
+
+    problem = scipy_problem()
+    if problem is not None:  # enabled all the same: the panels show it, Bake and Start report it
+        print(f"Kinect Synth: {problem}")
 
 
 def unregister():

@@ -10,6 +10,7 @@ from pathlib import Path
 import bpy
 from bpy.props import BoolProperty
 
+from ..core.deps import require_scipy
 from ..core.errors import KinectSynthError
 from . import live, pipeline
 from .prefs import cache_path, db_sources, get_prefs, recordings_path
@@ -358,6 +359,7 @@ class KSYNTH_OT_build_database(_JobOperator, bpy.types.Operator):
     job = DB_JOB
 
     def _args(self, context):
+        require_scipy()  # an extension whose scipy does not load says why (core.deps), not a traceback
         return db_sources(context, _settings(context)), cache_path(context)
 
     def execute(self, context):  # synchronous (scripts, background)
@@ -412,6 +414,7 @@ SENSOR_BAKE = "Bake works on a file; record a live take with Start/Stop"
 
 def bake_request(context) -> dict:
     """Everything a bake needs from the scene, read on the main thread (the worker never touches bpy)."""
+    require_scipy()  # an extension whose scipy does not load says why (core.deps), not a traceback
     s = _settings(context)
     if s.source_kind == "SENSOR":  # the file field is hidden then: never bake what it still holds
         raise KinectSynthError(SENSOR_BAKE)
@@ -638,6 +641,7 @@ class KSYNTH_OT_live_start(bpy.types.Operator):
         synthesizer and opens the source (the operator returns at once)."""
         if DB_JOB.running:
             raise KinectSynthError("the database is still being built: start when it is ready")
+        require_scipy()  # an extension whose scipy does not load says why (core.deps), not a traceback
         s = _settings(context)
         obj = _target(context, s)
         live.check_target(obj)  # before anything is loaded: a rig Live cannot drive is said at once

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import textwrap
+
 import bpy
 
+from ..core.deps import scipy_problem
 from . import live, pipeline
 from .operators import BAKE_JOB, DB_JOB, SENSOR_BAKE
 
@@ -16,6 +19,14 @@ def _job_progress(layout, job, cancel_op):
     else:  # pragma: no cover - Blender < 4.0
         row.label(text=f"{100 * job.progress:.0f}% {job.message}")
     row.operator(cancel_op, text="", icon="CANCEL")
+
+
+def alert_lines(layout, text, width: int = 60):
+    """A long message as red lines (a label does not wrap)."""
+    col = layout.column(align=True)
+    col.alert = True
+    for i, line in enumerate(textwrap.wrap(text, width)):
+        col.label(text=line, icon="ERROR" if i == 0 else "BLANK1")
 
 
 class _Base:
@@ -35,6 +46,9 @@ class KSYNTH_PT_main(_Base, bpy.types.Panel):
     bl_label = "Kinect Synth"
 
     def draw(self, context):
+        problem = scipy_problem()
+        if problem is not None:  # the extension's scipy does not load: nothing below can run (core.deps)
+            alert_lines(self.layout, problem)
         self.layout.operator("ksynth.add_rig", icon="ARMATURE_DATA")
 
 

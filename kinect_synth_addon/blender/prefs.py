@@ -35,6 +35,13 @@ class KSYNTH_AP_preferences(bpy.types.AddonPreferences):
 
     def draw(self, context):
         layout = self.layout
+        from ..core.deps import scipy_problem
+
+        problem = scipy_problem()
+        if problem is not None:  # shown where the add-on was just enabled (core.deps)
+            from .panels import alert_lines
+
+            alert_lines(layout, problem, width=90)
         layout.use_property_split = True
         col = layout.column(heading="Data")
         col.prop(self, "mocap_dir")

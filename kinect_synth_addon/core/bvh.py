@@ -12,7 +12,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+try:
+    from scipy.spatial.transform import Rotation
+except (ImportError, OSError) as _error:  # a scipy that does not load (macOS 11): the add-on still enables,
+    from .deps import Unavailable  # and says why (core.deps)
+
+    Rotation = Unavailable(_error)
 
 from .errors import MotionFileError
 from .motion import MAX_ABS_VALUE, Motion, read_text_file

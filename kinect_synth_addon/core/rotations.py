@@ -11,7 +11,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+try:
+    from scipy.spatial.transform import Rotation
+except (ImportError, OSError) as _error:  # a scipy that does not load (macOS 11): the add-on still enables,
+    from .deps import Unavailable  # and says why (core.deps)
+
+    Rotation = Unavailable(_error)
 
 # Y-up (CMU, BVH, OpenNI) to Blender's Z-up: (x, y, z) -> (x, -z, y).
 Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
