@@ -14,7 +14,10 @@ if str(ROOT) not in sys.path:
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from kinect_synth_addon.core.cli import arg_type, clock_text, output_problem, script_args  # noqa: E402,F401
+from kinect_synth_addon.core.cli import arg_type, clock_text, output_problem, script_args  # noqa: E402
+
+# what the scripts take from here: its own helpers, and the argument helpers of core.cli re-exported
+__all__ = ["ROOT", "arg_type", "clock_text", "output_problem", "script_args", "synthesis_option", "write_json"]
 
 
 def synthesis_option(text):

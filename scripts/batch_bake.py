@@ -8,16 +8,17 @@ checkout (its docstring and ``--help`` say how; the installed extension runs it 
 
 from __future__ import annotations
 
+import importlib
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # scripts/ (blender -P does not add it)
-import _common  # noqa: E402,F401  (sets the import path)
+importlib.import_module("_common")  # sets the import path (and one BLAS thread)
 
 
 def run(argv=None) -> int:
     try:
-        import scipy  # noqa: F401  (the engine's; Blender itself ships only numpy)
+        importlib.import_module("scipy")  # the engine's; Blender itself ships only numpy
     except ImportError:
         print("batch_bake: error: scipy cannot be imported in this Python. In Blender, install the Kinect Synth "
               "extension first (it bundles scipy: README, 'Install in Blender'); or run `python "

@@ -12,7 +12,7 @@ from kinect_synth_addon.core.asfamc import find_asf, load_amc, load_asf, parse_a
 from kinect_synth_addon.core.catalog import file_fps
 from kinect_synth_addon.core.errors import MotionFileError
 from kinect_synth_addon.core.motion import load_motion
-from kinect_synth_addon.core.naming import JOINT_INDEX, JOINTS
+from kinect_synth_addon.core.naming import JOINT_INDEX
 from tests.conftest import require_data
 
 CMU = 0.0254 / 0.45

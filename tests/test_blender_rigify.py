@@ -287,7 +287,7 @@ def test_rigify_ground_root_motion(bpy, rig):
     from kinect_synth_addon.blender.retarget_bake import bake_retargeted
 
     m = load_motion(require_data(*BANDAI_KICK)).slice(40, 130)  # steps in, kicks and spins
-    rep_on, rep_off = {}, {}
+    rep_on = {}
     from kinect_synth_addon.blender import retarget_bake
 
     on = retarget_bake.bake_rigify_controls(rig, m, "kick_rm", root_motion="ground", report=rep_on)

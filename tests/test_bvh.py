@@ -319,7 +319,6 @@ def _bad_cases(lines):
     """(name, text, expected 1-based line, problem words, frames kept)"""
     mi = _motion_index(lines)
     first = mi + 3  # index of the first frame line
-    n = int(lines[mi + 1].split(":")[1])
 
     def frame_line(k, new):
         out = list(lines)

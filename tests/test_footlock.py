@@ -8,7 +8,6 @@ from kinect_synth_addon.core.errors import KinectSynthError
 from kinect_synth_addon.core.footlock import LEGS, detect_plants, foot_lock, sliding_speed
 from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.naming import JOINT_INDEX
-from kinect_synth_addon.core.rotations import rotvec_to_matrix
 
 CLIPS = [
     ("mocap", "cmu", "bvh", "02_01.bvh"),

@@ -16,7 +16,7 @@ from kinect_synth_addon.core.motion import load_motion
 from kinect_synth_addon.core.naming import JOINT_INDEX
 from kinect_synth_addon.core.retarget import (BoneMap, TargetSkeleton, detect_bone_map, load_bone_map, retarget,
                                               target_fk)
-from kinect_synth_addon.core.rotations import matrix_to_rotvec, quat_to_matrix, rotvec_to_matrix
+from kinect_synth_addon.core.rotations import matrix_to_rotvec, quat_to_matrix
 
 BANDAI1 = ("mocap", "bandai", "dataset-1", "data")
 BANDAI2 = ("mocap", "bandai", "dataset-2", "data")

@@ -1,6 +1,5 @@
 """Pure-python .oni reader/writer on real Kinect depth frames (data/depth/skeltrack)."""
 
-import os
 import signal
 import struct
 import subprocess

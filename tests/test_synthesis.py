@@ -70,7 +70,6 @@ def test_hard_constraint_mode(db, graph, clip):
 
 def test_a_database_clip_is_found_exactly(db):
     c = 2
-    a, b = db.clip_starts[c], db.clip_stops[c]
     src = load_motion(db.clip_sources[c]).resampled(30)
     seq = control_signal_from_motion(src, fps=None)
     syn = Synthesizer(db, method="nn", performer=src.skeleton, use_graph=False)

@@ -119,7 +119,8 @@ def check_map_kind(d: dict, where: str, kind: str) -> None:
     this kind of map does not have (a typo) and a key given twice in one object (JSON keeps the last one)."""
     other = "target" if kind == "source" else "source"
     got = d.get("kind", kind)
-    (what, of), (other_what, other_of) = _MAP_KINDS[kind], _MAP_KINDS[other]
+    what = _MAP_KINDS[kind][0]
+    other_what, other_of = _MAP_KINDS[other]
     if got == other:
         raise JointMapError(f"{where}: this is a {other_what} {other_of} (kind \"{other}\"), not a {what} "
                             f"(kind \"{kind}\")")

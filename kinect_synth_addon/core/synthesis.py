@@ -877,7 +877,6 @@ class Synthesizer:
         posture pass (``_measuring``) each frame's pull and whether it has one.  ``live``: a
         :class:`LiveSmoother` whose late poses fill the frames in order; ``at``: (steps done before
         this pass, steps in all) for progress."""
-        p = self.params
         self.reset()
         if smooth:
             self._filter = None  # the targets are already smoothed, without lag
@@ -955,7 +954,6 @@ class Synthesizer:
         ``mine``, and progress counts both (``span``: the steps of ``total`` the two stand for).
         A child that dies without its result, or falls silent for :data:`CHILD_SILENCE_S` (hung), is
         replaced by its pass run here; cancelling stops it."""
-        T = len(seq)
         mine, theirs = list(mine), list(theirs)
         ctx = _fork_context() if self.params.parallel else None
         if ctx is None:

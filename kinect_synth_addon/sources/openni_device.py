@@ -49,7 +49,6 @@ from typing import Optional
 
 import numpy as np
 
-from ..core.errors import KinectSynthError
 from ..core.naming import KINECT_V1_JOINTS
 from ..core.signal import Intrinsics, SkeletonFrame
 from .base import Source, SourceError
