@@ -110,3 +110,23 @@ def test_without_scipy_the_add_on_enables_and_says_why_on_bake_and_start(tmp_pat
     for op in ("bake", "live_start", "build_database"):
         assert out[op].strip() == f"Error: {message}", (op, out[op])
     assert "Traceback" not in r.stderr, r.stderr
+
+
+def test_without_scipy_the_installed_batch_says_why_before_any_work(tmp_path):
+    """The installed extension's batch (README, "Batch": ``blender ... batch.run()``) imported the engine's
+    scipy at its top, so without a scipy that loads it ended in the loader's ImportError traceback.  It now
+    imports, says the one message as a batch error before any work, and exits 1 with nothing written."""
+    take = require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    out = tmp_path / "out.blend"
+    script = NO_SCIPY + """
+from kinect_synth_addon.blender import batch
+sys.exit(batch.run(sys.argv[1:]))
+"""
+    env = dict(os.environ, HOME=str(tmp_path), PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-c", script, "--input", str(take), "--output", str(out)],
+                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    log = r.stdout + r.stderr
+    message = deps.scipy_problem_text(ImportError(LOADER_ERROR))
+    assert r.returncode == 1, log
+    assert f"batch_bake: error: {message}" in r.stdout, log
+    assert "Traceback" not in log and not out.exists(), log

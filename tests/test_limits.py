@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from kinect_synth_addon.core.limits import _TO_BONE, JointLimits
+from kinect_synth_addon.core.limits import JointLimits
+from kinect_synth_addon.core.metrics import to_bone
 from kinect_synth_addon.core.metrics import canonical_euler
 from kinect_synth_addon.core.naming import JOINT_INDEX
 from kinect_synth_addon.core.rotations import euler_to_matrix, matrix_to_rotvec
@@ -29,7 +30,7 @@ def test_an_impossible_twist_is_clamped(db):
     j = JOINT_INDEX["ltibia"]
     e = e_before[j].copy()
     e[1] += 40.0
-    T = _TO_BONE[j]
+    T = to_bone()[j]
     r[j] = matrix_to_rotvec(T.T @ euler_to_matrix(e[::-1][None], "ZYX")[0] @ T)
     out, changed = lim.clamp(r)
     assert changed[j] and changed.sum() == 1

@@ -40,6 +40,7 @@ from pathlib import Path
 from ..core.cli import arg_type, clock_text, output_problem, script_args
 from ..core.control import parse_joint_set
 from ..core.database import collect_motion_files
+from ..core.deps import require_scipy
 from ..core.errors import KinectSynthError
 from ..core.evaluation import SETTING_RULES
 from ..core.synthesis import BAKE_QUALITIES, check_smooth_strength
@@ -418,7 +419,6 @@ def run(argv=None) -> int:
 
     import bpy
 
-
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     fps = float(args.fps)
@@ -428,6 +428,7 @@ def run(argv=None) -> int:
     if note:
         log(f"batch_bake: note: {note}")
     try:
+        require_scipy()  # the engine's (macOS 11 on Apple Silicon has none that loads): said before any work
         check_output(args.output, args.target_rig)
         check_database_args(args.db, args.db_cache)
         if args.target_rig is not None:

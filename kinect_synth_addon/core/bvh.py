@@ -13,12 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-try:
-    from scipy.spatial.transform import Rotation
-except (ImportError, OSError) as _error:  # a scipy that does not load (macOS 11): the add-on still enables,
-    from .deps import Unavailable  # and says why (core.deps)
+from .deps import from_scipy
 
-    Rotation = Unavailable(_error)
+(Rotation,) = from_scipy("scipy.spatial.transform", "Rotation")  # a scipy that does not load: see core.deps
 
 from .errors import MotionFileError
 from .motion import MAX_ABS_VALUE, Motion, read_text_file

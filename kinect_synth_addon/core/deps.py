@@ -74,6 +74,17 @@ def require_scipy() -> None:
         raise KinectSynthError(problem)
 
 
+def from_scipy(module: str, *names) -> tuple:
+    """``from <module> import <names>`` for a module of the engine's that imports scipy at its top: the names,
+    or, when scipy does not load (macOS 11), an :class:`Unavailable` for each, so that the module still
+    imports (the add-on enables, the batch says why) and any use says why and what to do."""
+    try:
+        mod = importlib.import_module(module)
+        return tuple(getattr(mod, n) for n in names)
+    except (ImportError, OSError) as e:
+        return tuple(Unavailable(e) for _ in names)
+
+
 class Unavailable:
     """Stands in for a name imported from scipy that failed to import (``error``), so that the module
     importing it still imports: any use raises the KinectSynthError that says why and what to do."""

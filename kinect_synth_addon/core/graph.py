@@ -18,7 +18,10 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from .deps import from_scipy
+
+(cKDTree,) = from_scipy("scipy.spatial", "cKDTree")  # a scipy that does not load: see core.deps
 
 
 @dataclass

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import _TO_BONE, canonical_euler, equivalent_euler
+from .metrics import canonical_euler, equivalent_euler, to_bone
 from .rotations import euler_to_matrix, matrix_to_rotvec
 
 
@@ -61,7 +61,7 @@ class JointLimits:
         e = np.where((x2 < x1)[..., None], e2, e1)[bad]
         e = np.clip(e, self.lo[j] + 1e-9, self.hi[j] - 1e-9)  # just inside: exact again after the round trip
         M = euler_to_matrix(e[:, ::-1], "ZYX")  # M = Rz Ry Rx from (rx, ry, rz)
-        T = _TO_BONE[j]
+        T = to_bone()[j]
         L = np.swapaxes(T, 1, 2) @ M @ T
         out = rv.copy()
         out[bad] = matrix_to_rotvec(L)

@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ._reference import REFERENCE_AXES
@@ -25,9 +27,16 @@ MAJOR_JOINTS = ("root", "lowerback", "upperback", "thorax", "lowerneck", "head",
                 "lfemur", "ltibia", "lfoot", "rfemur", "rtibia", "rfoot")
 MAJOR_INDEX = np.array([JOINT_INDEX[n] for n in MAJOR_JOINTS])
 
-# Z-up world-aligned rotation -> the ASF bone frame: C^T A^T L A C
-_AXES = euler_to_matrix(np.asarray(REFERENCE_AXES)[:, ::-1], "ZYX")  # (29, 3, 3)
-_TO_BONE = np.einsum("jba,cb->jac", _AXES, Y_UP_TO_Z_UP)  # C^T A^T
+
+
+@functools.lru_cache(maxsize=1)
+def to_bone() -> np.ndarray:
+    """(29, 3, 3): a Z-up world-aligned rotation into the ASF bone frames, C^T A^T (of C^T A^T L A C).  Made on
+    first use, not at import: it needs scipy, which the add-on must enable without (core.deps)."""
+    axes = euler_to_matrix(np.asarray(REFERENCE_AXES)[:, ::-1], "ZYX")  # (29, 3, 3)
+    out = np.einsum("jba,cb->jac", axes, Y_UP_TO_Z_UP)
+    out.setflags(write=False)
+    return out
 
 
 def canonical_euler(rotvecs: np.ndarray) -> np.ndarray:
@@ -36,7 +45,7 @@ def canonical_euler(rotvecs: np.ndarray) -> np.ndarray:
     The rotation in the bone frame, T L T^T (T a rotation), is the rotation about the axis T r, so
     the rotation vectors are turned into the bone frames and decomposed as they are (no matrices)."""
     rv = np.asarray(rotvecs, dtype=np.float64)
-    zyx = rotvec_to_euler(np.einsum("jab,...jb->...ja", _TO_BONE, rv), "ZYX")  # M = Rz Ry Rx
+    zyx = rotvec_to_euler(np.einsum("jab,...jb->...ja", to_bone(), rv), "ZYX")  # M = Rz Ry Rx
     return zyx[..., ::-1]
 
 

@@ -12,12 +12,9 @@ import math
 
 import numpy as np
 
-try:
-    from scipy.spatial.transform import Rotation
-except (ImportError, OSError) as _error:  # a scipy that does not load (macOS 11): the add-on still enables,
-    from .deps import Unavailable  # and says why (core.deps)
+from .deps import from_scipy
 
-    Rotation = Unavailable(_error)
+(Rotation,) = from_scipy("scipy.spatial.transform", "Rotation")  # a scipy that does not load: see core.deps
 
 # Y-up (CMU, BVH, OpenNI) to Blender's Z-up: (x, y, z) -> (x, -z, y).
 Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])

@@ -25,12 +25,11 @@ import time
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
-from scipy.linalg.lapack import dposv
-from scipy.spatial import cKDTree
 
 from .checks import Flag, Number, Numbers, Whole, shown
 from .control import TargetFilter
 from .database import MotionDatabase, body_heading
+from .deps import from_scipy
 from .errors import KinectSynthError
 from .motion import Motion
 from .naming import PAPER_SIX, PARENTS
@@ -39,6 +38,9 @@ from .rotations import (inverse_left_jacobian_z, matrix_to_rotvec, quat_to_rotve
 from .signal import SkeletonFrame, SkeletonSequence
 from .smoothing import FixedLagPoseSmoother, smooth_poses, smooth_signal
 from .skeleton import LEVEL_PARENTS, LEVELS, N_JOINTS, Skeleton, sensor_specs
+
+(dposv,) = from_scipy("scipy.linalg.lapack", "dposv")  # a scipy that does not load: see core.deps
+(cKDTree,) = from_scipy("scipy.spatial", "cKDTree")
 
 METHODS = ("nn", "lwr", "local")
 _EYE29 = np.broadcast_to(np.eye(3), (N_JOINTS, 3, 3))  # every joint's identity rotation
