@@ -150,3 +150,12 @@ def test_one_bad_timestamp_costs_only_its_frame(lines, tmp_path):
     with pytest.raises(MotionFileError, match="beyond any sensor clock") as ei:
         load_kinect_v2_csv(_write(tmp_path, lines[:30] + [",".join(cells)] + lines[31:]))
     assert ei.value.line == 31 and len(ei.value.partial) == 30
+
+
+def test_random_damage_never_escapes_raw_errors(data_root, tmp_path):
+    from fuzz import fuzz_recording, garbage_line_keeps_frames_before
+
+    src = data_root / "kinect" / "kinect-v2-labanotation" / "Ges03_drawlines.csv"
+    outcomes = fuzz_recording(load_kinect_v2_csv, src, tmp_path, seed=20250103)
+    assert outcomes["loaded"] and outcomes["error"]
+    garbage_line_keeps_frames_before(load_kinect_v2_csv, src, tmp_path, seed=3)

@@ -160,3 +160,13 @@ def test_json_faults(v2, tmp_path):
     p.write_text(lines[0][:40])
     with pytest.raises(MotionFileError, match="invalid JSON"):
         load_ksynth_json(p)
+
+
+def test_random_damage_to_a_csv_take_never_escapes_raw_errors(v2, tmp_path):
+    from fuzz import fuzz_recording, garbage_line_keeps_frames_before
+
+    src = save_recording(v2, tmp_path / "take.csv")
+    (tmp_path / "fuzz").mkdir()
+    outcomes = fuzz_recording(load_ksynth_csv, src, tmp_path / "fuzz", seed=20250104)
+    assert outcomes["loaded"] and outcomes["error"]
+    garbage_line_keeps_frames_before(load_ksynth_csv, src, tmp_path / "fuzz", seed=4)

@@ -193,3 +193,12 @@ def test_absurd_values(lines, tmp_path):
     assert seq.meta["invalid_joints"] == 2
     assert seq.confidence[3, J("Spine")] == 1.0
     assert any("outside [0, 1]" in w for w in seq.meta["warnings"])
+
+
+def test_random_damage_never_escapes_raw_errors(data_root, tmp_path):
+    from fuzz import fuzz_recording, garbage_line_keeps_frames_before
+
+    src = data_root / "kinect" / "msr-action3d" / "real_world_coordinates" / "a05_s03_e02_skeleton3D.txt"
+    outcomes = fuzz_recording(load_msr_action3d, src, tmp_path, seed=20250102)
+    assert outcomes["loaded"] and outcomes["error"]
+    garbage_line_keeps_frames_before(load_msr_action3d, src, tmp_path, seed=2, frame_lines=20)

@@ -278,3 +278,49 @@ def test_inspect_recording_script(tmp_path, depth_frames):
     out = subprocess.run([sys.executable, str(ROOT / "scripts" / "inspect_recording.py"), str(bad)],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "damaged:" in out.stdout and "frames: 0" in out.stdout
+
+
+def test_random_damage_never_escapes_raw_errors(tmp_path, depth_frames):
+    """Truncations and flipped bytes anywhere (record headers and properties most of all) of real depth
+    recorded both ways: the reader, describe/inspect and the bake's load_signal give frames or an error
+    naming the file, and the frames before a damaged record are still read."""
+    from fuzz import expect_clear
+
+    from kinect_synth_addon.blender.pipeline import load_signal
+    from kinect_synth_addon.sources.recordings import inspect_recording, take_seconds
+
+    rng = np.random.default_rng(20250105)
+    p = tmp_path / "fuzz.oni"
+    for codec in ("16zT", "NONE"):
+        path = write_oni(tmp_path / f"{codec}.oni", depth_frames[:3], TS[:3], depth_codec=codec,
+                         color_frames=colour_from(depth_frames[:3]) if codec == "NONE" else None)
+        data = path.read_bytes()
+        records = [i for i in range(len(data) - 4) if data[i:i + 4] == b"NIR\0"]
+        for k in range(24):
+            b = bytearray(data)
+            if k % 3 == 0:
+                b = b[:int(rng.integers(0, len(b)))]
+            elif k % 3 == 1:
+                for pos in rng.integers(0, len(b), 3):
+                    b[pos] = int(rng.integers(0, 256))
+            else:  # a record's header, fields or first payload bytes
+                at = records[int(rng.integers(0, len(records)))] + int(rng.integers(0, 80))
+                b[at:at + 4] = bytes(rng.integers(0, 256, 4).tolist())
+            p.write_bytes(bytes(b))
+            kind = f"{codec} mutation {k}"
+
+            def read_all():
+                with OniReader(p) as r:
+                    for s in r.streams:
+                        for i in range(len(s)):
+                            expect_clear(lambda: r.read(s, i), p, kind)
+                    return len(r)
+
+            n = expect_clear(read_all, p, kind)
+            if n and k % 3 == 0:  # cut short: the frames indexed are the complete ones, as written
+                with OniReader(p) as r:
+                    assert all(np.array_equal(r.read_depth(i), depth_frames[i]) for i in range(n))
+            expect_clear(lambda: oni.describe(p), p, kind)
+            expect_clear(lambda: inspect_recording(p, options={"checksums": True}), p, kind)
+            expect_clear(lambda: load_signal(p), p, kind)
+            expect_clear(lambda: take_seconds(p), p, kind)

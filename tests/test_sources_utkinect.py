@@ -204,3 +204,12 @@ def test_empty_and_wrong_files(take, tmp_path):
     with pytest.raises(MotionFileError, match="smaller than the previous") as ei:
         load_utkinect(_write(tmp_path, "\n".join(lines)))
     assert ei.value.line == 22
+
+
+def test_random_damage_never_escapes_raw_errors(data_root, tmp_path):
+    from fuzz import fuzz_recording, garbage_line_keeps_frames_before
+
+    src = data_root / "kinect" / "utkinect" / "joints_s02_e01.txt"
+    outcomes = fuzz_recording(load_utkinect, src, tmp_path, seed=20250101)
+    assert outcomes["loaded"] and outcomes["error"]
+    garbage_line_keeps_frames_before(load_utkinect, src, tmp_path, seed=1)
