@@ -44,3 +44,46 @@ def with_repeated_key(d, *keys, value):
     text = json.dumps(d, indent=2)
     del sub[marker]
     return text.replace(json.dumps(marker), json.dumps(keys[-1]), 1).encode("utf-8")
+
+
+JSON_VALUES = (b"null", b"5", b'""', b"[]", b"{}", b"true", b"NaN", b"-Infinity", b"1e999", b"9" * 400, b"9" * 5000,
+               b"[[[[1]]]]", b"[" * 3000 + b"]" * 3000, b'"\\u00e9"', b'"+Y"', b'"x"', b'"root"')
+
+
+def fuzz_map_file(loader, src, tmp_path, seed, rounds=3, then=None):
+    """Every mutation of the map file ``src`` (a real preset): the fuzz module's, and each value somewhere in
+    it replaced by a wrong one: ``loader`` reads it or gives an error naming the file; so does ``then(map)``
+    (its use) when it loads.  Returns how many loaded."""
+    import numpy as np
+    from fuzz import expect_clear, mutations
+
+    rng = np.random.default_rng(seed)
+    data = src.read_bytes()
+    cases = mutations(data, seed, rounds)
+    d = json.loads(data)
+    places = []
+
+    def walk(o, keys=()):
+        if keys:
+            places.append(keys)
+        for k, v in (o.items() if isinstance(o, dict) else enumerate(o) if isinstance(o, list) else ()):
+            walk(v, keys + (k,))
+
+    walk(d)
+    for _ in range(8 * rounds):
+        keys = places[int(rng.integers(0, len(places)))]
+        set_field(*keys, value="__value__")(d)
+        text = json.dumps(d, indent=2).encode("utf-8")
+        cases.append((f"{'.'.join(map(str, keys))} replaced", text.replace(b'"__value__"',
+                                                                           JSON_VALUES[int(rng.integers(0, len(JSON_VALUES)))])))
+        d = json.loads(data)
+    p = tmp_path / "my_map.json"
+    loaded = 0
+    for kind, content in cases:
+        p.write_bytes(content)
+        m = expect_clear(lambda: loader(p), p, kind)
+        if m is not None:
+            loaded += 1
+            if then is not None:
+                expect_clear(lambda: then(m), p, kind)
+    return loaded

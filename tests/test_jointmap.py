@@ -452,3 +452,29 @@ def test_joint_map_against_the_motion_file_names_both_files(tmp_path, change, pr
     with pytest.raises(MotionFileError) as e:
         load_motion(walk, joint_map=str(p))
     assert str(e.value) == f"{walk}: joint map 'bandai' ({p}){problem}", str(e.value)
+
+
+@pytest.mark.parametrize("value, problem", [(b"[" * 3000 + b"]" * 3000, "nested more than 500 deep"),
+                                            (b"9" * 5000, "'joints'.'head' must be a bone name (a string) or null, "
+                                                          "got Infinity")])
+def test_joint_map_nested_too_deep_or_with_a_huge_number_names_the_file_and_line(tmp_path, value, problem):
+    text = json.dumps(bandai_with(_set("joints", "head", value="__value__")), indent=2).encode("utf-8")
+    line = text[:text.index(b'"__value__"')].count(b"\n") + 1
+    p = write_map(tmp_path, text.replace(b'"__value__"', value))
+    with pytest.raises(KinectSynthError) as e:
+        load_joint_map(p)
+    msg = str(e.value)
+    assert msg.startswith(f"{p}:{line}: " if b"[" in value else f"{p}: ") and problem in msg, msg
+
+
+def test_random_damage_to_joint_map_files_never_escapes_raw_errors(tmp_path):
+    from map_files import fuzz_map_file
+
+    from kinect_synth_addon.core.jointmap import preset_path
+
+    bvh = parse_bvh(require_data(*BANDAI_WALK))
+    loaded = 0
+    for k, name in enumerate(preset_names("source")):
+        loaded += fuzz_map_file(load_joint_map, preset_path(name), tmp_path, seed=20250200 + k, rounds=2,
+                                then=lambda m: map_bvh(bvh, m))
+    assert loaded  # (a BOM, CRLF, a description changed...)

@@ -629,3 +629,15 @@ def test_bone_map_prefixes_may_be_one_prefix(tmp_path):
     assert one.prefixes == ("mixamorig:",)
     names = mixamo_rig().names
     assert one.resolve(names) == load_bone_map("mixamo").resolve(names)
+
+
+def test_random_damage_to_bone_map_files_never_escapes_raw_errors(tmp_path):
+    from map_files import fuzz_map_file
+
+    from kinect_synth_addon.core.jointmap import preset_names, preset_path
+
+    loaded = 0
+    for k, name in enumerate(preset_names("target")):
+        loaded += fuzz_map_file(load_bone_map, preset_path(name, "target"), tmp_path, seed=20250300 + k, rounds=2,
+                                then=lambda m: (m.resolve(list(m.bones)), m.resolve_copies(list(m.bones) + list(m.copies))))
+    assert loaded

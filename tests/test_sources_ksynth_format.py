@@ -1,6 +1,7 @@
 """Kinect Synth take format: round trips of real recordings, incremental writing, damaged takes."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -170,3 +171,23 @@ def test_random_damage_to_a_csv_take_never_escapes_raw_errors(v2, tmp_path):
     outcomes = fuzz_recording(load_ksynth_csv, src, tmp_path / "fuzz", seed=20250104)
     assert outcomes["loaded"] and outcomes["error"]
     garbage_line_keeps_frames_before(load_ksynth_csv, src, tmp_path / "fuzz", seed=4)
+
+
+def test_json_take_nested_too_deep_or_with_a_huge_number(v2, tmp_path):
+    """JSON's own limits (nesting about 1000 deep, integers of 4300 digits) are a bad frame at its line
+    and an absurd number, not a RecursionError or ValueError from inside the json module."""
+    p = save_recording(v2, tmp_path / "t.json")
+    lines = p.read_text().splitlines()
+    bad = list(lines)
+    bad[5] = "[" * 3000 + "]" * 3000 + ","
+    p.write_text("\n".join(bad) + "\n")
+    with pytest.raises(MotionFileError, match="nested more than 500 deep") as ei:
+        load_ksynth_json(p)
+    assert ei.value.line == 6 and len(ei.value.partial) == 4
+    kept = load_ksynth_json(p, on_error="keep")
+    assert len(kept) == 4 and kept.meta["faulty"]
+    bad = list(lines)
+    bad[5] = re.sub(r"\[-?\d+\.\d+, ", "[" + "9" * 5000 + ", ", bad[5], count=1)  # one joint's x
+    p.write_text("\n".join(bad) + "\n")
+    seq = load_ksynth_json(p)  # that joint untracked in that frame
+    assert len(seq) == len(v2) and seq.meta["invalid_joints"] == 1

@@ -53,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import jsontext
 from .errors import KinectSynthError, MotionFileError
 from .naming import JOINT_INDEX, JOINTS, PARENTS, canonical_bone_name
 from .rotations import matrix_to_rotvec, rotvec_to_matrix
@@ -377,7 +378,7 @@ def _read_json(path: Path):
                                     f"text in another encoding such as Latin-1; save the map file as UTF-8)",
                               line) from None
     try:
-        return json.loads(text, object_pairs_hook=_map_object)
+        return jsontext.loads(text, object_pairs_hook=_map_object)
     except json.JSONDecodeError as e:
         raise MotionFileError(path, f"not valid JSON: {e.msg}", e.lineno) from None
 

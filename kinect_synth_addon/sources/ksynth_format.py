@@ -58,6 +58,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from ..core import jsontext
 from ..core.errors import KinectSynthError
 from ..core.motion import file_end_lines
 from ..core.naming import KINECT_V1_JOINTS
@@ -360,7 +361,7 @@ def load_ksynth_json(path, max_abs: float = MAX_ABS_DEFAULT, on_error: str = "ra
     check_on_error(on_error)
     text = read_text(path)
     try:
-        obj = json.loads(text)
+        obj = jsontext.loads(text)
     except json.JSONDecodeError:
         obj = None
     if obj is not None:
@@ -390,11 +391,11 @@ def _load_json_lines(path, text: str, max_abs: float, on_error: str) -> Skeleton
     cut = first.rfind(key)
     if cut < 0 or not first.rstrip().endswith("["):
         try:
-            json.loads(text)
+            jsontext.loads(text)
         except json.JSONDecodeError as e:
             raise RecordingError(path, f"invalid JSON: {e.msg}", e.lineno) from None
     try:
-        hdr = json.loads(first[:cut].rstrip().rstrip(",") + "}")
+        hdr = jsontext.loads(first[:cut].rstrip().rstrip(",") + "}")
     except json.JSONDecodeError as e:
         raise RecordingError(path, f"invalid JSON header: {e.msg}", 1) from None
     asm = _header_from_obj(path, hdr, 1)
@@ -416,7 +417,7 @@ def _load_json_lines(path, text: str, max_abs: float, on_error: str) -> Skeleton
             continue
         s = s.lstrip(",").rstrip(",").strip()
         try:
-            obj = json.loads(s)
+            obj = jsontext.loads(s)
         except json.JSONDecodeError as e:
             if i == last_nonblank:
                 truncated = (f"line {lineno}: last frame is incomplete (file truncated?); "
@@ -540,7 +541,7 @@ class SkeletonWriter:
                 first = fh.readline()
                 cut = first.rfind('"frames"')
                 try:
-                    return json.loads((first[:cut].rstrip().rstrip(",") + "}") if cut >= 0 else
+                    return jsontext.loads((first[:cut].rstrip().rstrip(",") + "}") if cut >= 0 else
                                       self.path.read_text())["joints"]
                 except (json.JSONDecodeError, KeyError):
                     return []
