@@ -191,3 +191,36 @@ def test_json_take_nested_too_deep_or_with_a_huge_number(v2, tmp_path):
     p.write_text("\n".join(bad) + "\n")
     seq = load_ksynth_json(p)  # that joint untracked in that frame
     assert len(seq) == len(v2) and seq.meta["invalid_joints"] == 1
+
+
+@pytest.mark.parametrize("layout", ["lines", "object"])
+def test_json_take_with_integers_beyond_float_range(v2, tmp_path, layout):
+    """A take's numbers are real numbers: an integer too large for a float (JSON allows any) is an absurd
+    value (that joint untracked; a time that is no time is a bad frame), never an OverflowError."""
+    p = save_recording(v2, tmp_path / "t.json")
+    lines = p.read_text().splitlines()
+    if layout == "lines":
+        lines = lines[:-1]  # no closing "]}": the writer's layout read line by line
+    huge = "1" + "0" * 400
+    bad = list(lines)
+    bad[5] = re.sub(r"\[-?\d+\.\d+, ", f"[{huge}, ", bad[5], count=1)
+    p.write_text("\n".join(bad) + "\n")
+    seq = load_ksynth_json(p)
+    assert len(seq) == len(v2) and seq.meta["invalid_joints"] == 1
+    bad = list(lines)
+    bad[5] = re.sub(r'"t": [\d.]+', f'"t": {huge}', bad[5])
+    p.write_text("\n".join(bad) + "\n")
+    with pytest.raises(MotionFileError, match="frame time 't' must be a number") as ei:
+        load_ksynth_json(p)
+    assert len(ei.value.partial) == 4
+    assert len(load_ksynth_json(p, on_error="keep")) == 4
+
+
+def test_random_damage_to_a_json_take_never_escapes_raw_errors(v2, tmp_path):
+    from fuzz import fuzz_recording, garbage_line_keeps_frames_before
+
+    src = save_recording(v2, tmp_path / "take.json")
+    (tmp_path / "fuzz").mkdir()
+    outcomes = fuzz_recording(load_ksynth_json, src, tmp_path / "fuzz", seed=20250106)
+    assert outcomes["loaded"] and outcomes["error"]
+    garbage_line_keeps_frames_before(load_ksynth_json, src, tmp_path / "fuzz", seed=6)

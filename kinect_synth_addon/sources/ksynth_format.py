@@ -180,6 +180,12 @@ def _fail(asm: _Assembler, problem: str, line, on_error: str, max_abs: float) ->
     raise RecordingError(asm.path, problem, line, partial=seq)
 
 
+def _loads(text: str):
+    """A take's JSON: its numbers are real numbers, an integer too large for a float is ``inf`` (JSON allows
+    any integer; Python's would not convert)."""
+    return jsontext.loads(text, parse_int=float)
+
+
 _JSON_TIME = re.compile(r'"t"\s*:\s*([-+0-9.eE]+)')
 
 
@@ -361,7 +367,7 @@ def load_ksynth_json(path, max_abs: float = MAX_ABS_DEFAULT, on_error: str = "ra
     check_on_error(on_error)
     text = read_text(path)
     try:
-        obj = jsontext.loads(text)
+        obj = _loads(text)
     except json.JSONDecodeError:
         obj = None
     if obj is not None:
@@ -391,11 +397,11 @@ def _load_json_lines(path, text: str, max_abs: float, on_error: str) -> Skeleton
     cut = first.rfind(key)
     if cut < 0 or not first.rstrip().endswith("["):
         try:
-            jsontext.loads(text)
+            _loads(text)
         except json.JSONDecodeError as e:
             raise RecordingError(path, f"invalid JSON: {e.msg}", e.lineno) from None
     try:
-        hdr = jsontext.loads(first[:cut].rstrip().rstrip(",") + "}")
+        hdr = _loads(first[:cut].rstrip().rstrip(",") + "}")
     except json.JSONDecodeError as e:
         raise RecordingError(path, f"invalid JSON header: {e.msg}", 1) from None
     asm = _header_from_obj(path, hdr, 1)
@@ -417,7 +423,7 @@ def _load_json_lines(path, text: str, max_abs: float, on_error: str) -> Skeleton
             continue
         s = s.lstrip(",").rstrip(",").strip()
         try:
-            obj = jsontext.loads(s)
+            obj = _loads(s)
         except json.JSONDecodeError as e:
             if i == last_nonblank:
                 truncated = (f"line {lineno}: last frame is incomplete (file truncated?); "
@@ -541,7 +547,7 @@ class SkeletonWriter:
                 first = fh.readline()
                 cut = first.rfind('"frames"')
                 try:
-                    return jsontext.loads((first[:cut].rstrip().rstrip(",") + "}") if cut >= 0 else
+                    return _loads((first[:cut].rstrip().rstrip(",") + "}") if cut >= 0 else
                                       self.path.read_text())["joints"]
                 except (json.JSONDecodeError, KeyError):
                     return []
