@@ -224,3 +224,14 @@ def test_random_damage_to_a_json_take_never_escapes_raw_errors(v2, tmp_path):
     outcomes = fuzz_recording(load_ksynth_json, src, tmp_path / "fuzz", seed=20250106)
     assert outcomes["loaded"] and outcomes["error"]
     garbage_line_keeps_frames_before(load_ksynth_json, src, tmp_path / "fuzz", seed=6)
+
+
+@pytest.mark.parametrize("fps", ["1e999", "1" + "0" * 400, "NaN", "Infinity"])
+def test_json_take_fps_must_be_finite(v2, tmp_path, fps):
+    """As a CSV take's: an infinite rate is no rate."""
+    p = save_recording(v2, tmp_path / "t.json")
+    text = p.read_text()
+    p.write_text(re.sub(r'"fps": [\d.]+', f'"fps": {fps}', text, count=1))
+    with pytest.raises(MotionFileError, match="'fps' must be a positive number") as ei:
+        load_ksynth_json(p)
+    assert ei.value.path == str(p) and ei.value.line == 1

@@ -357,7 +357,7 @@ def _header_from_obj(path, obj, line) -> _Assembler:
         raise RecordingError(path, "'joints' must be a list of names", line)
     _check_joints(path, joints, line)
     fps = obj.get("fps", 30.0)
-    if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not fps > 0:
+    if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not (fps > 0 and math.isfinite(fps)):
         raise RecordingError(path, f"'fps' must be a positive number, got {fps!r}", line)
     header = obj.get("meta") if isinstance(obj.get("meta"), dict) else {}
     return _Assembler(path, joints, fps, FORMAT_JSON, header)
