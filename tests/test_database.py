@@ -307,3 +307,92 @@ def test_the_temporary_file_of_a_killed_save_is_removed_when_the_cache_folder_is
         for p in (killed, live):
             p.kill()
             p.wait(timeout=30)
+
+
+def _cache_with(path, change):
+    """The cache file at ``path`` rewritten with ``change(arrays)`` applied (``arrays["header"]`` as a dict,
+    or a value to store as it is)."""
+    import io
+    import json
+
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["header"] = json.loads(str(arrays["header"]))
+    change(arrays)
+    if isinstance(arrays.get("header"), (dict, list)):
+        arrays["header"] = np.array(json.dumps(arrays["header"]))
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _set(name, value):
+    return lambda a: a.__setitem__(name, value)
+
+
+def _header(change):
+    return lambda a: change(a["header"])
+
+
+def test_random_damage_to_the_cache_is_refused_then_rebuilt(tmp_path):
+    """A cache truncated, with bytes flipped, or holding the wrong arrays or header (a half-copied file,
+    a disk error, another version's layout) is refused with an error naming it, never a raw exception
+    nor a database of the wrong shape; load_or_build rebuilds it from the sources."""
+    from fuzz import expect_clear
+
+    src = [require_data("mocap", "cmu", "asfamc", "49_18.amc")]
+    cache = tmp_path / "motiondb.npz"
+    db = MotionDatabase.load_or_build(src, cache=cache)
+    key = MotionDatabase.load(cache).meta["cache_key"]
+    data = cache.read_bytes()
+    N, C = len(db), db.n_clips
+    rng = np.random.default_rng(20250401)
+    cases = [("truncated", data[:int(n)]) for n in rng.integers(0, len(data), 12)]
+    for _ in range(12):
+        b = bytearray(data)
+        for pos in rng.integers(0, len(b), 3):
+            b[pos] ^= 1 << int(rng.integers(0, 8))
+        cases.append(("bits flipped", bytes(b)))
+    heads = [i for i in range(len(data) - 4) if data[i:i + 4] in (b"PK\x03\x04", b"PK\x01\x02", b"\x93NUM")]
+    for _ in range(12):  # the zip's and the arrays' headers
+        b = bytearray(data)
+        at = heads[int(rng.integers(0, len(heads)))] + int(rng.integers(0, 120))
+        b[at:at + 2] = bytes(rng.integers(0, 256, 2).tolist())
+        cases.append(("header bytes", bytes(b[:len(data)])))
+    wrong = [
+        ("empty", b""), ("text", b"not a cache"), ("a pickle", b"\x80\x04K\x01."),
+        ("no rotvecs", _cache_with(cache, lambda a: a.pop("rotvecs"))),
+        ("no header", _cache_with(cache, lambda a: a.pop("header"))),
+        ("rotvecs of 28 joints", _cache_with(cache, _set("rotvecs", np.zeros((N, 28, 3), np.float32)))),
+        ("rotvecs short", _cache_with(cache, _set("rotvecs", np.zeros((N - 5, 29, 3), np.float32)))),
+        ("rotvecs NaN", _cache_with(cache, _set("rotvecs", np.full((N, 29, 3), np.nan, np.float32)))),
+        ("rotvecs as text", _cache_with(cache, _set("rotvecs", np.full((N, 29, 3), "a")))),
+        ("features flat", _cache_with(cache, _set("features", np.zeros((N, 3), np.float32)))),
+        ("root height 2-D", _cache_with(cache, _set("root_height", np.zeros((N, 2), np.float32)))),
+        ("clip starts as text", _cache_with(cache, _set("clip_starts", np.array(["a"] * C)))),
+        ("clip past the end", _cache_with(cache, _set("clip_stops", db.clip_stops + 100))),
+        ("clip skeleton missing", _cache_with(cache, _set("clip_skeleton", db.clip_skeleton + 5))),
+        ("header not JSON", _cache_with(cache, _set("header", np.array("{not json")))),
+        ("header a list", _cache_with(cache, _set("header", [1, 2]))),
+        ("header numbers", _cache_with(cache, _set("header", np.arange(3)))),
+        ("no fps", _cache_with(cache, _header(lambda h: h.pop("fps")))),
+        ("fps text", _cache_with(cache, _header(lambda h: h.__setitem__("fps", "x")))),
+        ("no skeletons", _cache_with(cache, _header(lambda h: h.pop("skeletons")))),
+        ("skeleton short", _cache_with(cache, _header(lambda h: h.__setitem__("skeletons", [{"offsets": [1, 2]}])))),
+        ("skeleton null", _cache_with(cache, _header(lambda h: h.__setitem__("skeletons", [None])))),
+        ("clip names missing", _cache_with(cache, _header(lambda h: h.__setitem__("clip_names", [])))),
+        ("meta a list", _cache_with(cache, _header(lambda h: h.__setitem__("meta", [])))),
+    ]
+    p = tmp_path / "damaged.npz"
+    for kind, content in cases + wrong:
+        p.write_bytes(content)
+        got = expect_clear(lambda: MotionDatabase.load(p, key=key), p, kind)
+        if got is not None:  # bytes the zip does not read (its comment, padding): the same database
+            assert (kind, np.array_equal(got.rotvecs, db.rotvecs)) == (kind, True)
+            assert (kind, got.clip_names, len(got.skeletons)) == (kind, db.clip_names, len(db.skeletons))
+    for kind in ("truncated", "no header", "rotvecs NaN", "skeleton null", "clip skeleton missing"):
+        p.write_bytes(dict(cases + wrong)[kind])  # (the last truncation)
+        rebuilt = expect_clear(lambda: MotionDatabase.load_or_build(src, cache=p), p, kind)
+        assert rebuilt is not None and not rebuilt.meta["from_cache"], kind
+        assert np.array_equal(rebuilt.rotvecs, db.rotvecs)
+        assert MotionDatabase.load_or_build(src, cache=p).meta["from_cache"]  # the good cache written over it

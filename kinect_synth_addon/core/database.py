@@ -17,7 +17,6 @@ import re
 import sys
 import threading
 import time
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -129,6 +128,48 @@ def sources_key(files, settings: dict) -> str:
 
 # The largest database whose global rotations are kept for replaying skeletons on it (about 200k frames).
 GLOBAL_ROTATIONS_MAX_BYTES = 512 * 2 ** 20
+
+
+# The arrays of a cache file: (their kind, their shape with N frames and C clips).
+_CACHE_ARRAYS = {"rotvecs": ("f", ("N", 29, 3)), "root_height": ("f", ("N",)), "root_motion": ("f", ("N", 3)),
+                 "features": ("f", ("N", len(KINECT_V1_JOINTS), 3)), "clip_starts": ("i", ("C",)),
+                 "clip_stops": ("i", ("C",)), "clip_skeleton": ("i", ("C",))}
+
+
+def _cache_fields(header: dict, arrays: dict) -> dict:
+    """The database's fields from a cache file's header, checked with its arrays: a ValueError (or a
+    KeyError, TypeError) saying what does not fit."""
+    sizes = {"N": len(arrays["rotvecs"]), "C": len(arrays["clip_starts"])}
+    for name, (kind, shape) in _CACHE_ARRAYS.items():
+        a = arrays[name]
+        want = tuple(sizes.get(d, d) for d in shape)
+        if a.dtype.kind != kind or a.shape != want:
+            raise ValueError(f"array {name!r} is {a.dtype} {a.shape}, expected {'float' if kind == 'f' else 'int'} "
+                             f"{want}")
+        if kind == "f" and not np.isfinite(a).all():
+            raise ValueError(f"array {name!r} has values that are not finite")
+    starts, stops, N = arrays["clip_starts"], arrays["clip_stops"], sizes["N"]
+    if not (sizes["C"] and starts[0] == 0 and stops[-1] == N and (stops > starts).all()
+            and (starts[1:] == stops[:-1]).all()):
+        raise ValueError(f"the clips' frame ranges do not cover the {N} frames")
+    skeletons = [Skeleton.from_dict(d) for d in header["skeletons"]]
+    if not all(np.isfinite(sk.offsets).all() and np.isfinite(sk.bone_vectors).all() for sk in skeletons):
+        raise ValueError("a skeleton's bone lengths are not finite")
+    if not (0 <= arrays["clip_skeleton"]).all() or not (arrays["clip_skeleton"] < len(skeletons)).all():
+        raise ValueError(f"clips use skeletons beyond its {len(skeletons)}")
+    fps = header["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (0 < fps < float("inf")):
+        raise ValueError(f"fps {fps!r} is not a positive number")
+    fields = {"fps": float(fps), "skeletons": skeletons, "meta": header.get("meta", {}),
+              "clip_origins": header.get("clip_origins", [])}
+    if not isinstance(fields["meta"], dict):
+        raise ValueError("its meta is not an object")
+    for name in ("clip_names", "clip_sources", "clip_classes", "clip_actors", "clip_origins"):
+        value = header[name] if name != "clip_origins" else fields["clip_origins"]
+        if not isinstance(value, list) or len(value) != sizes["C"] and not (name == "clip_origins" and not value):
+            raise ValueError(f"{name!r} does not list its {sizes['C']} clips")
+        fields[name] = value
+    return fields
 
 
 @dataclass
@@ -371,26 +412,30 @@ class MotionDatabase:
 
     @classmethod
     def load(cls, path, key: str | None = None) -> "MotionDatabase":
-        """Load a cache file; raises KinectSynthError if it is stale (version or key)."""
+        """Load a cache file; raises KinectSynthError if it is stale (version or key) or damaged.
+
+        Damaged is anything but what :meth:`save` writes: a file cut short or with bytes changed (the zip's
+        checksums), arrays missing or of the wrong shape or kind, values that are not finite, a header
+        that does not describe them: the error names the file and what is wrong (load_or_build rebuilds).
+        """
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as z:
-                header = json.loads(str(z["header"]))
+                header = json.loads(str(z["header"])) if "header" in z.files else None
+                if not isinstance(header, dict):
+                    raise ValueError("no header describing the database")
                 if header.get("version") != DB_VERSION:
                     raise KinectSynthError(f"{path}: database cache version {header.get('version')} "
                                            f"is not {DB_VERSION}; rebuild it")
                 if key is not None and header.get("key") != key:
                     raise KinectSynthError(f"{path}: database cache is out of date with its sources")
-                arrays = {k: z[k] for k in ("rotvecs", "root_height", "root_motion", "features",
-                                            "clip_starts", "clip_stops", "clip_skeleton")}
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-            raise KinectSynthError(f"{path}: not a readable database cache ({e})") from None
-        db = cls(
-            fps=header["fps"], clip_names=header["clip_names"], clip_sources=header["clip_sources"],
-            clip_classes=header["clip_classes"], clip_actors=header["clip_actors"],
-            clip_origins=header.get("clip_origins", []),
-            skeletons=[Skeleton.from_dict(d) for d in header["skeletons"]], meta=header.get("meta", {}),
-            **arrays)
+                arrays = {k: z[k] for k in _CACHE_ARRAYS}
+            fields = _cache_fields(header, arrays)
+        except KinectSynthError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the zip, .npy and JSON layers have many faults: all one here
+            raise KinectSynthError(f"{path}: not a readable database cache ({type(e).__name__}: {e})") from None
+        db = cls(**fields, **arrays)
         db.meta["cache_key"] = header.get("key")
         return db
 
