@@ -112,6 +112,33 @@ def test_a_bad_label_file_beside_a_take_does_not_stop_it(data_root, tmp_path):
             load_utkinect(tmp_path / src.name, labels=labels)
 
 
+
+def test_random_damage_to_the_label_file(data_root, tmp_path):
+    """The real actionLabel.txt damaged at random (an infinite frame number too): an error naming the label
+    file, and beside a take a warning, the take loaded whole."""
+    from fuzz import expect_clear, mutations
+
+    src = data_root / "kinect" / "utkinect" / "joints_s01_e01.txt"
+    (tmp_path / src.name).write_bytes(src.read_bytes())
+    whole = len(load_utkinect(src, labels=None))
+    labels = tmp_path / "actionLabel.txt"
+    text = (data_root / "kinect" / "utkinect" / "actionLabel.txt").read_bytes()
+    cases = mutations(text, 20250107) + [("infinite end", text.replace(b"walk: 252 390", b"walk: 252 inf", 1)),
+                                         ("infinite start", text.replace(b"walk: 252 390", b"walk: -1e400 390", 1))]
+    failed = 0
+    for kind, content in cases:
+        labels.write_bytes(content)
+        if expect_clear(lambda: load_action_labels(labels), labels, kind) is None:
+            failed += 1
+            seq = load_utkinect(tmp_path / src.name)
+            assert len(seq) == whole and any(w.startswith("action labels not read: ") for w in seq.meta["warnings"])
+    assert failed
+    for kind, content in cases[-2:]:
+        labels.write_bytes(content)
+        with pytest.raises(KinectSynthError, match=f"{labels}:2: frame range must be frame numbers"):
+            load_action_labels(labels)
+
+
 # --- bad input: corrupted copies of a real take -----------------------------
 
 @pytest.fixture

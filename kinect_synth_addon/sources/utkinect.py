@@ -210,6 +210,9 @@ def load_action_labels(path) -> dict:
             raise RecordingError(path, f"frame range is not numeric: {rest.strip()[:40]!r}", i) from None
         if np.isnan(a) or np.isnan(b):
             continue
+        if not all(np.isfinite(v) and v >= 0 and v == int(v) for v in (a, b)):
+            raise RecordingError(path, f"frame range must be frame numbers (whole, not negative), got "
+                                       f"{rest.strip()[:40]!r}", i)
         if b < a:
             raise RecordingError(path, f"action {name.strip()!r} ends ({b:g}) before it starts ({a:g})", i)
         table[take].append({"action": name.strip(), "start_frame": int(a), "end_frame": int(b)})
