@@ -111,7 +111,8 @@ def fuzz_recording(loader, src, tmp_path, seed, rounds=3):
         expect_clear(lambda: load_recording(p, on_error="keep"), p, kind)
         expect_clear(lambda: inspect_recording(p), p, kind)
         expect_clear(lambda: load_signal(p), p, kind)
-        expect_clear(lambda: take_seconds(p), p, kind)
+        seconds = expect_clear(lambda: take_seconds(p), p, kind)
+        assert seconds is None or 0 <= seconds < np.inf, (kind, seconds)
         outcomes["loaded" if seq is not None else "error"] += 1
     return outcomes
 

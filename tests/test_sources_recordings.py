@@ -222,3 +222,16 @@ def test_take_seconds_reads_a_takes_length_from_its_ends(tmp_path):
         assert 70.0 - 2 / 30 <= recordings.take_seconds(cut) <= 70.0
     assert recordings.take_seconds(tmp_path / "gone.txt") is None  # no file: no length, no error
     assert recordings.take_seconds(require_data("depth", "skeltrack") / "README") is None
+
+
+def test_take_seconds_of_a_bad_clock_is_none(tmp_path):
+    """A last frame's time that is infinite or before the first (a damaged file) gives no length, as an
+    unreadable one does: not an infinite or negative weight in the batch's time-left estimate."""
+    src = require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    lines = src.read_bytes().rstrip(b"\n").split(b"\n")
+    for first in (b"1e400", b"99999999"):
+        p = tmp_path / src.name
+        p.write_bytes(b"\n".join([first + lines[0][lines[0].index(b" "):]] + lines[1:]) + b"\n")
+        assert recordings.take_seconds(p) is None
+        p.write_bytes(b"\n".join(lines[:-1] + [first + lines[-1][lines[-1].index(b" "):]]) + b"\n")
+        assert recordings.take_seconds(p) is None if first == b"1e400" else recordings.take_seconds(p) > 0

@@ -200,12 +200,14 @@ def load_recording(path, format: Optional[str] = None, **opts) -> SkeletonSequen
 def take_seconds(path) -> Optional[float]:
     """About how long a recording's take is, in seconds, read cheaply: from its first and last frames' times
     or its line count (the format's ``seconds``), the frames between not parsed, so a batch can weigh the
-    takes it has left.  None when the format has no such reading or the file does not give one."""
+    takes it has left.  None when the format has no such reading or the file does not give one (its clock
+    infinite, or ending before it starts: a damaged file)."""
     try:
         spec = detect_format(path)
-        return float(spec.seconds(Path(path))) if spec.seconds is not None else None
+        seconds = float(spec.seconds(Path(path))) if spec.seconds is not None else None
     except (KinectSynthError, OSError, ValueError, IndexError):
         return None
+    return seconds if seconds is not None and 0 <= seconds < float("inf") else None
 
 
 # ---------------------------------------------------------------------------
