@@ -235,3 +235,11 @@ def test_json_take_fps_must_be_finite(v2, tmp_path, fps):
     with pytest.raises(MotionFileError, match="'fps' must be a positive number") as ei:
         load_ksynth_json(p)
     assert ei.value.path == str(p) and ei.value.line == 1
+
+
+@pytest.mark.parametrize("ext", ["csv", "json"])
+def test_load_ksynth_reads_a_take_with_a_byte_order_mark(v2, tmp_path, ext):
+    """As load_recording and the readers do (a take saved again by a Windows editor)."""
+    p = save_recording(v2, tmp_path / f"t.{ext}")
+    p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
+    _same(v2, load_ksynth(p))

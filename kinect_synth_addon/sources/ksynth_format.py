@@ -49,6 +49,7 @@ Writing: :class:`SkeletonWriter` (incremental, flushed every frame,
 
 from __future__ import annotations
 
+import codecs
 import json
 import math
 import os
@@ -448,7 +449,7 @@ def load_ksynth(path, max_abs: float = MAX_ABS_DEFAULT, on_error: str = "raise")
     """Read either variant, chosen by content."""
     with open(path, "rb") as fh:
         head = fh.read(4096)
-    if sniff_json(path, head):
+    if sniff_json(path, head.removeprefix(codecs.BOM_UTF8)):
         return load_ksynth_json(path, max_abs=max_abs, on_error=on_error)
     return load_ksynth_csv(path, max_abs=max_abs, on_error=on_error)
 
