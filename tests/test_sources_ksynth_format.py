@@ -243,3 +243,34 @@ def test_load_ksynth_reads_a_take_with_a_byte_order_mark(v2, tmp_path, ext):
     p = save_recording(v2, tmp_path / f"t.{ext}")
     p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
     _same(v2, load_ksynth(p))
+
+
+@pytest.mark.parametrize("ext", ["csv", "json"])
+@pytest.mark.parametrize("damage", ["Latin-1", "BOM", "CRLF"])
+def test_append_to_a_take_an_editor_saved_again(v2, tmp_path, ext, damage):
+    """A take re-saved by another tool (a Latin-1 byte in its meta, a byte order mark, CRLF line ends) is read
+    as the readers read it, and continued: every frame it had, then the new ones; never a UnicodeDecodeError
+    or a take taken for another's joints."""
+    p = save_recording(_first(v2, 50), tmp_path / f"t.{ext}")
+    data = p.read_bytes()
+    if damage == "Latin-1":
+        data = (data.replace(b"\n", b"\n# caf\xe9\n", 1) if ext == "csv"
+                else data.replace(b'"meta": {}', b'"meta": {"who": "caf\xe9"}', 1))
+        assert b"\xe9" in data
+    elif damage == "BOM":
+        data = b"\xef\xbb\xbf" + data
+    else:
+        data = data.replace(b"\n", b"\r\n")
+    p.write_bytes(data)
+    with SkeletonWriter(p, fps=v2.fps, append=True) as w:
+        assert w.count == 50
+        for i in range(50, 80):
+            w.write(v2.frame(i))
+    _same(_first(v2, 80), load_ksynth(p))
+
+
+def _first(seq, n):
+    from kinect_synth_addon.core.signal import SkeletonSequence
+
+    return SkeletonSequence(seq.timestamps[:n], seq.positions[:n], seq.confidence[:n], seq.joint_names, seq.source,
+                            seq.fps, dict(seq.meta))

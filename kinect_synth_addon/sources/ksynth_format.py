@@ -520,11 +520,11 @@ class SkeletonWriter:
         fmt_found = "json" if old.meta["format"] == FORMAT_JSON else "csv"
         if fmt_found != self.fmt:
             raise KinectSynthError(f"cannot append {self.fmt} frames to {self.path}: it is a {fmt_found} take")
-        if list(self._file_joints()) != self.joints:
+        text = read_text(self.path)  # decoded as the readers decode it (a byte order mark dropped, Latin-1 read)
+        if list(self._file_joints(text)) != self.joints:
             raise KinectSynthError(f"cannot append to {self.path}: its joints differ from the writer's")
         self.count = len(old)
         self.last_t = float(old.timestamps[-1]) if len(old) else -math.inf
-        text = self.path.read_text(encoding="utf-8")
         lines = text.split("\n")
         if self.fmt == "json":
             m = re.search(r"\]\s*\}\s*$", text)
@@ -542,20 +542,19 @@ class SkeletonWriter:
             fh.write(keep)
         self._fh = open(self.path, "a", encoding="utf-8", newline="\n")
 
-    def _file_joints(self):
-        with open(self.path, "r", encoding="utf-8", errors="replace") as fh:
-            if self.fmt == "json":
-                first = fh.readline()
-                cut = first.rfind('"frames"')
-                try:
-                    return _loads((first[:cut].rstrip().rstrip(",") + "}") if cut >= 0 else
-                                      self.path.read_text())["joints"]
-                except (json.JSONDecodeError, KeyError):
-                    return []
-            for ln in fh:
-                if ln.strip() and not ln.startswith("#"):
-                    cells = ln.strip().split(",")
-                    return [c[:-2] for c in cells[1::4]]
+    def _file_joints(self, text: str):
+        lines = text.split("\n")
+        if self.fmt == "json":
+            first = lines[0]
+            cut = first.rfind('"frames"')
+            try:
+                return _loads((first[:cut].rstrip().rstrip(",") + "}") if cut >= 0 else text)["joints"]
+            except (json.JSONDecodeError, KeyError, TypeError):
+                return []
+        for ln in lines:
+            if ln.strip() and not ln.startswith("#"):
+                cells = ln.strip().split(",")
+                return [c[:-2] for c in cells[1::4]]
         return []
 
     # -- writing
