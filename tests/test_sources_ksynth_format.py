@@ -158,6 +158,9 @@ def test_json_faults(v2, tmp_path):
     p.write_text('{"format": "something-else", "version": 1, "joints": ["Head"], "frames": []}')
     with pytest.raises(MotionFileError, match="not a kinect-synth-skeleton"):
         load_ksynth_json(p)
+    p.write_text('{"format": "kinect-synth-skeleton", "version": 2, "joints": ["Head"], "frames": []}')
+    with pytest.raises(MotionFileError, match=r"unsupported version 2 \(this reader knows 1\)"):
+        load_ksynth_json(p)  # the number as written (the reader reads numbers as floats)
     p.write_text(lines[0][:40])
     with pytest.raises(MotionFileError, match="invalid JSON"):
         load_ksynth_json(p)

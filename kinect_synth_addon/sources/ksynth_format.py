@@ -351,8 +351,11 @@ def _header_from_obj(path, obj, line) -> _Assembler:
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise RecordingError(path, f"not a {FORMAT} JSON file (\"format\" is {obj.get('format')!r})"
                              if isinstance(obj, dict) else "top level is not an object", line)
-    if obj.get("version") != VERSION:
-        raise RecordingError(path, f"unsupported version {obj.get('version')!r} (this reader knows {VERSION})", line)
+    version = obj.get("version")
+    if version != VERSION:
+        if isinstance(version, float) and version.is_integer():
+            version = int(version)  # read as a float (_loads), written as the integer it is
+        raise RecordingError(path, f"unsupported version {version!r} (this reader knows {VERSION})", line)
     joints = obj.get("joints")
     if not isinstance(joints, list):
         raise RecordingError(path, "'joints' must be a list of names", line)
