@@ -229,24 +229,28 @@ def parse(argv):
                     help="retarget onto your own character: a .blend holding its armature (linked, with a library "
                          "override; keys go on its bones through a bone map)")
     ap.add_argument("--target-object", default=None, help="armature object name in --target-rig (default: the first)")
-    ap.add_argument("--bone-map", default="auto",
+    ap.add_argument("--bone-map", default=None,
                     help="bone map preset (rigify, mixamo, unreal), a bone map .json, or auto (detect from bone names)")
-    ap.add_argument("--root-motion", choices=("auto", "none", "ground"), default="auto",
+    ap.add_argument("--root-motion", choices=("auto", "none", "ground"), default=None,
                     help="with --target-rig: 'ground' puts the ground-plane translation and heading on the rig's "
                          "root bone (game root motion), 'none' leaves it on the pelvis; auto: the bone map's "
                          "default (ground for the Unreal mannequin with its root bone)")
-    ap.add_argument("--bake-onto", choices=("auto", "bones", "controls"), default="auto",
+    ap.add_argument("--bake-onto", choices=("auto", "bones", "controls"), default=None,
                     help="with --target-rig: 'controls' keys a generated Rigify rig's FK controls (IK/FK switches "
                          "keyed to FK), 'bones' the mapped bones; auto: controls on a generated Rigify rig")
     args = ap.parse_args(argv)
-    # options of one rig that mean nothing without it: said, not ignored (the take would go on the sample rig)
-    for opt, value, default, needs in (("--rig-object", args.rig_object, None, "rig"),
-                                       ("--target-object", args.target_object, None, "target_rig"),
-                                       ("--bone-map", args.bone_map, "auto", "target_rig"),
-                                       ("--root-motion", args.root_motion, "auto", "target_rig"),
-                                       ("--bake-onto", args.bake_onto, "auto", "target_rig")):
-        if value != default and getattr(args, needs) is None:
+    # options of one rig that mean nothing without it: said, not ignored (the take would go on the sample rig),
+    # even given as their default value ("--bone-map auto": given, so meant for a character)
+    for opt, value, needs in (("--rig-object", args.rig_object, "rig"),
+                              ("--target-object", args.target_object, "target_rig"),
+                              ("--bone-map", args.bone_map, "target_rig"),
+                              ("--root-motion", args.root_motion, "target_rig"),
+                              ("--bake-onto", args.bake_onto, "target_rig")):
+        if value is not None and getattr(args, needs) is None:
             ap.error(f"{opt} needs --{needs.replace('_', '-')}")
+    for name in ("bone_map", "root_motion", "bake_onto"):
+        if getattr(args, name) is None:
+            setattr(args, name, "auto")
     if args.rig is not None and args.target_rig is not None:
         ap.error("--rig and --target-rig: give one (--rig: an armature with the engine's joint names; "
                  "--target-rig: your character, keyed through a bone map)")
