@@ -109,8 +109,8 @@ def test_batch_bake_usage_error(tmp_path):
 def test_rig_options_without_their_rig_are_refused(tmp_path):
     """--bone-map, --root-motion, --bake-onto or --target-object without --target-rig (and --rig-object
     without --rig) would bake onto the sample rig with the option ignored: a usage error instead, also
-    when the value given is the default ("--bone-map auto"), as is giving both --rig and --target-rig (one
-    of them would be ignored)."""
+    when the value given is the default ("--bone-map auto"), as is giving both --rig and --target-rig, or
+    --no-smooth and --smooth-strength (one of them would be ignored)."""
     rec = require_data("kinect", "utkinect", "joints_s01_e01.txt")
     base = [sys.executable, str(ROOT / "scripts" / "batch_bake.py"), "--input", str(rec), "--output",
             str(tmp_path / "o.blend")]
@@ -123,7 +123,8 @@ def test_rig_options_without_their_rig_are_refused(tmp_path):
                        # given as their default values, they still ask for a character that is not there
                        (["--bone-map", "auto"], "--bone-map needs --target-rig"),
                        (["--root-motion", "auto"], "--root-motion needs --target-rig"),
-                       (["--bake-onto", "auto"], "--bake-onto needs --target-rig")):
+                       (["--bake-onto", "auto"], "--bake-onto needs --target-rig"),
+                       (["--no-smooth", "--smooth-strength", "2"], "--no-smooth and --smooth-strength: give one")):
         r = subprocess.run(base + args, capture_output=True, text=True, env=dict(os.environ, HOME=str(tmp_path)),
                            timeout=120)
         assert r.returncode == 2 and said in r.stderr, r.stdout + r.stderr

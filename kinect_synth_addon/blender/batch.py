@@ -220,7 +220,7 @@ def parse(argv):
     ap.add_argument("--quality", choices=tuple(BAKE_QUALITIES), default="final",
                     help="final: the engine as measured (a posture pass, then the take forwards and backwards); "
                          "draft: one pass, forwards, the bake in about half the time, less accurate (previews)")
-    ap.add_argument("--smooth-strength", type=smooth_strength, default=1.0, metavar="S",
+    ap.add_argument("--smooth-strength", type=smooth_strength, default=None, metavar="S",
                     help="how much per-frame wobble the smoothing removes: 1 the measured default, 2 smoother, "
                          "0.5 crisper")
     ap.add_argument("--foot-lock", action="store_true",
@@ -251,6 +251,11 @@ def parse(argv):
     for name in ("bone_map", "root_motion", "bake_onto"):
         if getattr(args, name) is None:
             setattr(args, name, "auto")
+    if args.no_smooth and args.smooth_strength is not None:  # one or the other: the strength would be ignored
+        ap.error("--no-smooth and --smooth-strength: give one (--no-smooth: no smoothing at all; "
+                 "--smooth-strength: how much of it)")
+    if args.smooth_strength is None:
+        args.smooth_strength = 1.0
     if args.rig is not None and args.target_rig is not None:
         ap.error("--rig and --target-rig: give one (--rig: an armature with the engine's joint names; "
                  "--target-rig: your character, keyed through a bone map)")
