@@ -408,6 +408,40 @@ def test_bake_onto_a_cmu_bvh_import_keys_its_bones_directly(scene, bpy):
         assert np.linalg.norm(got - imported, axis=-1).max() < 0.025
 
 
+def test_batch_onto_a_cmu_bvh_import_keys_its_bones_directly(scene, bpy, tmp_path):
+    """The batch's --target-rig on a Blender BVH import of a CMU file (CMU BVH names, linked as a library
+    override) with the default bone map keys its bones directly, as the panel's Bake does: it was refused, "no
+    bone map preset fits this armature". The take lands where the importer's own animation has it."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from kinect_synth_addon.blender.bake import action_fcurves
+    from kinect_synth_addon.core.bvh import UNIT_SCALES
+
+    root = Path(__file__).resolve().parents[1]
+    obj = import_cmu_bvh(bpy, UNIT_SCALES["cmu"])
+    name, names, frames = obj.name, ["Hips", "Head", "LeftHand", "RightHand", "LeftFoot", "RightToeBase"], [1, 100]
+    imported = world_heads(bpy, obj, names, frames)
+    obj.animation_data.action = None
+    lib = tmp_path / "walker.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(lib))
+    out = tmp_path / "shot.blend"
+    r = subprocess.run([sys.executable, str(root / "scripts" / "batch_bake.py"), "--input",
+                        str(require_data(*CMU_BVH_WALK)), "--output", str(out), "--mode", "clip", "--target-rig",
+                        str(lib), "--target-object", name, "--fps", "120"],
+                       capture_output=True, text=True, timeout=300, env=dict(os.environ, HOME=str(tmp_path)),
+                       cwd=root)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"target: {name!r}: the engine's joint names (or CMU BVH names), keyed directly" in r.stdout
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    o = bpy.data.objects[name]
+    assert o.override_library is not None
+    paths = {fc.data_path for fc in action_fcurves(o.animation_data.action, o)}
+    assert 'pose.bones["LeftArm"].rotation_euler' in paths and 'pose.bones["Hips"].location' in paths
+    assert np.linalg.norm(world_heads(bpy, o, names, frames) - imported, axis=-1).max() < 0.025
+
+
 def test_a_bake_keys_each_bone_in_its_own_rotation_mode(scene, bpy):
     """Blender's BVH importer gives each bone an Euler mode (ZYX for CMU): the bake keys the channel the bone uses
     and leaves its mode as it was, so the importer's own Action still plays when put back (the bake set the modes

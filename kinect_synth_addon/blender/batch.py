@@ -48,7 +48,7 @@ from ..sources.recordings import detect_format
 from . import bake, pipeline, rig
 from .pipeline import MODES, is_mocap
 from .prefs import cache_path, default_db_sources
-from .retarget_bake import bake_retargeted, foot_locked, overridden_keys, plan_target
+from .retarget_bake import bake_retargeted, foot_locked, has_engine_bones, overridden_keys, plan_target
 from .rig import bind_armature
 
 FIXED_COST_GUESS = 1.0  # s a take costs whatever its length (mostly the performer's calibration): the fit's prior
@@ -442,9 +442,15 @@ def run(argv=None) -> int:
         check_database_args(args.db, args.db_cache)
         if args.target_rig is not None:
             obj, binding = load_target_rig(bpy, args), None
-            # the bone map, root motion and keying checked once, before any take is solved
-            plan = plan_target(obj, args.bone_map, args.root_motion, args.bake_onto)
-            log("target: " + plan.describe(obj))
+            if has_engine_bones(obj) and args.bone_map in (None, "auto", "engine"):
+                # the engine's or CMU BVH names (Blender's BVH import of a CMU file): keyed directly, as the
+                # panel's Bake does and as --rig would, in the armature's own units
+                binding, plan = bind_armature(obj), None
+                log(f"target: {obj.name!r}: the engine's joint names (or CMU BVH names), keyed directly")
+            else:
+                # the bone map, root motion and keying checked once, before any take is solved
+                plan = plan_target(obj, args.bone_map, args.root_motion, args.bake_onto)
+                log("target: " + plan.describe(obj))
         else:
             obj = load_rig(bpy, args)
             binding, plan = bind_armature(obj), None
