@@ -144,7 +144,7 @@ def bench_live(args, rec):
     db = pipeline.load_database(args.db)
     print(f"\n2. a live take of {n} frames ({args.live_minutes:g} min at 30 fps, played at full speed) of {rec.name}: "
           f"traced Python memory (tracemalloc)")
-    print(f"   {'take':>10} {'after 1 min':>12} {'at the end':>11} {'growth/min':>11} {'per hour':>9} "
+    print(f"   {'take':>10} {'after ' + (f'{min(1800, n // 2) / 1800:g} min'):>12} {'at the end':>11} {'growth/min':>11} {'per hour':>9} "
           f"{'per frame':>10} {'Stop adds':>10} {'fps':>5}")
     for record in (True, False):
         bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -171,7 +171,8 @@ def bench_live(args, rec):
             print(f"   stopped on error: {session.error}")
             continue
         s = np.array(samples)
-        later = s[s[:, 0] >= 1800]  # after the first minute: the calibration (90 frames) long done
+        settled = min(1800, n // 2)  # after the first minute (or half a shorter take): the calibration done
+        later = s[s[:, 0] >= settled]
         slope = np.polyfit(later[:, 0], later[:, 1], 1)[0] if len(later) > 10 else float("nan")  # MB per frame
         first = later[0, 1] if len(later) else float("nan")
         print(f"   {'recording' if record else 'rehearsal':>10} {first:10.1f}MB {s[-1, 1]:9.1f}MB "

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -134,10 +135,11 @@ def main(argv=None) -> int:
     except KinectSynthError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.json:
-        print(json.dumps(_finite(info), indent=2, default=_jsonable, allow_nan=False))
-    else:
-        print(format_text(info))
+    text = json.dumps(_finite(info), indent=2, default=_jsonable, allow_nan=False) if args.json else format_text(info)
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:  # piped into head, which stopped reading: not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
     return 0
 
 

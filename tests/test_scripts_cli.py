@@ -145,3 +145,17 @@ def test_bake_sh_takes_the_recordings_and_out_from_where_it_is_run(tmp_path):
                            capture_output=True, text=True, cwd=shoot, env=run_env, timeout=300)
         assert r.returncode == 0, r.stdout + r.stderr
         assert "[1/1] take.bvh: Action 'take'" in r.stdout and where.is_file(), r.stdout
+
+
+def test_inspect_recording_into_a_pipe_closed_early_ends_quietly(tmp_path):
+    """``inspect_recording.py --json REC | head`` (a reader that stops reading): a BrokenPipeError traceback and
+    exit code 1 before; now nothing on stderr and exit code 0."""
+    from conftest import require_data
+
+    rec = require_data("kinect", "utkinect", "joints_s01_e01.txt")
+    p = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "inspect_recording.py"), "--json", str(rec)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
+    p.stdout.close()  # closed before the script writes: its print meets a broken pipe
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 0, err
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
