@@ -166,14 +166,16 @@ def test_json_faults(v2, tmp_path):
         load_ksynth_json(p)
 
 
-def test_random_damage_to_a_csv_take_never_escapes_raw_errors(v2, tmp_path):
+@pytest.mark.parametrize("suffix, seeds", [(".csv", (20250104, 4)), (".json", (20250106, 6))])
+def test_random_damage_to_a_take_never_escapes_raw_errors(v2, tmp_path, suffix, seeds):
     from fuzz import fuzz_recording, garbage_line_keeps_frames_before
 
-    src = save_recording(v2, tmp_path / "take.csv")
+    load = load_ksynth_csv if suffix == ".csv" else load_ksynth_json
+    src = save_recording(v2, tmp_path / ("take" + suffix))
     (tmp_path / "fuzz").mkdir()
-    outcomes = fuzz_recording(load_ksynth_csv, src, tmp_path / "fuzz", seed=20250104)
+    outcomes = fuzz_recording(load, src, tmp_path / "fuzz", seed=seeds[0])
     assert outcomes["loaded"] and outcomes["error"]
-    garbage_line_keeps_frames_before(load_ksynth_csv, src, tmp_path / "fuzz", seed=4)
+    garbage_line_keeps_frames_before(load, src, tmp_path / "fuzz", seed=seeds[1])
 
 
 def test_json_take_nested_too_deep_or_with_a_huge_number(v2, tmp_path):
@@ -217,16 +219,6 @@ def test_json_take_with_integers_beyond_float_range(v2, tmp_path, layout):
         load_ksynth_json(p)
     assert len(ei.value.partial) == 4
     assert len(load_ksynth_json(p, on_error="keep")) == 4
-
-
-def test_random_damage_to_a_json_take_never_escapes_raw_errors(v2, tmp_path):
-    from fuzz import fuzz_recording, garbage_line_keeps_frames_before
-
-    src = save_recording(v2, tmp_path / "take.json")
-    (tmp_path / "fuzz").mkdir()
-    outcomes = fuzz_recording(load_ksynth_json, src, tmp_path / "fuzz", seed=20250106)
-    assert outcomes["loaded"] and outcomes["error"]
-    garbage_line_keeps_frames_before(load_ksynth_json, src, tmp_path / "fuzz", seed=6)
 
 
 @pytest.mark.parametrize("fps", ["1e999", "1" + "0" * 400, "NaN", "Infinity"])

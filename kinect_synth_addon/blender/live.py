@@ -563,19 +563,17 @@ class LiveSession:
             self.error = self.error or parts[-1]
         finally:
             if not self.preparing:
-                try:
-                    followed = self._user_note(self._key_of if self.result is not None else None)
-                except Exception as e:  # a message must never fail the stop
-                    followed = f"the NiTE user followed is not known ({type(e).__name__}: {e})"
-                if followed:
-                    parts.append(followed)
-                try:
-                    warning = self._clock_warning(self._key_of if self.result is not None else None)
-                except Exception as e:  # a message must never fail the stop
-                    warning = f"warning: the source's clock went back ({type(e).__name__}: {e})"
-                if warning:
-                    parts.append(warning)
-                    self.warnings.append(warning)
+                key_of = self._key_of if self.result is not None else None
+                for note, failed, warns in ((self._user_note, "the NiTE user followed is not known", False),
+                                            (self._clock_warning, "warning: the source's clock went back", True)):
+                    try:
+                        text = note(key_of)
+                    except Exception as e:  # a message must never fail the stop
+                        text = f"{failed} ({type(e).__name__}: {e})"
+                    if text:
+                        parts.append(text)
+                        if warns:
+                            self.warnings.append(text)
             parts.extend(self._raw_note())
             self.message = "; ".join(parts) or "stopped"
             global _SESSION
