@@ -366,6 +366,15 @@ def test_hdm05_archive_is_extracted_into_the_data_layout(site, tmp_path):
     report, _ = run(entries, out, site)
     assert report.ok and not site.requests
 
+    # The archive not on the site: the failure says where to put it by hand (the manual route below).
+    del site.extra["/" + F.HDM05_ARCHIVE]
+    report, _ = run(entries, tmp_path / "none", site)
+    (dest, err), = report.failed
+    assert dest == entries[-1].dest and "HTTP 404" in str(err)
+    assert str(err).endswith(f"[download HDM05_cut_amc.zip by hand into {tmp_path / 'none' / '.downloads'} and "
+                             f"run again: an archive there is checked and extracted, not downloaded]"), err
+    site.extra["/" + F.HDM05_ARCHIVE] = archive
+
     # The manual route: an archive put in .downloads by hand is extracted, not fetched.
     manual = tmp_path / "manual"
     (manual / ".downloads").mkdir(parents=True)

@@ -568,9 +568,17 @@ def fetch(entries: list[Entry], dest=None, *, bases: dict[str, str] | None = Non
             def on_bytes(done, total, _i=index, _e=entry):
                 emit(Progress(_i, count, _e, "bytes", done, total if total is not None else size))
 
-            digest = download(url, target, kind=entry.kind, size=size, sha256=sha,
-                              retries=retries, backoff=backoff, timeout=timeout,
-                              on_bytes=on_bytes)
+            try:
+                digest = download(url, target, kind=entry.kind, size=size, sha256=sha,
+                                  retries=retries, backoff=backoff, timeout=timeout,
+                                  on_bytes=on_bytes)
+            except FetchError as e:
+                if entry.kind != "zip":
+                    raise
+                # an archive's URL could not be checked from here (HDM05_ARCHIVE): the manual route
+                raise type(e)(f"{e} [download {Path(entry.path).name} by hand into {target.parent} and run "
+                              f"again: an archive there is checked and extracted, not downloaded]",
+                              e.url, e.path) from None
             lock[entry.dest] = {"url": url, "size": target.stat().st_size, "sha256": digest}
             changed = True
             if entry.kind == "zip":
