@@ -121,6 +121,19 @@ def test_durations_read_as_a_clock():
     assert [clock_text(s) for s in (0.4, 42, 725, 3723)] == ["0:00", "0:42", "12:05", "1:02:03"]
 
 
+def test_an_output_where_no_file_can_be_made_is_said_before_any_work(tmp_path):
+    """``os.access`` tells root every folder is writable, /proc too: the batch's ``--output /proc/x.blend`` (or a
+    --db-cache, --json there) passed the check and failed only at the save, every take solved for nothing. The
+    check now makes (and removes) a file there; a folder where one can be made is fine and is left as it was."""
+    from kinect_synth_addon.core.cli import output_problem
+
+    assert output_problem("/proc/kinect-synth-take.blend") == "cannot be made: /proc is not writable"
+    assert output_problem("/proc/sub/cache", folder=True) == "cannot be made: /proc is not writable"
+    assert output_problem(tmp_path / "new" / "take.blend") is None
+    assert output_problem(tmp_path / "cache", folder=True) is None
+    assert list(tmp_path.iterdir()) == []  # the trial file is gone, and nothing was made
+
+
 def test_bake_sh_takes_the_recordings_and_out_from_where_it_is_run(tmp_path):
     """``cd shoot && bash ~/kinect-synth/scripts/bake.sh take.bvh`` bakes shoot/take.bvh, and OUT=shot.blend
     lands in shoot/; with no OUT the take goes to the repository's out/take.blend as the README says.

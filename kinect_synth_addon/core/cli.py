@@ -52,9 +52,26 @@ def output_problem(path, folder: bool = False):
         parent = parent.parent
     if not parent.is_dir():
         return f"cannot be made: {parent} is a file, not a folder"
-    if not os.access(parent, os.W_OK | os.X_OK):
+    if not os.access(parent, os.W_OK | os.X_OK) or not _can_create_in(parent):
         return f"cannot be made: {parent} is not writable"
     return None
+
+
+def _can_create_in(folder: Path) -> bool:
+    """Whether a file can be made in ``folder``, tried (and removed at once): ``os.access`` answers yes to root
+    for any folder, /proc and other special file systems included, where writing then fails."""
+    import tempfile
+
+    try:
+        fd, name = tempfile.mkstemp(prefix=".kinect-synth-write-check-", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    try:
+        os.unlink(name)
+    except OSError:
+        pass
+    return True
 
 
 def clock_text(seconds: float) -> str:
